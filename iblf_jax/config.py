@@ -1,0 +1,362 @@
+"""Configs: TOML files parsed into frozen dataclasses, with `--set` overrides (SPEC 5).
+
+Every rule raises a `ValueError` at load time that names the key, the value and what is
+allowed; nothing is written before a config has passed.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from iblf_jax.params import DTYPES, PROJECTIONS, Spec, default_params, param_names
+from iblf_jax.plants import Plant, get_plant
+from iblf_jax.sweep.sampling import METHODS, Choice, Range, VarySpec, parse_vary
+
+TOP_KEYS = ("name", "plant", "params", "simulation", "sweep")
+STATIC_KEYS = (
+    "plant", "dt", "t_final", "settle_time", "dtype", "projection", "record_dt",
+    "samples", "chunk_size", "method", "seed",
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Simulation:
+    t_final: float = 40.0
+    dt: float = 1e-3
+    settle_time: float = 15.0
+    dtype: str = "float64"
+    projection: str = "frozen"
+    record_dt: float = 0.01  # simulate only
+
+
+@dataclass(frozen=True)
+class Sweep:
+    samples: int | None = None  # None: the grid size (method "grid" only)
+    method: str = "sobol"
+    seed: int = 0
+    chunk_size: int = 1024
+    vary: Mapping[str, VarySpec] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Config:
+    """A resolved config: every parameter present, every setting validated."""
+
+    name: str
+    plant: str
+    params: Mapping[str, float]
+    simulation: Simulation = Simulation()
+    sweep: Sweep | None = None
+
+    @property
+    def plant_model(self) -> Plant:
+        return get_plant(self.plant)
+
+    def spec(self) -> Spec:
+        s = self.simulation
+        return Spec.from_times(
+            self.plant_model, s.t_final, s.dt, s.settle_time,
+            projection=s.projection, dtype=s.dtype,
+        )  # fmt: skip
+
+    @property
+    def record_every(self) -> int:
+        return max(1, round(self.simulation.record_dt / self.simulation.dt))
+
+
+# ---------------------------------------------------------------- value rules (SPEC 5)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _rule(name: str, plant: Plant) -> tuple[str, float] | None:
+    """`(">", 0)` for a positive parameter, `(">=", 0)` for a non-negative one."""
+    stem = name.rstrip("0123456789")
+    if stem in ("tau", "p", "c_theta", "kc") or name in ("uc", "b_hat"):
+        return (">", 0.0)
+    if stem == "k" or name in ("yd_freq", "d_freq"):
+        return (">=", 0.0)
+    if name in plant.positive_constants:
+        return (">", 0.0)
+    return None
+
+
+def _check_sign(key: str, name: str, value: float, plant: Plant) -> None:
+    rule = _rule(name, plant)
+    if rule is None:
+        return
+    op, bound = rule
+    ok = value > bound if op == ">" else value >= bound
+    if not ok:
+        raise ValueError(f"{key} = {value!r}: {name} must be {op} {bound:g}")
+
+
+def _bounded_pairs(plant: Plant) -> list[tuple[str, str]]:
+    """`(value, bound)` pairs with `|value| < bound`: initial states, `yd_amp`."""
+    n = plant.order
+    pairs = [(f"x{i}_0", f"kc{i}") for i in range(1, n + 1)]
+    return [*pairs, ("u_0", "uc"), ("yd_amp", "kc1")]
+
+
+def _extremes(spec: VarySpec) -> list[float]:
+    return [spec.low, spec.high] if isinstance(spec, Range) else list(spec.values)
+
+
+def _check_values(params: Mapping[str, float], vary: Mapping[str, VarySpec], plant) -> None:
+    for name, value in params.items():
+        if name not in vary:
+            _check_sign(f"params.{name}", name, value, plant)
+    for name, spec in vary.items():
+        for v in _extremes(spec):
+            _check_sign(f"sweep.vary.{name}", name, v, plant)
+    for name, bound in _bounded_pairs(plant):
+        if bound in vary:
+            continue  # both sides may vary: a sample outside fails at t = 0 (SPEC 3)
+        limit = params[bound]
+        values = _extremes(vary[name]) if name in vary else [params[name]]
+        key = f"sweep.vary.{name}" if name in vary else f"params.{name}"
+        worst = max(values, key=abs)
+        if not abs(worst) < limit:
+            what = "the reference amplitude" if name == "yd_amp" else "the initial state"
+            raise ValueError(
+                f"{key} = {worst!r}: {what} must satisfy |{name}| < {bound} = {limit:g}"
+            )
+
+
+# ---------------------------------------------------------------- parsing
+
+
+def _known(table: Mapping, allowed: Sequence[str], where: str) -> None:
+    unknown = [k for k in table if k not in allowed]
+    if unknown:
+        raise ValueError(
+            f"unknown key {where}{unknown[0]!r}" + (f" (and {unknown[1:]})" if unknown[1:] else "")
+            + f"; allowed: {', '.join(allowed)}"
+        )  # fmt: skip
+
+
+def _table(raw: Mapping, key: str) -> Mapping:
+    value = raw.get(key, {})
+    if not isinstance(value, Mapping):
+        raise ValueError(f"[{key}] must be a table, got {value!r}")
+    return value
+
+
+def _number(key: str, value: Any, *, positive: bool = False, nonneg: bool = False) -> float:
+    if not _is_number(value) or not math.isfinite(value):
+        raise ValueError(f"{key} = {value!r}: must be a finite number")
+    if positive and not value > 0:
+        raise ValueError(f"{key} = {value!r}: must be > 0")
+    if nonneg and not value >= 0:
+        raise ValueError(f"{key} = {value!r}: must be >= 0")
+    return float(value)
+
+
+def _integer(key: str, value: Any, *, minimum: int) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise ValueError(f"{key} = {value!r}: must be an integer >= {minimum}")
+    return value
+
+
+def _choice(key: str, value: Any, allowed: Sequence[str]) -> str:
+    if value not in allowed:
+        raise ValueError(f"{key} = {value!r}: allowed values are {', '.join(allowed)}")
+    return value
+
+
+def _parse_simulation(table: Mapping) -> Simulation:
+    _known(table, tuple(Simulation.__dataclass_fields__), "simulation.")
+    d = Simulation()
+    sim = Simulation(
+        t_final=_number("simulation.t_final", table.get("t_final", d.t_final), positive=True),
+        dt=_number("simulation.dt", table.get("dt", d.dt), positive=True),
+        settle_time=_number(
+            "simulation.settle_time", table.get("settle_time", d.settle_time), nonneg=True
+        ),
+        dtype=_choice("simulation.dtype", table.get("dtype", d.dtype), DTYPES),
+        projection=_choice(
+            "simulation.projection", table.get("projection", d.projection), PROJECTIONS
+        ),
+        record_dt=_number(
+            "simulation.record_dt", table.get("record_dt", d.record_dt), positive=True
+        ),
+    )
+    if sim.settle_time > sim.t_final:
+        raise ValueError(
+            f"simulation.settle_time = {sim.settle_time!r}: must be <= t_final = {sim.t_final!r}"
+        )
+    if sim.dt > sim.t_final:
+        raise ValueError(f"simulation.dt = {sim.dt!r}: must be <= t_final = {sim.t_final!r}")
+    if sim.record_dt < sim.dt:
+        raise ValueError(f"simulation.record_dt = {sim.record_dt!r}: must be >= dt = {sim.dt!r}")
+    n_steps = round(sim.t_final / sim.dt)
+    if not math.isclose(n_steps * sim.dt, sim.t_final, rel_tol=1e-9):
+        raise ValueError(
+            f"simulation.t_final = {sim.t_final!r}: must be a whole number of steps dt = {sim.dt!r}"
+        )
+    return sim
+
+
+def _parse_sweep(table: Mapping, allowed: Sequence[str]) -> Sweep:
+    _known(table, tuple(Sweep.__dataclass_fields__), "sweep.")
+    d = Sweep()
+    samples = table.get("samples")
+    if samples is not None:
+        samples = _integer("sweep.samples", samples, minimum=1)
+    vary_raw = table.get("vary", {})
+    if not isinstance(vary_raw, Mapping):
+        raise ValueError(f"[sweep.vary] must be a table, got {vary_raw!r}")
+    sweep = Sweep(
+        samples=samples,
+        method=_choice("sweep.method", table.get("method", d.method), METHODS),
+        seed=_integer("sweep.seed", table.get("seed", d.seed), minimum=0),
+        chunk_size=_integer("sweep.chunk_size", table.get("chunk_size", d.chunk_size), minimum=1),
+        vary=parse_vary(vary_raw, allowed=allowed, static=STATIC_KEYS),
+    )
+    if sweep.method != "grid" and sweep.samples is None:
+        raise ValueError(f"sweep.samples is required for method = {sweep.method!r}")
+    return sweep
+
+
+def parse_override(item: str) -> tuple[str, Any]:
+    """`"NAME=VALUE"` -> `(NAME, value)`; VALUE is read as a TOML value, never `eval`ed.
+
+    A bare word that is not TOML (`--set simulation.dtype=float32`) is taken as a string.
+    """
+    if "=" not in item:
+        raise ValueError(f"--set {item!r}: expected NAME=VALUE")
+    name, text = (s.strip() for s in item.split("=", 1))
+    if not name:
+        raise ValueError(f"--set {item!r}: empty NAME")
+    try:
+        value = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text
+    return name, value
+
+
+def apply_overrides(raw: Mapping, overrides: Sequence[str]) -> dict:
+    """Put `--set` overrides into a raw config dict.
+
+    A flat parameter name (`k1`) goes to `[params]`; a dotted name sets a key in a table
+    (`simulation.dt`, `sweep.samples`); `name` and `plant` set the top-level keys.
+    """
+    out = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in raw.items()}
+    for item in overrides:
+        name, value = parse_override(item)
+        if name in ("name", "plant"):
+            out[name] = value
+        elif "." in name:
+            table, key = name.split(".", 1)
+            if table not in ("simulation", "sweep", "params"):
+                raise ValueError(f"--set {name}: tables are simulation, sweep, params")
+            out.setdefault(table, {})[key] = value
+        else:
+            out.setdefault("params", {})[name] = value
+    return out
+
+
+def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
+    """Validate a raw TOML dict (plus overrides) into a `Config`."""
+    raw = apply_overrides(raw, overrides)
+    _known(raw, TOP_KEYS, "")
+    name = raw.get("name")
+    if not isinstance(name, str) or not name or "/" in name or name.startswith("."):
+        raise ValueError(f"name = {name!r}: a non-empty string usable as a folder name")
+    if "plant" not in raw:
+        raise ValueError('plant: missing; e.g. plant = "case1" or plant = "manipulator"')
+    if not isinstance(raw["plant"], str):
+        raise ValueError(f"plant = {raw['plant']!r}: must be a plant name (a string)")
+    plant = get_plant(raw["plant"])
+    allowed = param_names(plant)
+    given = _table(raw, "params")
+    params = default_params(plant)
+    for key, value in given.items():
+        if key in STATIC_KEYS:
+            raise ValueError(
+                f"params.{key} is a static setting; put it under [simulation] or [sweep]"
+            )
+        if key not in allowed:
+            raise ValueError(
+                f"params.{key} is not a parameter of plant {plant.name!r}; allowed: "
+                + ", ".join(allowed)
+            )
+        params[key] = _number(f"params.{key}", value)
+    simulation = _parse_simulation(_table(raw, "simulation"))
+    sweep = _parse_sweep(_table(raw, "sweep"), allowed) if "sweep" in raw else None
+    _check_values(params, sweep.vary if sweep else {}, plant)
+    return Config(name=name, plant=plant.name, params=params, simulation=simulation, sweep=sweep)
+
+
+def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
+    """Read a TOML config file and validate it (SPEC 5)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"config file {str(path)!r} does not exist")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not valid TOML: {err}") from None
+    return parse_config(raw, overrides)
+
+
+def with_samples(cfg: Config, samples: int) -> Config:
+    """The config with `sweep.samples` replaced (the `--samples` option)."""
+    if cfg.sweep is None:
+        raise ValueError("--samples needs a config with a [sweep] table")
+    _integer("--samples", samples, minimum=1)
+    return replace(cfg, sweep=replace(cfg.sweep, samples=samples))
+
+
+# ---------------------------------------------------------------- writing
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ("nan" if v != v else ("inf" if v > 0 else "-inf"))
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def _vary_entry(spec: VarySpec) -> str:
+    if isinstance(spec, Choice):
+        return f"{{ values = {_toml_value(list(spec.values))} }}"
+    parts = [f"low = {_toml_value(spec.low)}", f"high = {_toml_value(spec.high)}"]
+    if spec.scale != "linear":
+        parts.append(f"scale = {_toml_value(spec.scale)}")
+    if spec.count is not None:
+        parts.append(f"count = {spec.count}")
+    return "{ " + ", ".join(parts) + " }"
+
+
+def to_toml(cfg: Config) -> str:
+    """The resolved config as TOML: every parameter, every setting; it loads back equal."""
+    lines = [f"name = {_toml_value(cfg.name)}", f"plant = {_toml_value(cfg.plant)}", "", "[params]"]
+    lines += [f"{k} = {_toml_value(v)}" for k, v in cfg.params.items()]
+    lines += ["", "[simulation]"]
+    lines += [
+        f"{k} = {_toml_value(getattr(cfg.simulation, k))}" for k in Simulation.__dataclass_fields__
+    ]
+    if cfg.sweep is not None:
+        lines += ["", "[sweep]"]
+        for k in ("samples", "method", "seed", "chunk_size"):
+            v = getattr(cfg.sweep, k)
+            if v is not None:
+                lines.append(f"{k} = {_toml_value(v)}")
+        lines += ["", "[sweep.vary]"]
+        lines += [f"{k} = {_vary_entry(v)}" for k, v in cfg.sweep.vary.items()]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,116 @@
+"""The IBLF controller: virtual controls, command filters, input law, adaptive laws.
+
+Single-sample functions of scalars and small vectors; batching is one `vmap` at the top.
+Notation as in SPEC 1: `beta_i = kc_i^2 / (kc_i^2 - x_i^2)`, `v = b_hat u`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from iblf_jax.barrier import barrier_gain, rho
+
+# Frozen projection: a network counts as on its sphere from this fraction of c_theta.
+SPHERE_TOL = 1e-9
+
+
+class Steps(NamedTuple):
+    """Backstepping quantities of steps 1..n (arrays of shape (n,))."""
+
+    z: jnp.ndarray  # z_i = x_i - alpha_{i-1,d}
+    alpha: jnp.ndarray  # virtual controls alpha_i, eqs. (15), (26)
+    alpha_d: jnp.ndarray  # filter states alpha_{i,d}
+    alpha_d_dot: jnp.ndarray  # filter rates, eqs. (16), (27)
+
+
+def reference(t, p):
+    """`yd = yd_amp sin(yd_freq t)` and its analytic derivative."""
+    w = p["yd_freq"]
+    return p["yd_amp"] * jnp.sin(w * t), p["yd_amp"] * w * jnp.cos(w * t)
+
+
+def disturbance(t, p):
+    """`d(t) = d_amp sin(d_freq t + d_phase)` on the last equation (matched channel)."""
+    return p["d_amp"] * jnp.sin(p["d_freq"] * t + p["d_phase"])
+
+
+def virtual_controls(x, alpha_d, yd, yd_dot, fhat, beta, p, *, init: bool = False) -> Steps:
+    """Steps 1..n, eqs. (15), (26) in SPEC 1's form, and the command filters (16), (27).
+
+    Eq. (54) prints `alpha_{1d} rho_2`; the derivative `alpha_{1d}'` is meant (SPEC 1).
+    With `init=True` each filter starts at its target, `alpha_{i,d}(0) = alpha_i(0)`, so
+    `alpha_{i,d}'(0) = 0` (Lemma 3 needs `alpha_tilde_i(0) = 0`); `alpha_d` is ignored.
+    """
+    n = x.shape[0]
+    prev_d, prev_d_dot = yd, yd_dot  # alpha_{0,d} = yd
+    z, alpha, a_d, a_d_dot = [], [], [], []
+    for i in range(n):
+        kc = p[f"kc{i + 1}"]
+        z_i = x[i] - prev_d
+        a_i = (
+            -fhat[i]
+            - p[f"k{i + 1}"] * z_i
+            - 0.5 * beta[i] * z_i
+            + prev_d_dot * rho(z_i, prev_d, kc) / beta[i]
+        )
+        if i >= 1:
+            a_i = a_i - beta[i - 1] * z[i - 1] / beta[i]
+        d_i = a_i if init else alpha_d[i]
+        d_dot_i = (a_i - d_i) / p[f"tau{i + 1}"]
+        z.append(z_i)
+        alpha.append(a_i)
+        a_d.append(d_i)
+        a_d_dot.append(d_dot_i)
+        prev_d, prev_d_dot = d_i, d_dot_i
+    return Steps(jnp.stack(z), jnp.stack(alpha), jnp.stack(a_d), jnp.stack(a_d_dot))
+
+
+def input_law(v, steps: Steps, beta, p):
+    """Step n+1, the input as extended state (eqs. 32-35 with `v = b_hat u`, SPEC 1).
+
+    Returns `(z_{n+1}, v')`. `beta` holds `beta_1..beta_{n+1}`.
+    """
+    n = steps.z.shape[0]
+    vc = p["b_hat"] * p["uc"]
+    a_nd, a_nd_dot = steps.alpha_d[n - 1], steps.alpha_d_dot[n - 1]
+    z_last = v - a_nd
+    v_dot = (
+        -p[f"k{n + 1}"] * z_last
+        + a_nd_dot * rho(z_last, a_nd, vc) / beta[n]
+        - beta[n - 1] * steps.z[n - 1] / beta[n]
+    )
+    return z_last, v_dot
+
+
+def barrier_gains(x, v, p):
+    """`beta_1..beta_n` on the states and `beta_{n+1}` on `v` with bound `vc`."""
+    n = x.shape[0]
+    kc = jnp.stack([p[f"kc{i}"] for i in range(1, n + 1)])
+    return jnp.concatenate([barrier_gain(x, kc), barrier_gain(v, p["b_hat"] * p["uc"])[None]])
+
+
+def raw_rate(phi, beta_i, z_i, p_i):
+    """The unprojected adaptive rate `p_i Phi_i beta_i z_i` of eq. (38)."""
+    return (p_i * beta_i * z_i) * phi
+
+
+def on_sphere(theta, rate, c_theta, tol: float):
+    """Projection (39) active: `|theta| >= c (1 - tol)` and `theta . rate > 0`."""
+    norm_sq = jnp.dot(theta, theta)
+    return (norm_sq >= (c_theta * (1.0 - tol)) ** 2) & (jnp.dot(theta, rate) > 0)
+
+
+def project(theta, rate, sliding):
+    """Eq. (39): remove the outward normal component of `rate` when `sliding`."""
+    norm_sq = jnp.dot(theta, theta)
+    safe = jnp.where(norm_sq > 0, norm_sq, 1.0)
+    normal = theta * (jnp.dot(theta, rate) / safe)
+    return jnp.where(sliding, rate - normal, rate)
+
+
+def rescale_to_ball(theta, c_theta):
+    """After a step, put `theta` back on the ball `|theta| <= c_theta` (SPEC 1, item 3)."""
+    norm = jnp.sqrt(jnp.dot(theta, theta))
+    return jnp.where(norm > c_theta, theta * (c_theta / jnp.where(norm > 0, norm, 1.0)), theta)

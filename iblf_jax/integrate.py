@@ -1,0 +1,185 @@
+"""Fixed-step explicit Runge-Kutta and the `lax.scan` rollout with failure detection."""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from iblf_jax import controller as ctl
+from iblf_jax import metrics as mt
+from iblf_jax.closed_loop import Outputs, State, initial_state, vector_field
+from iblf_jax.params import Params, Spec
+
+
+@dataclass(frozen=True)
+class ButcherTableau:
+    """An explicit Runge-Kutta method; static (not a pytree)."""
+
+    a: tuple[tuple[float, ...], ...]  # lower-triangular rows for stages 2..s
+    b: tuple[float, ...]
+    c: tuple[float, ...]
+
+
+RK4 = ButcherTableau(
+    a=((0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)),
+    b=(1 / 6, 1 / 3, 1 / 3, 1 / 6),
+    c=(0.0, 0.5, 0.5, 1.0),
+)
+
+
+def _axpy(y, dt, coeffs, ks):
+    """`y + dt * sum_j coeffs[j] k_j` over a pytree, skipping zero coefficients."""
+    terms = [(c, k) for c, k in zip(coeffs, ks, strict=False) if c != 0.0]
+
+    def combine(y_leaf, *k_leaves):
+        acc = y_leaf
+        for (c, _), k_leaf in zip(terms, k_leaves, strict=True):
+            acc = acc + (dt * c) * k_leaf
+        return acc
+
+    return jax.tree.map(combine, y, *(k for _, k in terms))
+
+
+class Status(NamedTuple):
+    code: jnp.ndarray  # index into metrics.STATUSES
+    var: jnp.ndarray  # index into metrics.fail_var_names, or -1
+    t_fail: jnp.ndarray  # NaN while ok
+
+
+def rk4_step(t, y: State, p: Params, spec: Spec, tableau: ButcherTableau = RK4):
+    """One step; returns `(y_next, outputs at the start state, crossed, nonfinite)`.
+
+    The domain is checked on every stage state and on the result (SPEC 3). In `frozen`
+    mode the projection of each network is decided at the start state and held through
+    the stages, and the weights are rescaled onto their balls afterwards (SPEC 1).
+    """
+    plant, dt = spec.plant, spec.dt
+    frozen = spec.projection == "frozen"
+    k1, out = vector_field(t, y, p, plant, tol=ctl.SPHERE_TOL if frozen else 0.0)
+    mode = out.sliding if frozen else None
+    ks = [k1]
+    crossed, nonfinite = mt.violations(y, p, plant)
+    for row, c in zip(tableau.a, tableau.c[1:], strict=True):
+        y_stage = _axpy(y, dt, row, ks)
+        bad_x, bad_nf = mt.violations(y_stage, p, plant)
+        crossed, nonfinite = crossed | bad_x, nonfinite | bad_nf
+        k, _ = vector_field(t + c * dt, y_stage, p, plant, sliding=mode, tol=0.0)
+        ks.append(k)
+    y_next = _axpy(y, dt, tableau.b, ks)
+    if frozen:
+        c_theta = [p[f"c_theta{i}"] for i in plant.learned]
+        theta = tuple(map(ctl.rescale_to_ball, y_next.theta, c_theta))
+        y_next = y_next._replace(theta=theta)
+    bad_x, bad_nf = mt.violations(y_next, p, plant)
+    return y_next, out, crossed | bad_x, nonfinite | bad_nf
+
+
+class Carry(NamedTuple):
+    y: State
+    status: Status
+    running: mt.Running
+
+
+def _initial_carry(p: Params, spec: Spec) -> Carry:
+    plant = spec.plant
+    y0 = initial_state(p, plant)
+    code, var = mt.classify(*mt.violations(y0, p, plant), plant.order)
+    dtype = spec.jnp_dtype
+    t_fail = jnp.where(code == mt.OK, jnp.nan, 0.0).astype(dtype)  # fails at t = 0
+    return Carry(y0, Status(code, var, t_fail), mt.init_running(plant, dtype))
+
+
+def _advance(carry: Carry, step, p: Params, spec: Spec) -> Carry:
+    """One step of the scan: integrate, fold metrics, freeze a sample that fails."""
+    dtype = spec.jnp_dtype
+    t = step.astype(dtype) * jnp.asarray(spec.dt, dtype)
+    alive = carry.status.code == mt.OK
+    y_next, out, crossed, nonfinite = rk4_step(t, carry.y, p, spec)
+    running = mt.update(carry.running, out, carry.y, p, step, alive, spec)
+    code, var = mt.classify(crossed, nonfinite, spec.plant.order)
+    fails = alive & (code != mt.OK)
+    status = Status(
+        code=jnp.where(fails, code, carry.status.code),
+        var=jnp.where(fails, var, carry.status.var),
+        t_fail=jnp.where(fails, t + jnp.asarray(spec.dt, dtype), carry.status.t_fail),
+    )
+    accept = alive & ~fails
+    y = jax.tree.map(lambda new, old: jnp.where(accept, new, old), y_next, carry.y)
+    return Carry(y, status, running)
+
+
+def _finish(carry: Carry, p: Params, spec: Spec):
+    """Fold the final step end `t_final` and turn the carry into metric columns."""
+    dtype = spec.jnp_dtype
+    t_end = jnp.asarray(spec.t_final, dtype)
+    _, out = vector_field(t_end, carry.y, p, spec.plant)
+    alive = carry.status.code == mt.OK
+    running = mt.update(carry.running, out, carry.y, p, jnp.asarray(spec.n_steps), alive, spec)
+    cols = mt.finalize(running, p, spec)
+    cols["status"] = carry.status.code
+    cols["t_fail"] = carry.status.t_fail
+    cols["fail_var"] = carry.status.var
+    return cols
+
+
+def simulate(p: Params, spec: Spec) -> dict[str, jnp.ndarray]:
+    """One closed-loop run, reduced to the SPEC 4 metrics (a dict of scalars).
+
+    Pure and traceable: `jax.vmap(lambda q: simulate(q, spec))` is the batched rollout.
+    """
+    carry = _initial_carry(p, spec)
+    steps = jnp.arange(spec.n_steps)
+    carry, _ = jax.lax.scan(lambda c, k: (_advance(c, k, p, spec), None), carry, steps)
+    return _finish(carry, p, spec)
+
+
+class Record(NamedTuple):
+    """A recorded trajectory sample: time, state and the controller's outputs."""
+
+    t: jnp.ndarray
+    state: State
+    out: Outputs
+    alive: jnp.ndarray
+
+
+def _record(carry: Carry, t, p: Params, spec: Spec) -> Record:
+    _, out = vector_field(t, carry.y, p, spec.plant)
+    return Record(t, carry.y, out, carry.status.code == mt.OK)
+
+
+def simulate_recorded(p: Params, spec: Spec, every: int):
+    """`simulate`, plus the trajectory at every `every`-th step end and at `t_final`."""
+    if every < 1:
+        raise ValueError(f"record every must be >= 1 step, got {every}")
+    dtype = spec.jnp_dtype
+    blocks, rest = divmod(spec.n_steps, every)
+
+    def run(carry, start, length):
+        steps = start + jnp.arange(length)
+        carry, _ = jax.lax.scan(lambda c, k: (_advance(c, k, p, spec), None), carry, steps)
+        return carry
+
+    def block(carry, b):
+        start = b * every
+        rec = _record(carry, start.astype(dtype) * spec.dt, p, spec)
+        return run(carry, start, every), rec
+
+    carry = _initial_carry(p, spec)
+    carry, recs = jax.lax.scan(block, carry, jnp.arange(blocks))
+    if rest:
+        carry = run(carry, blocks * every, rest)
+    last = _record(carry, jnp.asarray(spec.t_final, dtype), p, spec)
+    recs = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), recs, last)
+    return _finish(carry, p, spec), recs
+
+
+@functools.lru_cache(maxsize=64)
+def compiled_simulate(spec: Spec, record_every: int | None = None):
+    """The jitted single run for a spec, built once per spec (parameters are traced)."""
+    if record_every is None:
+        return jax.jit(functools.partial(simulate, spec=spec))
+    return jax.jit(functools.partial(simulate_recorded, spec=spec, every=record_every))

@@ -1,0 +1,201 @@
+"""Failure detection, status codes and the online metric reductions (SPEC 3, 4).
+
+Everything here is reduced in the scan carry: a sweep never stores a trajectory.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from iblf_jax.closed_loop import Outputs, State
+from iblf_jax.params import Params, Spec
+from iblf_jax.plants.base import Plant
+
+# Status codes, first match wins (SPEC 3).
+STATUSES = ("ok", "state_violation", "input_violation", "infeasible", "nonfinite")
+OK, STATE_VIOLATION, INPUT_VIOLATION, INFEASIBLE, NONFINITE = range(len(STATUSES))
+NO_VAR = -1
+
+
+def fail_var_names(plant: Plant) -> tuple[str, ...]:
+    """Names that `fail_var` indexes: the bounded quantities, then the weights."""
+    n = plant.order
+    bounded = [f"x{i}" for i in range(1, n + 1)] + ["u"]
+    bounded += [f"alpha{i}d" for i in range(1, n + 1)]
+    return (*bounded, *(f"theta{i}" for i in plant.learned))
+
+
+def _margins(state: State, p: Params, plant: Plant) -> jnp.ndarray:
+    """`bound - |q|` for `x_1..x_n`, `u`, `alpha_{1,d}..alpha_{n,d}` (units of u for n)."""
+    n = plant.order
+    kc = jnp.stack([p[f"kc{i}"] for i in range(1, n + 1)])
+    alpha_bounds = jnp.concatenate([kc[1:], (p["b_hat"] * p["uc"])[None]])
+    alpha_margin = alpha_bounds - jnp.abs(state.alpha_d)
+    alpha_margin = alpha_margin.at[n - 1].divide(p["b_hat"])  # vc - |alpha_nd| in units of u
+    return jnp.concatenate(
+        [kc - jnp.abs(state.x), (p["uc"] - jnp.abs(state.u))[None], alpha_margin]
+    )
+
+
+def violations(state: State, p: Params, plant: Plant) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """`(crossed, nonfinite)`: per bounded quantity, margin <= 0; per variable, non-finite."""
+    crossed = _margins(state, p, plant) <= 0  # NaN compares False: left to `nonfinite`
+    nonfinite = jnp.concatenate(
+        [
+            ~jnp.isfinite(state.x),
+            ~jnp.isfinite(state.u)[None],
+            ~jnp.isfinite(state.alpha_d),
+            *(~jnp.all(jnp.isfinite(th))[None] for th in state.theta),
+        ]
+    )
+    return crossed, nonfinite
+
+
+def classify(crossed: jnp.ndarray, nonfinite: jnp.ndarray, n: int):
+    """Status code and `fail_var` index from the flags, first match wins (SPEC 3)."""
+    groups = (
+        (STATE_VIOLATION, 0, crossed[:n]),
+        (INPUT_VIOLATION, n, crossed[n : n + 1]),
+        (INFEASIBLE, n + 1, crossed[n + 1 :]),
+        (NONFINITE, 0, nonfinite),
+    )
+    code, var = jnp.asarray(OK), jnp.asarray(NO_VAR)
+    for group_code, offset, flags in reversed(groups):
+        hit = jnp.any(flags)
+        code = jnp.where(hit, group_code, code)
+        var = jnp.where(hit, offset + jnp.argmax(flags), var)
+    return code, var
+
+
+class Running(NamedTuple):
+    """The scan carry of the online reductions for one sample (SPEC 4)."""
+
+    margin: jnp.ndarray  # (2n+1,) min over time of the `_margins`
+    z1_max: jnp.ndarray
+    z1_tail_max: jnp.ndarray
+    z1_tail_sumsq: jnp.ndarray
+    tail_count: jnp.ndarray
+    z1_iae: jnp.ndarray
+    z1_prev: jnp.ndarray  # |z_1| at the previous step end (trapezoid rule for the IAE)
+    f_err_tail_max: jnp.ndarray  # (len(learned),)
+    theta_ratio_max: jnp.ndarray  # (len(learned),)
+    filter_err_max: jnp.ndarray  # (n,)
+    u_abs_max: jnp.ndarray
+    udot_abs_max: jnp.ndarray
+    u_sumsq: jnp.ndarray
+    count: jnp.ndarray
+
+
+def init_running(plant: Plant, dtype) -> Running:
+    n, m = plant.order, len(plant.learned)
+    zero, big = jnp.zeros((), dtype), jnp.full((), jnp.inf, dtype)
+    return Running(
+        margin=jnp.full(2 * n + 1, jnp.inf, dtype),
+        z1_max=zero, z1_tail_max=zero, z1_tail_sumsq=zero, tail_count=zero,
+        z1_iae=zero, z1_prev=big,
+        f_err_tail_max=jnp.zeros(m, dtype), theta_ratio_max=jnp.zeros(m, dtype),
+        filter_err_max=jnp.zeros(n, dtype),
+        u_abs_max=zero, udot_abs_max=zero, u_sumsq=zero, count=zero,
+    )  # fmt: skip
+
+
+def update(run: Running, out: Outputs, state: State, p: Params, step, alive, spec: Spec):
+    """Fold the step end `t = step dt` into the reductions, if the sample is `alive`."""
+    plant = spec.plant
+    dt = jnp.asarray(spec.dt, run.z1_max.dtype)
+    tail = step >= spec.settle_steps
+    z1 = jnp.abs(out.z[0])
+    learned = [i - 1 for i in plant.learned]
+    f_err = jnp.abs(out.f - out.fhat)[jnp.asarray(learned, int)] if learned else run.f_err_tail_max
+    c_theta = [p[f"c_theta{i}"] for i in plant.learned]
+    ratio = jnp.stack(
+        [jnp.sqrt(jnp.dot(th, th)) / c for th, c in zip(state.theta, c_theta, strict=True)]
+    ) if learned else run.theta_ratio_max  # fmt: skip
+    first = run.count == 0
+    new = Running(
+        margin=jnp.minimum(run.margin, _margins(state, p, plant)),
+        z1_max=jnp.maximum(run.z1_max, z1),
+        z1_tail_max=jnp.where(tail, jnp.maximum(run.z1_tail_max, z1), run.z1_tail_max),
+        z1_tail_sumsq=run.z1_tail_sumsq + jnp.where(tail, z1 * z1, 0.0),
+        tail_count=run.tail_count + jnp.where(tail, 1.0, 0.0),
+        z1_iae=run.z1_iae + jnp.where(first, 0.0, 0.5 * dt * (run.z1_prev + z1)),
+        z1_prev=z1,
+        f_err_tail_max=jnp.where(tail, jnp.maximum(run.f_err_tail_max, f_err), run.f_err_tail_max),
+        theta_ratio_max=jnp.maximum(run.theta_ratio_max, ratio),
+        filter_err_max=jnp.maximum(run.filter_err_max, jnp.abs(out.alpha - state.alpha_d)),
+        u_abs_max=jnp.maximum(run.u_abs_max, jnp.abs(state.u)),
+        udot_abs_max=jnp.maximum(run.udot_abs_max, jnp.abs(out.u_dot)),
+        u_sumsq=run.u_sumsq + state.u * state.u,
+        count=run.count + 1.0,
+    )
+    return Running(*(jnp.where(alive, a, b) for a, b in zip(new, run, strict=True)))
+
+
+def metric_names(plant: Plant) -> tuple[str, ...]:
+    """The numeric metric columns of SPEC 4 for this plant, in table order."""
+    n = plant.order
+    names = [f"margin_x{i}" for i in range(1, n + 1)] + ["margin_u"]
+    names += [f"margin_alpha{i}d" for i in range(1, n + 1)]
+    names += ["margin_rel_min", "z1_max", "z1_tail_max", "z1_tail_rms", "z1_iae"]
+    names += [f"f_err{i}_tail_max" for i in plant.learned]
+    names += [f"theta{i}_ratio_max" for i in plant.learned]
+    names += [f"filter_err{i}_max" for i in range(1, n + 1)]
+    names += ["u_abs_max", "udot_abs_max", "u_rms"]
+    return tuple(names)
+
+
+def finalize(run: Running, p: Params, spec: Spec) -> dict[str, jnp.ndarray]:
+    """The metric columns from the carry. Undefined values (no valid step end, or no step
+    end in the tail because the sample failed before `settle_time`) are NaN."""
+    plant = spec.plant
+    n = plant.order
+    nan = jnp.full((), jnp.nan, run.z1_max.dtype)
+    has = run.count > 0
+    has_tail = run.tail_count > 0
+
+    def defined(value, ok=has):
+        return jnp.where(ok, value, nan)
+
+    kc = jnp.stack([p[f"kc{i}"] for i in range(1, n + 1)])
+    rel = jnp.concatenate([run.margin[:n] / kc, (run.margin[n] / p["uc"])[None]])
+    cols = {}
+    for i in range(n):
+        cols[f"margin_x{i + 1}"] = defined(run.margin[i])
+    cols["margin_u"] = defined(run.margin[n])
+    for i in range(n):
+        cols[f"margin_alpha{i + 1}d"] = defined(run.margin[n + 1 + i])
+    cols["margin_rel_min"] = defined(jnp.min(rel))
+    cols["z1_max"] = defined(run.z1_max)
+    cols["z1_tail_max"] = defined(run.z1_tail_max, has_tail)
+    cols["z1_tail_rms"] = defined(
+        jnp.sqrt(run.z1_tail_sumsq / jnp.maximum(run.tail_count, 1)), has_tail
+    )
+    cols["z1_iae"] = defined(run.z1_iae)
+    for k, i in enumerate(plant.learned):
+        cols[f"f_err{i}_tail_max"] = defined(run.f_err_tail_max[k], has_tail)
+    for k, i in enumerate(plant.learned):
+        cols[f"theta{i}_ratio_max"] = defined(run.theta_ratio_max[k])
+    for i in range(n):
+        cols[f"filter_err{i + 1}_max"] = defined(run.filter_err_max[i])
+    cols["u_abs_max"] = defined(run.u_abs_max)
+    cols["udot_abs_max"] = defined(run.udot_abs_max)
+    cols["u_rms"] = defined(jnp.sqrt(run.u_sumsq / jnp.maximum(run.count, 1)))
+    assert tuple(cols) == metric_names(plant)
+    return cols
+
+
+def decode(cols: dict, plant: Plant) -> dict:
+    """Metric columns as numpy, with `status` and `fail_var` as strings (SPEC 4 rows).
+
+    Works for one sample (scalars) and for a batch (1-d arrays) alike.
+    """
+    import numpy as np
+
+    names = np.asarray([*fail_var_names(plant), ""], dtype=object)  # index -1 -> ""
+    out = {name: np.asarray(cols[name], dtype=np.float64) for name in metric_names(plant)}
+    out["status"] = np.asarray(STATUSES, dtype=object)[np.asarray(cols["status"], dtype=int)]
+    out["t_fail"] = np.asarray(cols["t_fail"], dtype=np.float64)
+    out["fail_var"] = names[np.asarray(cols["fail_var"], dtype=int)]
+    return out

@@ -1,0 +1,125 @@
+"""Sweepable parameters (a flat pytree of arrays) and the static spec of a rollout.
+
+Every value a sweep may vary is an array leaf of a `dict[str, Array]` keyed by its flat,
+1-based SPEC 5 name; everything that fixes a shape or a loop length lives in `Spec`, a
+frozen, hashable dataclass. A new parameter value never recompiles.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+import numpy as np
+
+from iblf_jax.plants.base import Plant
+
+Params = dict[str, jnp.ndarray]
+
+PROJECTIONS = ("frozen", "pointwise")
+DTYPES = ("float32", "float64")
+
+# Fallbacks for a user-defined plant that does not give its own (the paper's cases do).
+_GENERIC = {
+    "k": 1.0, "tau": 0.05, "p": 10.0, "c_theta": 1.0, "kc": 1.0, "x_0": 0.0,
+    "uc": 10.0, "u_0": 0.0, "yd_amp": 0.5, "yd_freq": 0.2,
+    "d_amp": 0.0, "d_freq": 0.2, "d_phase": 0.0,
+}  # fmt: skip
+
+
+def param_names(plant: Plant) -> tuple[str, ...]:
+    """The flat parameter names of a plant, in the canonical column order (SPEC 5).
+
+    `p_i` and `c_theta_i` exist only for steps with a network (see `Plant.networks`).
+    """
+    n = plant.order
+    names = [f"k{i}" for i in range(1, n + 2)]
+    names += [f"tau{i}" for i in range(1, n + 1)]
+    names += [f"p{i}" for i in plant.learned]
+    names += [f"c_theta{i}" for i in plant.learned]
+    names += [f"kc{i}" for i in range(1, n + 1)]
+    names += ["uc", "b_hat"]
+    names += [f"x{i}_0" for i in range(1, n + 1)]
+    names += ["u_0", "yd_amp", "yd_freq", "d_amp", "d_freq", "d_phase"]
+    names += [name for name, _ in plant.constants]
+    return tuple(names)
+
+
+def _generic_default(name: str) -> float:
+    if name in _GENERIC:
+        return _GENERIC[name]
+    if name.startswith("x") and name.endswith("_0"):
+        return _GENERIC["x_0"]
+    stem = name.rstrip("0123456789")
+    return _GENERIC[stem]
+
+
+def default_params(plant: Plant) -> dict[str, float]:
+    """The plant's nominal parameter values as Python floats, every name present.
+
+    `b_hat` defaults to the plant's nominal input gain `b` (SPEC 1).
+    """
+    given = dict(plant.defaults)
+    values = dict(plant.constants)
+    for name in param_names(plant):
+        if name in values:
+            continue
+        if name == "b_hat":
+            values[name] = given.get("b_hat", float(plant.input_gain(dict(plant.constants))))
+        else:
+            values[name] = float(given.get(name, _generic_default(name)))
+    unknown = set(given) - set(param_names(plant))
+    if unknown:
+        raise ValueError(f"plant {plant.name!r}: defaults for unknown names {sorted(unknown)}")
+    return {name: float(values[name]) for name in param_names(plant)}
+
+
+@dataclass(frozen=True)
+class Spec:
+    """Everything static about a rollout: it decides shapes, loop lengths, the dtype."""
+
+    plant: Plant
+    dt: float = 1e-3
+    n_steps: int = 40_000
+    settle_steps: int = 15_000  # first step index counted in the tail (t >= settle_time)
+    projection: str = "frozen"
+    dtype: str = "float64"
+
+    def __post_init__(self) -> None:
+        if self.projection not in PROJECTIONS:
+            raise ValueError(f"projection = {self.projection!r}; allowed: {PROJECTIONS}")
+        if self.dtype not in DTYPES:
+            raise ValueError(f"dtype = {self.dtype!r}; allowed: {DTYPES}")
+        if not self.dt > 0 or self.n_steps < 1:
+            raise ValueError(f"need dt > 0 and n_steps >= 1, got {self.dt}, {self.n_steps}")
+
+    @classmethod
+    def from_times(cls, plant: Plant, t_final: float, dt: float, settle_time: float, **kw):
+        """Step counts from times; `t_final / dt` must be a whole number of steps."""
+        n_steps = round(t_final / dt)
+        if n_steps < 1 or not math.isclose(n_steps * dt, t_final, rel_tol=1e-9, abs_tol=0.0):
+            raise ValueError(
+                f"simulation.t_final = {t_final} is not a whole number of steps of dt = {dt}"
+            )
+        settle_steps = math.ceil(settle_time / dt - 1e-9)
+        return cls(plant, dt=dt, n_steps=n_steps, settle_steps=settle_steps, **kw)
+
+    @property
+    def t_final(self) -> float:
+        return self.n_steps * self.dt
+
+    @property
+    def jnp_dtype(self):
+        return jnp.dtype(self.dtype)
+
+
+def as_params(values: Mapping[str, float | np.ndarray], spec: Spec) -> Params:
+    """Cast a mapping of flat names to arrays of the spec's dtype; every name required."""
+    names = param_names(spec.plant)
+    missing = [n for n in names if n not in values]
+    extra = [n for n in values if n not in names]
+    if missing or extra:
+        raise ValueError(f"parameters: missing {missing}, unknown {extra}")
+    return {n: jnp.asarray(values[n], dtype=spec.jnp_dtype) for n in names}

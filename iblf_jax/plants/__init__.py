@@ -1,0 +1,25 @@
+"""Plants: one module per plant, and a registry by name."""
+
+from iblf_jax.plants.base import Plant
+from iblf_jax.plants.case1 import CASE1
+from iblf_jax.plants.manipulator import MANIPULATOR
+
+PLANTS: dict[str, Plant] = {CASE1.name: CASE1, MANIPULATOR.name: MANIPULATOR}
+
+
+def register(plant: Plant) -> Plant:
+    """Make a user-defined plant available to configs as `plant = "NAME"`."""
+    PLANTS[plant.name] = plant
+    return plant
+
+
+def get_plant(name: str) -> Plant:
+    try:
+        return PLANTS[name]
+    except KeyError:
+        raise ValueError(
+            f"plant = {name!r} is not a known plant; known: {', '.join(sorted(PLANTS))}"
+        ) from None
+
+
+__all__ = ["CASE1", "MANIPULATOR", "PLANTS", "Plant", "get_plant", "register"]

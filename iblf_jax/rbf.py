@@ -1,0 +1,67 @@
+"""Raised-cosine RBF networks on tensor-product grids (eqs. 5-7)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RBFNetwork:
+    """A tensor-product grid of raised-cosine neurons over the inputs `x_1..x_i`.
+
+    `centres[j]` lists the centres along input j and `radii[j]` is their common radius
+    `sigma`. Neuron `s` is the product of one factor per input (eq. 5), ordered with the
+    first input slowest (row-major over the grid). Hashable, so it can sit in the static
+    part of a compiled rollout.
+    """
+
+    centres: tuple[tuple[float, ...], ...]
+    radii: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if len(self.centres) != len(self.radii):
+            raise ValueError(
+                f"RBFNetwork: {len(self.centres)} centre lists but {len(self.radii)} radii"
+            )
+        if any(len(c) == 0 for c in self.centres):
+            raise ValueError("RBFNetwork: every input needs at least one centre")
+        if any(not r > 0 for r in self.radii):
+            raise ValueError(f"RBFNetwork: radii must be > 0, got {self.radii}")
+
+    @classmethod
+    def grid(cls, centres, radii) -> RBFNetwork:
+        """Build from array-likes: `grid([c_x1, c_x2], [sigma_x1, sigma_x2])`."""
+        return cls(
+            tuple(tuple(float(c) for c in np.ravel(cs)) for cs in centres),
+            tuple(float(r) for r in radii),
+        )
+
+    @property
+    def n_inputs(self) -> int:
+        return len(self.centres)
+
+    @property
+    def size(self) -> int:
+        return int(np.prod([len(c) for c in self.centres]))
+
+
+def raised_cosine(x: jnp.ndarray, centres: jnp.ndarray, radius: float) -> jnp.ndarray:
+    """`xi(x; c, sigma)`, eq. (6): `0.5 (1 + cos(pi (x - c) / sigma))` inside the radius."""
+    u = (x - centres) / radius
+    inside = jnp.abs(u) <= 1.0
+    return jnp.where(inside, 0.5 + 0.5 * jnp.cos(jnp.pi * u), 0.0)
+
+
+def features(net: RBFNetwork, x: jnp.ndarray) -> jnp.ndarray:
+    """`Phi(x_1..x_i)`, eq. (5): per-input factors, then their outer product, flattened.
+
+    With the factors computed once per input, a 5 x 11 grid costs 16 cosines, not 55.
+    """
+    phi = None
+    for j, (cs, radius) in enumerate(zip(net.centres, net.radii, strict=True)):
+        factor = raised_cosine(x[j], jnp.asarray(cs, dtype=x.dtype), radius)
+        phi = factor if phi is None else (phi[:, None] * factor[None, :]).reshape(-1)
+    return phi

@@ -1,0 +1,89 @@
+"""`iblf simulate`: one closed-loop run to a trajectory table, metrics and figures."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import numpy as np
+import pandas as pd
+
+from iblf_jax import metrics as mt
+from iblf_jax.config import Config
+from iblf_jax.files import write_atomic, write_text_atomic
+from iblf_jax.integrate import Record, compiled_simulate
+from iblf_jax.params import as_params
+
+
+def trajectory_table(rec: Record, plant) -> pd.DataFrame:
+    """The recorded run as SPEC 6 columns; rows after a failure (frozen state) dropped."""
+    n = plant.order
+    r = jax.tree.map(np.asarray, rec)
+    cols = {"t": r.t}
+    for i in range(n):
+        cols[f"x{i + 1}"] = r.state.x[:, i]
+    cols["u"] = r.state.u
+    cols["yd"] = r.out.yd
+    for i in range(n + 1):
+        cols[f"z{i + 1}"] = r.out.z[:, i]
+    for i in range(n):
+        cols[f"alpha{i + 1}"] = r.out.alpha[:, i]
+        cols[f"alpha{i + 1}d"] = r.state.alpha_d[:, i]
+    for i in range(n):
+        cols[f"f{i + 1}"] = r.out.f[:, i]
+        cols[f"fhat{i + 1}"] = r.out.fhat[:, i]
+    for k, i in enumerate(plant.learned):
+        cols[f"theta{i}_norm"] = np.linalg.norm(r.state.theta[k], axis=-1)
+    frame = pd.DataFrame({k: np.asarray(v, dtype=np.float64) for k, v in cols.items()})
+    return frame[np.asarray(r.alive, dtype=bool)].reset_index(drop=True)
+
+
+def _jsonable(row: dict) -> dict:
+    out = {}
+    for k, v in row.items():
+        v = v.item() if isinstance(v, np.ndarray | np.generic) else v
+        out[k] = None if isinstance(v, float) and not math.isfinite(v) else v
+    return out
+
+
+def run_single(cfg: Config):
+    """Run one config's recorded simulation; returns `(metrics row, trajectory table)`."""
+    spec = cfg.spec()
+    p = as_params(cfg.params, spec)
+    cols, rec = compiled_simulate(spec, cfg.record_every)(p)
+    row = mt.decode(jax.device_get(cols), spec.plant)
+    return {
+        k: v.item() if isinstance(v, np.ndarray) else v for k, v in row.items()
+    }, trajectory_table(rec, spec.plant)
+
+
+@dataclass(frozen=True)
+class RunResult:
+    out: Path  # the folder written
+    metrics: dict  # the SPEC 4 row
+    trajectory: pd.DataFrame  # the SPEC 6 trajectory table
+
+
+def simulate_config(cfg: Config, out: str | Path | None = None, figures: bool = True) -> RunResult:
+    """`iblf simulate`: write `trajectory.parquet`, `metrics.json` and PNG figures to `out`
+    (default `results/NAME`)."""
+    from iblf_jax import report
+
+    out = Path(out) if out is not None else Path("results") / cfg.name
+    start = time.perf_counter()
+    row, traj = run_single(cfg)
+    wall = time.perf_counter() - start
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(out / "trajectory.parquet", lambda f: traj.to_parquet(f, index=False))
+    meta = {"name": cfg.name, "plant": cfg.plant, "dtype": cfg.simulation.dtype,
+            "dt": cfg.simulation.dt, "t_final": cfg.simulation.t_final,
+            "settle_time": cfg.simulation.settle_time, "projection": cfg.simulation.projection,
+            "wall_time_s": wall, "metrics": _jsonable(row), "params": dict(cfg.params)}  # fmt: skip
+    write_text_atomic(out / "metrics.json", json.dumps(meta, indent=2))
+    if figures:
+        report.single_run_figures(traj, cfg, out)
+    return RunResult(out, row, traj)

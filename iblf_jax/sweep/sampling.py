@@ -1,0 +1,334 @@
+"""Sweep sampling: parse ``[sweep.vary]`` and draw parameter samples (SPEC.md section 5).
+
+Pure numpy + ``scipy.stats.qmc``; no JAX and no I/O. A config's ``[sweep.vary]`` table maps
+a flat parameter name to a range ``{low, high, scale?, count?}`` or a list ``{values}``.
+:func:`parse_vary` validates it into :class:`Range` / :class:`Choice` specs, and
+:func:`draw_samples` turns the specs into one float64 column per parameter, all of the same
+length ``N``, with one of four methods:
+
+- ``"grid"``: the Cartesian product of every parameter's points (first parameter slowest);
+- ``"random"``: i.i.d. uniform points from ``numpy.random.default_rng(seed)``;
+- ``"lhs"``: a Latin hypercube, exactly one point per stratum ``[j/N, (j+1)/N)`` per dimension;
+- ``"sobol"``: a scrambled Sobol' sequence (balanced when ``N`` is a power of two).
+
+Every method is deterministic given its inputs: the same call returns bitwise identical
+arrays.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import warnings
+from collections.abc import Collection, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.stats import qmc
+
+__all__ = [
+    "METHODS",
+    "Choice",
+    "Range",
+    "VarySpec",
+    "draw_samples",
+    "grid_size",
+    "parse_vary",
+]
+
+METHODS: tuple[str, ...] = ("grid", "random", "lhs", "sobol")
+SCALES: tuple[str, ...] = ("linear", "log")
+FIELDS: tuple[str, ...] = ("low", "high", "scale", "count", "values")
+_RANGE_FIELDS: tuple[str, ...] = ("low", "high", "scale", "count")
+_PREFIX = "sweep.vary"
+
+
+@dataclass(frozen=True)
+class Range:
+    """A continuous interval ``[low, high]``, uniform in ``scale`` (``"linear"`` or ``"log"``).
+
+    ``count`` is the number of grid points and is only meaningful for the ``"grid"`` method.
+    """
+
+    low: float
+    high: float
+    scale: str = "linear"
+    count: int | None = None
+
+
+@dataclass(frozen=True)
+class Choice:
+    """A finite list of values; every method draws only these."""
+
+    values: tuple[float, ...]
+
+
+VarySpec = Range | Choice
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+def _key(name: str, field: str | None = None) -> str:
+    """The dotted config key of a vary entry, or of one of its fields."""
+    return f"{_PREFIX}.{name}" if field is None else f"{_PREFIX}.{name}.{field}"
+
+
+def _is_number(value: Any) -> bool:
+    """True for real numbers; bools (``True``/``False``) are not numbers here."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
+
+
+def _finite_float(value: Any, key: str) -> float:
+    """``value`` as a finite float, or a ``ValueError`` naming ``key``."""
+    if not _is_number(value):
+        raise ValueError(f"{key} = {value!r}: must be a number")
+    out = float(value)
+    if not math.isfinite(out):
+        raise ValueError(f"{key} = {value!r}: must be a finite number")
+    return out
+
+
+def _parse_choice(name: str, entry: Mapping[str, Any]) -> Choice:
+    """Validate ``{values = [...]}`` into a :class:`Choice`."""
+    key = _key(name, "values")
+    raw = entry["values"]
+    if not isinstance(raw, list | tuple):
+        raise ValueError(f"{key} = {raw!r}: must be a non-empty list of numbers")
+    if len(raw) == 0:
+        raise ValueError(f"{key} = []: must be a non-empty list of numbers")
+    values = tuple(_finite_float(v, f"{key}[{i}]") for i, v in enumerate(raw))
+    return Choice(values=values)
+
+
+def _parse_count(name: str, raw: Any) -> int:
+    """Validate a grid ``count``: a positive int (not a bool, not a float)."""
+    ok = isinstance(raw, numbers.Integral) and not isinstance(raw, bool | np.bool_)
+    if not ok or raw < 1:
+        raise ValueError(f"{_key(name, 'count')} = {raw!r}: must be a positive integer")
+    return int(raw)
+
+
+def _parse_range(name: str, entry: Mapping[str, Any]) -> Range:
+    """Validate ``{low, high, scale?, count?}`` into a :class:`Range`."""
+    for field in ("low", "high"):
+        if field not in entry:
+            raise ValueError(
+                f"{_key(name)}: missing '{field}'; a range needs both 'low' and 'high'"
+            )
+    low = _finite_float(entry["low"], _key(name, "low"))
+    high = _finite_float(entry["high"], _key(name, "high"))
+    if not low < high:
+        raise ValueError(
+            f"{_key(name)}: empty or inverted range low = {low!r}, high = {high!r}; need low < high"
+        )
+    scale = entry.get("scale", "linear")
+    if not isinstance(scale, str) or scale not in SCALES:
+        raise ValueError(f"{_key(name, 'scale')} = {scale!r}: must be one of {list(SCALES)}")
+    if scale == "log" and low <= 0.0:
+        raise ValueError(f"{_key(name, 'low')} = {low!r}: a log-scale range needs low > 0")
+    count = entry.get("count")
+    if count is not None:
+        count = _parse_count(name, count)
+    return Range(low=low, high=high, scale=scale, count=count)
+
+
+def _parse_entry(name: str, entry: Any) -> VarySpec:
+    """Validate one ``[sweep.vary]`` entry into a :class:`Range` or :class:`Choice`."""
+    if not isinstance(entry, Mapping):
+        raise ValueError(
+            f"{_key(name)} = {entry!r}: must be a table, "
+            "{ low = ..., high = ... } or { values = [...] }"
+        )
+    unknown = [f for f in entry if f not in FIELDS]
+    if unknown:
+        raise ValueError(
+            f"{_key(name)}: unknown field(s) {unknown}; allowed fields are {list(FIELDS)}"
+        )
+    if "values" in entry:
+        mixed = [f for f in _RANGE_FIELDS if f in entry]
+        if mixed:
+            raise ValueError(
+                f"{_key(name)}: 'values' cannot be combined with {mixed}; give either "
+                "{ values = [...] } or { low = ..., high = ... }"
+            )
+        return _parse_choice(name, entry)
+    if not any(f in entry for f in _RANGE_FIELDS):
+        raise ValueError(
+            f"{_key(name)} = {dict(entry)!r}: give either "
+            "{ low = ..., high = ... } or { values = [...] }"
+        )
+    return _parse_range(name, entry)
+
+
+def parse_vary(
+    table: dict, allowed: Collection[str], static: Collection[str] = ()
+) -> dict[str, VarySpec]:
+    """Validate the raw TOML ``[sweep.vary]`` table into specs, in the table's key order.
+
+    Args:
+        table: flat parameter name -> ``{low, high, scale?, count?}`` or ``{values}``.
+        allowed: the sweepable parameter names (SPEC.md section 5).
+        static: names of static settings (``dt``, ``samples``, ...), rejected with a
+            message saying they cannot be varied.
+
+    Raises:
+        ValueError: naming the offending key (``sweep.vary.NAME[.FIELD]``), its value and
+            what is allowed.
+    """
+    if not isinstance(table, Mapping):
+        raise ValueError(f"{_PREFIX} = {table!r}: must be a table of name -> range or values")
+    allowed_set = frozenset(allowed)
+    static_set = frozenset(static)
+    out: dict[str, VarySpec] = {}
+    for name, entry in table.items():
+        if name in static_set:
+            raise ValueError(f"{_key(name)}: '{name}' is a static setting and cannot be varied")
+        if name not in allowed_set:
+            raise ValueError(
+                f"{_key(name)}: unknown parameter '{name}'; allowed names are {sorted(allowed_set)}"
+            )
+        out[name] = _parse_entry(name, entry)
+    return out
+
+
+# --------------------------------------------------------------------------- grid
+
+
+def _grid_count(name: str, spec: VarySpec) -> int:
+    """Number of grid points a spec contributes; a :class:`Range` needs ``count``."""
+    if isinstance(spec, Choice):
+        return len(spec.values)
+    if spec.count is None:
+        raise ValueError(
+            f"{_key(name, 'count')}: method 'grid' needs a point count for the range "
+            f"[{spec.low!r}, {spec.high!r}], e.g. count = 5"
+        )
+    return spec.count
+
+
+def grid_size(vary: dict[str, VarySpec]) -> int:
+    """Number of grid points: the product of every parameter's count (1 when empty)."""
+    return math.prod(_grid_count(name, spec) for name, spec in vary.items())
+
+
+def _grid_axis(name: str, spec: VarySpec) -> np.ndarray:
+    """The 1-D points one parameter contributes to the grid."""
+    if isinstance(spec, Choice):
+        return np.asarray(spec.values, dtype=np.float64)
+    count = _grid_count(name, spec)
+    log = spec.scale == "log"
+    if count == 1:
+        mid = math.sqrt(spec.low * spec.high) if log else 0.5 * (spec.low + spec.high)
+        return np.array([mid], dtype=np.float64)
+    space = np.geomspace if log else np.linspace
+    return space(spec.low, spec.high, count, dtype=np.float64)
+
+
+def _draw_grid(vary: dict[str, VarySpec], samples: int | None) -> dict[str, np.ndarray]:
+    """Cartesian product in dict order, first parameter slowest (like ``itertools.product``)."""
+    size = grid_size(vary)
+    if samples is not None and samples != size:
+        raise ValueError(
+            f"sweep.samples = {samples!r} does not match the grid size {size} "
+            "(the product of the vary counts); leave samples out or set it to the grid size"
+        )
+    axes = [_grid_axis(name, spec) for name, spec in vary.items()]
+    mesh = np.meshgrid(*axes, indexing="ij")
+    return {name: np.ascontiguousarray(m.ravel()) for name, m in zip(vary, mesh, strict=True)}
+
+
+# --------------------------------------------------------------------------- unit cube
+
+
+def _unit_random(n: int, d: int, seed: int) -> np.ndarray:
+    """i.i.d. uniform points in ``[0, 1)^d``."""
+    return np.random.default_rng(seed).random((n, d))
+
+
+def _unit_lhs(n: int, d: int, seed: int) -> np.ndarray:
+    """A Latin hypercube: one point per stratum ``[j/n, (j+1)/n)`` in every dimension."""
+    return qmc.LatinHypercube(d, seed=seed).random(n)
+
+
+def _unit_sobol(n: int, d: int, seed: int) -> np.ndarray:
+    """The first ``n`` points of a scrambled Sobol' sequence."""
+    engine = qmc.Sobol(d, scramble=True, seed=seed)
+    m = n.bit_length() - 1
+    if n == 1 << m:
+        return engine.random_base2(m)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*balance properties.*", category=UserWarning)
+        return engine.random(n)
+
+
+_UNIT_CUBE = {"random": _unit_random, "lhs": _unit_lhs, "sobol": _unit_sobol}
+
+
+def _map_column(spec: VarySpec, u: np.ndarray) -> np.ndarray:
+    """Map unit coordinates ``u`` in ``[0, 1)`` onto a spec's values (float64)."""
+    if isinstance(spec, Choice):
+        values = np.asarray(spec.values, dtype=np.float64)
+        idx = np.minimum(np.floor(u * len(values)).astype(np.int64), len(values) - 1)
+        return values[idx]
+    if spec.scale == "log":
+        lo, hi = math.log(spec.low), math.log(spec.high)
+        x = np.exp(lo + u * (hi - lo))
+    else:
+        x = spec.low + u * (spec.high - spec.low)
+    # Rounding in exp/log (or in low + u * width) must not step outside the range.
+    return np.clip(x, spec.low, spec.high)
+
+
+def _check_samples(method: str, samples: Any) -> int:
+    """A sample count for the random/lhs/sobol methods: a positive int."""
+    ok = isinstance(samples, numbers.Integral) and not isinstance(samples, bool | np.bool_)
+    if not ok or samples < 1:
+        raise ValueError(
+            f"sweep.samples = {samples!r}: method '{method}' needs a positive integer sample count"
+        )
+    return int(samples)
+
+
+def _reject_counts(method: str, vary: dict[str, VarySpec]) -> None:
+    """``count`` is a grid-only field; reject it under the other methods."""
+    for name, spec in vary.items():
+        if isinstance(spec, Range) and spec.count is not None:
+            raise ValueError(
+                f"{_key(name, 'count')} = {spec.count!r}: count is only used by method "
+                f"'grid', not by '{method}'; remove it or set sweep.method = 'grid'"
+            )
+
+
+def draw_samples(
+    vary: dict[str, VarySpec], method: str, samples: int | None, seed: int
+) -> dict[str, np.ndarray]:
+    """Draw one float64 column per varied parameter, all of the same length ``N``.
+
+    Args:
+        vary: specs from :func:`parse_vary`, in column order.
+        method: ``"grid"``, ``"random"``, ``"lhs"`` or ``"sobol"``.
+        samples: ``N``. For ``"grid"`` it must be ``None`` or equal :func:`grid_size`;
+            for the other methods a positive int.
+        seed: seeds the random/lhs/sobol generators (unused by ``"grid"``).
+
+    Returns:
+        Parameter name -> array of shape ``(N,)``; ``{}`` when ``vary`` is empty (the
+        caller then runs ``N`` copies of the defaults).
+
+    Raises:
+        ValueError: for an unknown method, a bad sample count, a grid range without
+            ``count`` or a ``count`` under a non-grid method.
+    """
+    if method not in METHODS:
+        raise ValueError(f"sweep.method = {method!r}: must be one of {list(METHODS)}")
+    if method != "grid":
+        n = _check_samples(method, samples)
+    if not vary:
+        return {}
+    if method == "grid":
+        return _draw_grid(vary, samples)
+    _reject_counts(method, vary)
+    unit = _UNIT_CUBE[method](n, len(vary), seed)
+    return {name: _map_column(spec, unit[:, j]) for j, (name, spec) in enumerate(vary.items())}
