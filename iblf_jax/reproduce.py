@@ -90,6 +90,10 @@ def claims(rows: dict[str, dict]) -> list[Claim]:
     return out
 
 
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
 def claims_markdown(items: list[Claim], timings: dict[str, float]) -> str:
     lines = [
         "# Claims of the paper, as measured by `iblf reproduce`",

@@ -1,0 +1,117 @@
+"""Figures of a sweep: worst cases against each varied parameter, scatters, heatmaps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from iblf_jax import metrics as mt
+from iblf_jax.config import Config
+from iblf_jax.report import save
+from iblf_jax.sweep.sampling import Range
+
+COLOURS = {"ok": "tab:green", "state_violation": "tab:red", "input_violation": "tab:orange",
+           "infeasible": "tab:purple", "nonfinite": "black"}  # fmt: skip
+
+
+def _by_status(ax, rows, x, y, **kw):
+    for status in mt.STATUSES:
+        g = rows[rows["status"] == status]
+        if len(g):
+            ax.scatter(g[x], g[y], s=6, alpha=0.6, color=COLOURS[status],
+                       label=f"{status} ({len(g)})", **kw)  # fmt: skip
+
+
+def _bin_worst(ax, b: pd.DataFrame, mid, metric: str) -> None:
+    """The worst value of each bin as a horizontal bar across the bin."""
+    ax.hlines(b[metric], b["bin_low"], b["bin_high"], color="k", lw=1.4, label="worst per bin")
+    ax.plot(mid, b[metric], "k_", ms=10)
+
+
+def _log_axis(cfg: Config, name: str) -> bool:
+    spec = cfg.sweep.vary[name]
+    return isinstance(spec, Range) and spec.scale == "log"
+
+
+def worst_vs_parameter(rows: pd.DataFrame, bins: pd.DataFrame, cfg: Config, name: str):
+    """Worst relative margin and tail tracking error against one varied parameter."""
+    fig, (ax_m, ax_e) = plt.subplots(1, 2, figsize=(11, 3.8), layout="constrained")
+    _by_status(ax_m, rows, name, "margin_rel_min")
+    b = bins[bins["parameter"] == name]
+    mid = 0.5 * (b["bin_low"] + b["bin_high"])
+    _bin_worst(ax_m, b, mid, "margin_rel_min")
+    ax_m.axhline(0, color="0.5", lw=0.6)
+    ax_m.set(xlabel=name, ylabel="margin_rel_min (worst relative margin)")
+    ax_m.legend(fontsize=7, loc="best")
+    ok = rows[rows["status"] == "ok"]
+    ax_e.scatter(ok[name], ok["z1_tail_max"], s=6, alpha=0.6, color="tab:green", label="ok")
+    _bin_worst(ax_e, b, mid, "z1_tail_max")
+    ax_e.set(xlabel=name, ylabel="z1_tail_max (max |z1|, t >= settle)")
+    if (ok["z1_tail_max"] > 0).any():
+        ax_e.set_yscale("log")
+    ax_e.legend(fontsize=7, loc="best")
+    for ax in (ax_m, ax_e):
+        if _log_axis(cfg, name):
+            ax.set_xscale("log")
+    fig.suptitle(f"{cfg.name}: worst cases against {name}")
+    return fig
+
+
+def scatter_pair(rows: pd.DataFrame, cfg: Config, a: str, b: str):
+    """Two parameters against each other, coloured by status and by the relative margin."""
+    fig, (ax_s, ax_m) = plt.subplots(1, 2, figsize=(11, 4.2), layout="constrained")
+    _by_status(ax_s, rows, a, b)
+    ax_s.legend(fontsize=7, loc="best")
+    sc = ax_m.scatter(rows[a], rows[b], c=rows["margin_rel_min"], s=6, cmap="viridis")
+    fig.colorbar(sc, ax=ax_m, label="margin_rel_min")
+    for ax in (ax_s, ax_m):
+        ax.set(xlabel=a, ylabel=b)
+        if _log_axis(cfg, a):
+            ax.set_xscale("log")
+        if _log_axis(cfg, b):
+            ax.set_yscale("log")
+    ax_s.set_title("status")
+    ax_m.set_title("worst relative margin")
+    fig.suptitle(f"{cfg.name}: {a} against {b}")
+    return fig
+
+
+def grid_heatmap(rows: pd.DataFrame, cfg: Config, a: str, b: str):
+    """A 2-D grid sweep as heatmaps of the margin and the tail error; failed cells hatched."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), layout="constrained")
+    for ax, metric in zip(axes, ("margin_rel_min", "z1_tail_max"), strict=True):
+        table = rows.pivot_table(index=b, columns=a, values=metric, aggfunc="first")
+        ok = rows.assign(ok=(rows["status"] == "ok").astype(float)).pivot_table(
+            index=b, columns=a, values="ok", aggfunc="first")  # fmt: skip
+        shown = table.where(ok > 0) if metric != "margin_rel_min" else table
+        im = ax.pcolormesh(table.columns, table.index, shown.to_numpy(), shading="nearest")
+        fig.colorbar(im, ax=ax, label=metric)
+        fail = np.ma.masked_where(ok.to_numpy() > 0, np.ones(ok.shape))
+        ax.pcolormesh(table.columns, table.index, fail, shading="nearest", cmap="Greys",
+                      vmin=0, vmax=2, alpha=0.6, hatch="xx")  # fmt: skip
+        ax.set(xlabel=a, ylabel=b, title=f"{metric} (grey: failed)")
+    fig.suptitle(f"{cfg.name}: grid over {a} and {b}")
+    return fig
+
+
+def sweep_figures(rows: pd.DataFrame, cfg: Config, out: Path) -> list[Path]:
+    """All sweep figures into `out`; returns their paths."""
+    from iblf_jax.sweep.summary import bins_table
+
+    out = Path(out)
+    varied = list(cfg.sweep.vary)
+    bins = bins_table(rows, cfg)
+    paths = [save(worst_vs_parameter(rows, bins, cfg, name), out / f"worst_vs_{name}.png")
+             for name in varied]  # fmt: skip
+    if len(varied) >= 2:
+        a, b = varied[0], varied[1]
+        paths.append(save(scatter_pair(rows, cfg, a, b), out / f"scatter_{a}_{b}.png"))
+        if cfg.sweep.method == "grid" and len(varied) == 2:
+            paths.append(save(grid_heatmap(rows, cfg, a, b), out / f"heatmap_{a}_{b}.png"))
+    return paths
