@@ -2,9 +2,29 @@
 
 Importing the package enables float64 in JAX (`jax_enable_x64`): every array the package
 builds is cast to the dtype of its config, so float32 runs stay float32.
+
+On a CPU, XLA runs one computation on one core. Unless `XLA_FLAGS` already says otherwise
+(or `IBLF_CPU_DEVICES` is set), importing the package before JAX starts asks XLA for one
+CPU device per core, so a sweep can shard its batch across all cores. It has no effect
+on GPUs, nor once JAX has already started its backends.
 """
 
-import jax
+import os
+
+
+def _one_cpu_device_per_core() -> None:
+    flags = os.environ.get("XLA_FLAGS", "")
+    wanted = os.environ.get("IBLF_CPU_DEVICES")
+    if wanted is None and "xla_force_host_platform_device_count" in flags:
+        return  # the user's own setting wins
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    count = wanted or str(cores or 1)
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+
+
+_one_cpu_device_per_core()
+
+import jax  # noqa: E402  (after the XLA flags above)
 
 jax.config.update("jax_enable_x64", True)
 

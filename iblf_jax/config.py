@@ -7,6 +7,7 @@ allowed; nothing is written before a config has passed.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -15,8 +16,9 @@ from typing import Any
 
 from iblf_jax.params import DTYPES, PROJECTIONS, Spec, default_params, param_names
 from iblf_jax.plants import Plant, get_plant
-from iblf_jax.sweep.sampling import METHODS, Choice, Range, VarySpec, parse_vary
+from iblf_jax.sweep.sampling import METHODS, Choice, Range, VarySpec, check_design, parse_vary
 
+_NAME = re.compile(r"[A-Za-z0-9_\-][A-Za-z0-9_.\-]*")
 TOP_KEYS = ("name", "plant", "params", "simulation", "sweep")
 STATIC_KEYS = (
     "plant", "dt", "t_final", "settle_time", "dtype", "projection", "record_dt",
@@ -222,6 +224,7 @@ def _parse_sweep(table: Mapping, allowed: Sequence[str]) -> Sweep:
     )
     if sweep.method != "grid" and sweep.samples is None:
         raise ValueError(f"sweep.samples is required for method = {sweep.method!r}")
+    check_design(dict(sweep.vary), sweep.method, sweep.samples)
     return sweep
 
 
@@ -268,8 +271,11 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
     raw = apply_overrides(raw, overrides)
     _known(raw, TOP_KEYS, "")
     name = raw.get("name")
-    if not isinstance(name, str) or not name or "/" in name or name.startswith("."):
-        raise ValueError(f"name = {name!r}: a non-empty string usable as a folder name")
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise ValueError(
+            f"name = {name!r}: must be a folder name of letters, digits, '_', '-' and '.', "
+            "not starting with '.'"
+        )
     if "plant" not in raw:
         raise ValueError('plant: missing; e.g. plant = "case1" or plant = "manipulator"')
     if not isinstance(raw["plant"], str):
@@ -312,6 +318,7 @@ def with_samples(cfg: Config, samples: int) -> Config:
     if cfg.sweep is None:
         raise ValueError("--samples needs a config with a [sweep] table")
     _integer("--samples", samples, minimum=1)
+    check_design(dict(cfg.sweep.vary), cfg.sweep.method, samples)
     return replace(cfg, sweep=replace(cfg.sweep, samples=samples))
 
 

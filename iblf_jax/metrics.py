@@ -108,7 +108,8 @@ def update(run: Running, out: Outputs, state: State, p: Params, step, alive, spe
     tail = step >= spec.settle_steps
     z1 = jnp.abs(out.z[0])
     learned = [i - 1 for i in plant.learned]
-    f_err = jnp.abs(out.f - out.fhat)[jnp.asarray(learned, int)] if learned else run.f_err_tail_max
+    err = jnp.abs(out.f - out.fhat)
+    f_err = jnp.stack([err[i] for i in learned]) if learned else run.f_err_tail_max
     c_theta = [p[f"c_theta{i}"] for i in plant.learned]
     ratio = jnp.stack(
         [jnp.sqrt(jnp.dot(th, th)) / c for th, c in zip(state.theta, c_theta, strict=True)]

@@ -48,11 +48,30 @@ class RBFNetwork:
         return int(np.prod([len(c) for c in self.centres]))
 
 
-def raised_cosine(x: jnp.ndarray, centres: jnp.ndarray, radius: float) -> jnp.ndarray:
-    """`xi(x; c, sigma)`, eq. (6): `0.5 (1 + cos(pi (x - c) / sigma))` inside the radius."""
-    u = (x - centres) / radius
-    inside = jnp.abs(u) <= 1.0
-    return jnp.where(inside, 0.5 + 0.5 * jnp.cos(jnp.pi * u), 0.0)
+def raised_cosine(x: jnp.ndarray, centres, radius: float) -> jnp.ndarray:
+    """`xi(x; c, sigma)`, eq. (6): `0.5 (1 + cos(pi (x - c) / sigma))` inside the radius.
+
+    One cosine and one sine of `pi x / sigma` serve every centre, by the angle-difference
+    identity `cos(a - b) = cos a cos b + sin a sin b` with `b = pi c / sigma` constant:
+    exact up to rounding (absolute error a few ulp), and 2 transcendentals per input
+    instead of one per centre. `raised_cosine_direct` is the textbook form it is tested
+    against.
+    """
+    c = np.asarray(centres, dtype=np.float64)
+    angle = np.pi / radius
+    cos_c = jnp.asarray(np.cos(angle * c), dtype=x.dtype)
+    sin_c = jnp.asarray(np.sin(angle * c), dtype=x.dtype)
+    a = angle * x
+    cos_u = jnp.cos(a) * cos_c + jnp.sin(a) * sin_c
+    inside = jnp.abs(x - jnp.asarray(c, dtype=x.dtype)) <= radius
+    return jnp.where(inside, 0.5 + 0.5 * cos_u, 0.0)
+
+
+def raised_cosine_direct(x: jnp.ndarray, centres, radius: float) -> jnp.ndarray:
+    """Eq. (6) as printed: one cosine per centre (the reference for `raised_cosine`)."""
+    c = jnp.asarray(centres, dtype=x.dtype)
+    u = (x - c) / radius
+    return jnp.where(jnp.abs(u) <= 1.0, 0.5 + 0.5 * jnp.cos(jnp.pi * u), 0.0)
 
 
 def features(net: RBFNetwork, x: jnp.ndarray) -> jnp.ndarray:
@@ -62,6 +81,6 @@ def features(net: RBFNetwork, x: jnp.ndarray) -> jnp.ndarray:
     """
     phi = None
     for j, (cs, radius) in enumerate(zip(net.centres, net.radii, strict=True)):
-        factor = raised_cosine(x[j], jnp.asarray(cs, dtype=x.dtype), radius)
+        factor = raised_cosine(x[j], cs, radius)
         phi = factor if phi is None else (phi[:, None] * factor[None, :]).reshape(-1)
     return phi

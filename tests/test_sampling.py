@@ -55,7 +55,7 @@ def test_lhs_one_point_per_stratum_per_dimension(n: int, d: int, seed: int) -> N
 
 
 @FAST
-@given(n=st.integers(2, 64), seed=SEEDS)
+@given(n=st.integers(3, 64), seed=SEEDS)  # n >= 3: strata wholly below 5.0 outnumber n // 2
 def test_lhs_log_range_hits_every_log_stratum_once(n: int, seed: int) -> None:
     spec = Range(low=1e-3, high=10.0, scale="log")
     col = draw_samples({"tau1": spec}, "lhs", n, seed)["tau1"]

@@ -71,15 +71,32 @@ def batched_rollout(spec: Spec) -> Callable:
     return jax.jit(run)
 
 
+def batch_sharding(size: int):
+    """Shard a batch of `size` across the local devices (every CPU core, or the GPUs).
+
+    Returns `(sharding, padded size)`: the size rounded up to a multiple of the devices.
+    """
+    devices = jax.local_devices()
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
+    padded = -(-size // len(devices)) * len(devices)
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")), padded
+
+
 def run_chunk(spec: Spec, chunk: pd.DataFrame, size: int) -> pd.DataFrame:
-    """Run one chunk of samples padded to `size`; the rows of the real samples only."""
+    """Run one chunk of samples padded to `size`; the rows of the real samples only.
+
+    The padding repeats the last sample (so it fails or not like a real one) and is
+    dropped before anything is returned.
+    """
     names = param_names(spec.plant)
     m = len(chunk)
     if m > size:
         raise ValueError(f"chunk of {m} rows exceeds chunk_size {size}")
-    pad = np.concatenate([np.arange(m), np.full(size - m, m - 1)])  # repeat the last sample
+    sharding, size = batch_sharding(size)
+    pad = np.concatenate([np.arange(m), np.full(size - m, m - 1)])
     dtype = spec.jnp_dtype
     params = {n: np.asarray(chunk[n].to_numpy()[pad], dtype=dtype) for n in names}
+    params = jax.device_put(params, sharding)
     cols = jax.device_get(batched_rollout(spec)(params))
     decoded = mt.decode({k: np.asarray(v)[:m] for k, v in cols.items()}, spec.plant)
     rows = chunk.reset_index(drop=True).copy()
@@ -144,14 +161,18 @@ def _clear(out: Path) -> None:
     """Remove what a sweep writes (and nothing else) from `out`."""
     import shutil
 
-    written = ("config.toml", "meta.json", "summary.md", "summary.parquet", "summary_bins.parquet")
-    for name in written:
+    files = ("config.toml", "meta.json", "summary.md", "summary.parquet", "summary_bins.parquet")
+    folders = (SAMPLES_DIR, "figures")
+    foreign = [p.name for p in out.iterdir() if p.name not in files + folders]
+    if foreign:  # checked before anything is deleted
+        raise ValueError(
+            f"--overwrite: {out} holds files a sweep did not write: {foreign[:5]}; "
+            "nothing was deleted"
+        )
+    for name in files:
         (out / name).unlink(missing_ok=True)
-    for name in (SAMPLES_DIR, "figures"):
+    for name in folders:
         shutil.rmtree(out / name, ignore_errors=True)
-    leftovers = [p.name for p in out.iterdir()]
-    if leftovers:
-        raise ValueError(f"--overwrite: {out} holds files a sweep did not write: {leftovers[:5]}")
 
 
 def _versions() -> dict:
@@ -214,7 +235,6 @@ def run_sweep(
     n, chunk = len(samples), cfg.sweep.chunk_size
     chunk = min(chunk, n)
     n_parts = math.ceil(n / chunk)
-    out.mkdir(parents=True, exist_ok=True)
     _prepare_dir(cfg, out, resume, overwrite)
     done = _done_parts(out, n_parts, chunk, n)
     todo = [i for i in range(n_parts) if i not in done]

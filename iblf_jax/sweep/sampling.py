@@ -32,6 +32,7 @@ __all__ = [
     "Choice",
     "Range",
     "VarySpec",
+    "check_design",
     "draw_samples",
     "grid_size",
     "parse_vary",
@@ -299,6 +300,25 @@ def _reject_counts(method: str, vary: dict[str, VarySpec]) -> None:
                 f"{_key(name, 'count')} = {spec.count!r}: count is only used by method "
                 f"'grid', not by '{method}'; remove it or set sweep.method = 'grid'"
             )
+
+
+def check_design(vary: dict[str, VarySpec], method: str, samples: int | None) -> int:
+    """Validate a method against its vary specs without drawing; returns the sample count.
+
+    The errors are those of :func:`draw_samples`, so a config fails at load time.
+    """
+    if method not in METHODS:
+        raise ValueError(f"sweep.method = {method!r}: must be one of {list(METHODS)}")
+    if method != "grid":
+        _reject_counts(method, vary)
+        return _check_samples(method, samples)
+    size = grid_size(vary)
+    if samples is not None and vary and samples != size:
+        raise ValueError(
+            f"sweep.samples = {samples!r} does not match the grid size {size} "
+            "(the product of the vary counts); leave samples out or set it to the grid size"
+        )
+    return size if vary or samples is None else samples
 
 
 def draw_samples(
