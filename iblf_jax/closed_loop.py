@@ -50,11 +50,12 @@ def _estimates(x, theta, plant: Plant, f_true):
     return tuple(phis), jnp.stack(fhat)
 
 
-def vector_field(t, state: State, p: Params, plant: Plant, sliding=None, tol=ctl.SPHERE_TOL):
+def vector_field(t, state: State, p: Params, plant: Plant, sliding=None, tol=0.0):
     """The closed-loop right-hand side and the controller's outputs at `(t, state)`.
 
     `sliding` is the projection mode per network: `None` decides it here from this state
-    (pointwise (39) with `tol = 0`, or the start of a frozen step with `tol = 1e-9`);
+    (pointwise (39) with `tol = 0`, or the start of a frozen step with
+    `tol = controller.sphere_tol(dtype)`);
     a tuple of booleans holds a mode decided earlier (SPEC 1, frozen projection).
     """
     x, u = state.x, state.u

@@ -16,6 +16,16 @@ from iblf_jax.barrier import barrier_gain, rho
 SPHERE_TOL = 1e-9
 
 
+def sphere_tol(dtype) -> float:
+    """SPEC 1's `1e-9`, widened to `64 eps` where that is larger (float32: 7.6e-6).
+
+    In float32 `1 - 1e-9 == 1`: a weight vector rescaled onto its ball lands a few ulp
+    inside, the next step counts as interior and leaves the ball again, and the mode
+    chatters (z1 then departs from float64 by ~3e-4 instead of ~1e-6).
+    """
+    return max(SPHERE_TOL, 64 * float(jnp.finfo(dtype).eps))
+
+
 class Steps(NamedTuple):
     """Backstepping quantities of steps 1..n (arrays of shape (n,))."""
 

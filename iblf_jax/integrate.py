@@ -44,29 +44,44 @@ def _axpy(y, dt, coeffs, ks):
     return jax.tree.map(combine, y, *(k for _, k in terms))
 
 
+def _start_tol(spec: Spec) -> float:
+    """The sphere tolerance of the mode decided at a step's start state."""
+    return ctl.sphere_tol(spec.jnp_dtype) if spec.projection == "frozen" else 0.0
+
+
 class Status(NamedTuple):
     code: jnp.ndarray  # index into metrics.STATUSES
     var: jnp.ndarray  # index into metrics.fail_var_names, or -1
     t_fail: jnp.ndarray  # NaN while ok
 
 
+def _first_bad(flags, new_flags):
+    """Keep the flags of the earliest state (stage order) at which anything went wrong.
+
+    States after it were reached through a vector field evaluated outside the domain,
+    so what they cross says nothing; SPEC 3's priority applies within one state.
+    """
+    found = jnp.any(flags[0]) | jnp.any(flags[1])
+    return tuple(jnp.where(found, old, new) for old, new in zip(flags, new_flags, strict=True))
+
+
 def rk4_step(t, y: State, p: Params, spec: Spec, tableau: ButcherTableau = RK4):
     """One step; returns `(y_next, outputs at the start state, crossed, nonfinite)`.
 
-    The domain is checked on every stage state and on the result (SPEC 3). In `frozen`
-    mode the projection of each network is decided at the start state and held through
-    the stages, and the weights are rescaled onto their balls afterwards (SPEC 1).
+    The domain is checked on every stage state and on the result (SPEC 3); the flags
+    returned are those of the first of these states that left it. In `frozen` mode the
+    projection of each network is decided at the start state and held through the
+    stages, and the weights are rescaled onto their balls afterwards (SPEC 1).
     """
     plant, dt = spec.plant, spec.dt
     frozen = spec.projection == "frozen"
-    k1, out = vector_field(t, y, p, plant, tol=ctl.SPHERE_TOL if frozen else 0.0)
+    k1, out = vector_field(t, y, p, plant, tol=_start_tol(spec))
     mode = out.sliding if frozen else None
     ks = [k1]
-    crossed, nonfinite = mt.violations(y, p, plant)
+    flags = mt.violations(y, p, plant)
     for row, c in zip(tableau.a, tableau.c[1:], strict=True):
         y_stage = _axpy(y, dt, row, ks)
-        bad_x, bad_nf = mt.violations(y_stage, p, plant)
-        crossed, nonfinite = crossed | bad_x, nonfinite | bad_nf
+        flags = _first_bad(flags, mt.violations(y_stage, p, plant))
         k, _ = vector_field(t + c * dt, y_stage, p, plant, sliding=mode, tol=0.0)
         ks.append(k)
     y_next = _axpy(y, dt, tableau.b, ks)
@@ -74,8 +89,8 @@ def rk4_step(t, y: State, p: Params, spec: Spec, tableau: ButcherTableau = RK4):
         c_theta = [p[f"c_theta{i}"] for i in plant.learned]
         theta = tuple(map(ctl.rescale_to_ball, y_next.theta, c_theta))
         y_next = y_next._replace(theta=theta)
-    bad_x, bad_nf = mt.violations(y_next, p, plant)
-    return y_next, out, crossed | bad_x, nonfinite | bad_nf
+    crossed, nonfinite = _first_bad(flags, mt.violations(y_next, p, plant))
+    return y_next, out, crossed, nonfinite
 
 
 class Carry(NamedTuple):
@@ -116,7 +131,7 @@ def _finish(carry: Carry, p: Params, spec: Spec):
     """Fold the final step end `t_final` and turn the carry into metric columns."""
     dtype = spec.jnp_dtype
     t_end = jnp.asarray(spec.t_final, dtype)
-    _, out = vector_field(t_end, carry.y, p, spec.plant)
+    _, out = vector_field(t_end, carry.y, p, spec.plant, tol=_start_tol(spec))
     alive = carry.status.code == mt.OK
     running = mt.update(carry.running, out, carry.y, p, jnp.asarray(spec.n_steps), alive, spec)
     cols = mt.finalize(running, p, spec)
@@ -147,7 +162,7 @@ class Record(NamedTuple):
 
 
 def _record(carry: Carry, t, p: Params, spec: Spec) -> Record:
-    _, out = vector_field(t, carry.y, p, spec.plant)
+    _, out = vector_field(t, carry.y, p, spec.plant, tol=_start_tol(spec))
     return Record(t, carry.y, out, carry.status.code == mt.OK)
 
 

@@ -64,7 +64,8 @@ def raised_cosine(x: jnp.ndarray, centres, radius: float) -> jnp.ndarray:
     a = angle * x
     cos_u = jnp.cos(a) * cos_c + jnp.sin(a) * sin_c
     inside = jnp.abs(x - jnp.asarray(c, dtype=x.dtype)) <= radius
-    return jnp.where(inside, 0.5 + 0.5 * cos_u, 0.0)
+    # At the support edge the identity can round a hair past -1: clip to [0, 1].
+    return jnp.where(inside, jnp.clip(0.5 + 0.5 * cos_u, 0.0, 1.0), 0.0)
 
 
 def raised_cosine_direct(x: jnp.ndarray, centres, radius: float) -> jnp.ndarray:
