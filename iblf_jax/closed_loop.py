@@ -9,7 +9,7 @@ import jax.numpy as jnp
 from iblf_jax import controller as ctl
 from iblf_jax.params import Params
 from iblf_jax.plants.base import Plant
-from iblf_jax.rbf import features
+from iblf_jax.rbf import factors, outer
 
 
 class State(NamedTuple):
@@ -36,18 +36,58 @@ class Outputs(NamedTuple):
     sliding: tuple[jnp.ndarray, ...]  # the projection mode used, per network
 
 
-def _estimates(x, theta, plant: Plant, f_true):
-    """`Phi_i` per learned step and `fhat_i = theta_i . Phi_i`, eq. (7)."""
-    phis, fhat, k = [], [], 0
-    for i, net in enumerate(plant.networks):
-        if net is None:
-            fhat.append(f_true[i])
-            continue
-        phi = features(net, x[: i + 1])
-        phis.append(phi)
-        fhat.append(jnp.dot(theta[k], phi))
-        k += 1
-    return tuple(phis), jnp.stack(fhat)
+class Controls(NamedTuple):
+    """The closed loop's rates at one state, with the weight rates as coefficients."""
+
+    x: jnp.ndarray
+    u: jnp.ndarray
+    alpha_d: jnp.ndarray
+    weights: tuple[ctl.WeightRate, ...]  # theta_i' = c Phi_i - s theta_i
+
+
+def network_factors(x, plant: Plant) -> tuple[tuple[jnp.ndarray, ...], ...]:
+    """The per-input raised-cosine factors of every learned network at `x` (eq. 6)."""
+    return tuple(factors(net, x[: net.n_inputs]) for net in plant.networks if net is not None)
+
+
+def closed_loop(t, x, u, alpha_d, fhat_learned, norm_sq, p: Params, plant: Plant, sliding, tol):
+    """Plant and controller at one state, given each network's `fhat_i` and `|theta_i|^2`.
+
+    Everything but the weight vectors themselves: both the reference vector field and
+    the fast rollout call this.
+    """
+    v = p["b_hat"] * u
+    yd, yd_dot = ctl.reference(t, p)
+    f_true = plant.drift(x, p)
+    beta = ctl.barrier_gains(x, v, p)
+    learned = dict(zip(plant.learned, fhat_learned, strict=True))
+    fhat = jnp.stack([learned.get(i, f_true[i - 1]) for i in range(1, plant.order + 1)])
+    steps = ctl.virtual_controls(x, alpha_d, yd, yd_dot, fhat, beta, p)
+    z_last, v_dot = ctl.input_law(v, steps, beta, p)
+    weights = tuple(
+        ctl.weight_rate(
+            fhat[i - 1],
+            norm_sq[k],
+            beta[i - 1],
+            steps.z[i - 1],
+            p[f"p{i}"],
+            p[f"c_theta{i}"],
+            tol,
+            None if sliding is None else sliding[k],
+        )
+        for k, i in enumerate(plant.learned)
+    )
+    b = plant.input_gain(p)
+    x_next = jnp.concatenate([x[1:], (b * u + ctl.disturbance(t, p))[None]])
+    rates = Controls(
+        x=f_true + x_next,  # eqs. (1), (2) with x_n' = f_n + b u + d(t)
+        u=v_dot / p["b_hat"],  # u' = v' / b_hat (SPEC 1, input gain)
+        alpha_d=steps.alpha_d_dot,
+        weights=weights,
+    )
+    z = jnp.concatenate([steps.z, z_last[None]])
+    modes = tuple(w.sliding for w in weights)
+    return rates, Outputs(yd, z, steps.alpha, f_true, fhat, rates.u, modes)
 
 
 def vector_field(t, state: State, p: Params, plant: Plant, sliding=None, tol=0.0):
@@ -55,40 +95,20 @@ def vector_field(t, state: State, p: Params, plant: Plant, sliding=None, tol=0.0
 
     `sliding` is the projection mode per network: `None` decides it here from this state
     (pointwise (39) with `tol = 0`, or the start of a frozen step with
-    `tol = controller.sphere_tol(dtype)`);
-    a tuple of booleans holds a mode decided earlier (SPEC 1, frozen projection).
+    `tol = controller.sphere_tol(dtype)`); a tuple of booleans holds a mode decided
+    earlier (SPEC 1, frozen projection).
     """
-    x, u = state.x, state.u
-    v = p["b_hat"] * u
-    yd, yd_dot = ctl.reference(t, p)
-    f_true = plant.drift(x, p)
-    beta = ctl.barrier_gains(x, v, p)
-    phis, fhat = _estimates(x, state.theta, plant, f_true)
-    steps = ctl.virtual_controls(x, state.alpha_d, yd, yd_dot, fhat, beta, p)
-    z_last, v_dot = ctl.input_law(v, steps, beta, p)
-
-    theta_dot, modes = [], []
-    for k, i in enumerate(plant.learned):
-        rate = ctl.raw_rate(phis[k], beta[i - 1], steps.z[i - 1], p[f"p{i}"])
-        mode = (
-            ctl.on_sphere(state.theta[k], rate, p[f"c_theta{i}"], tol)
-            if sliding is None
-            else sliding[k]
-        )
-        theta_dot.append(ctl.project(state.theta[k], rate, mode))  # eqs. (38), (39)
-        modes.append(mode)
-
-    b = plant.input_gain(p)
-    x_next = jnp.concatenate([x[1:], (b * u + ctl.disturbance(t, p))[None]])
-    dstate = State(
-        x=f_true + x_next,  # eqs. (1), (2) with x_n' = f_n + b u + d(t)
-        u=v_dot / p["b_hat"],  # u' = v' / b_hat (SPEC 1, input gain)
-        alpha_d=steps.alpha_d_dot,
-        theta=tuple(theta_dot),
+    phis = [outer(f) for f in network_factors(state.x, plant)]
+    fhat = [jnp.dot(th, phi) for th, phi in zip(state.theta, phis, strict=True)]  # eq. (7)
+    norm_sq = [jnp.dot(th, th) for th in state.theta]
+    rates, out = closed_loop(
+        t, state.x, state.u, state.alpha_d, fhat, norm_sq, p, plant, sliding, tol
     )
-    z = jnp.concatenate([steps.z, z_last[None]])
-    out = Outputs(yd, z, steps.alpha, f_true, fhat, dstate.u, tuple(modes))
-    return dstate, out
+    theta_dot = tuple(
+        w.c * phi - w.s * th  # eqs. (38), (39)
+        for w, phi, th in zip(rates.weights, phis, state.theta, strict=True)
+    )
+    return State(rates.x, rates.u, rates.alpha_d, theta_dot), out
 
 
 def initial_state(p: Params, plant: Plant) -> State:
@@ -101,6 +121,6 @@ def initial_state(p: Params, plant: Plant) -> State:
     yd, yd_dot = ctl.reference(jnp.zeros((), dtype), p)
     f_true = plant.drift(x, p)
     beta = ctl.barrier_gains(x, p["b_hat"] * u, p)
-    _, fhat = _estimates(x, theta, plant, f_true)
+    fhat = f_true * jnp.asarray([net is None for net in plant.networks], dtype)  # theta = 0
     steps = ctl.virtual_controls(x, None, yd, yd_dot, fhat, beta, p, init=True)
     return State(x, u, steps.alpha_d, theta)

@@ -101,26 +101,41 @@ def barrier_gains(x, v, p):
     return jnp.concatenate([barrier_gain(x, kc), barrier_gain(v, p["b_hat"] * p["uc"])[None]])
 
 
-def raw_rate(phi, beta_i, z_i, p_i):
-    """The unprojected adaptive rate `p_i Phi_i beta_i z_i` of eq. (38)."""
-    return (p_i * beta_i * z_i) * phi
+class WeightRate(NamedTuple):
+    """`theta_i' = c Phi_i - s theta_i`: the adaptive law (38) with the projection (39).
+
+    The unprojected rate is `c Phi_i` with `c = p_i beta_i z_i`; on the sphere, (39)
+    removes its outward normal part, `theta_i (theta_i . c Phi_i) / |theta_i|^2`, so
+    `s = c fhat_i / |theta_i|^2` there and 0 inside. Both rollouts integrate this form:
+    the reference one with explicit vectors, the fast one with its coefficients.
+    """
+
+    c: jnp.ndarray
+    s: jnp.ndarray
+    sliding: jnp.ndarray  # the mode used
 
 
-def on_sphere(theta, rate, c_theta, tol: float):
-    """Projection (39) active: `|theta| >= c (1 - tol)` and `theta . rate > 0`."""
-    norm_sq = jnp.dot(theta, theta)
-    return (norm_sq >= (c_theta * (1.0 - tol)) ** 2) & (jnp.dot(theta, rate) > 0)
+def weight_rate(fhat_i, norm_sq, beta_i, z_i, p_i, c_theta, tol: float, sliding=None):
+    """The coefficients of eqs. (38), (39) from `fhat_i = theta_i . Phi_i` and `|theta_i|^2`.
 
-
-def project(theta, rate, sliding):
-    """Eq. (39): remove the outward normal component of `rate` when `sliding`."""
-    norm_sq = jnp.dot(theta, theta)
+    `sliding=None` decides the mode here: on the sphere when `|theta| >= c (1 - tol)` and
+    the rate points outward, `theta . c Phi = c fhat > 0` (pointwise (39) with `tol = 0`,
+    the start of a frozen step with `tol = sphere_tol`); otherwise the mode given is held.
+    """
+    c = p_i * beta_i * z_i
+    inner = c * fhat_i
+    if sliding is None:
+        sliding = (norm_sq >= (c_theta * (1.0 - tol)) ** 2) & (inner > 0)
     safe = jnp.where(norm_sq > 0, norm_sq, 1.0)
-    normal = theta * (jnp.dot(theta, rate) / safe)
-    return jnp.where(sliding, rate - normal, rate)
+    return WeightRate(c, jnp.where(sliding, inner / safe, 0.0), sliding)
+
+
+def rescale_factor(norm_sq, c_theta):
+    """After a step, `theta <- theta * factor` puts it back on the ball (SPEC 1, item 3)."""
+    norm = jnp.sqrt(norm_sq)
+    return jnp.where(norm > c_theta, c_theta / jnp.where(norm > 0, norm, 1.0), 1.0)
 
 
 def rescale_to_ball(theta, c_theta):
     """After a step, put `theta` back on the ball `|theta| <= c_theta` (SPEC 1, item 3)."""
-    norm = jnp.sqrt(jnp.dot(theta, theta))
-    return jnp.where(norm > c_theta, theta * (c_theta / jnp.where(norm > 0, norm, 1.0)), theta)
+    return theta * rescale_factor(jnp.sum(theta * theta, axis=-1), c_theta)

@@ -108,12 +108,12 @@ def _initial_carry(p: Params, spec: Spec) -> Carry:
     return Carry(y0, Status(code, var, t_fail), mt.init_running(plant, dtype))
 
 
-def _advance(carry: Carry, step, p: Params, spec: Spec) -> Carry:
+def _advance(carry: Carry, step, p: Params, spec: Spec, step_fn=rk4_step) -> Carry:
     """One step of the scan: integrate, fold metrics, freeze a sample that fails."""
     dtype = spec.jnp_dtype
     t = step.astype(dtype) * jnp.asarray(spec.dt, dtype)
     alive = carry.status.code == mt.OK
-    y_next, out, crossed, nonfinite = rk4_step(t, carry.y, p, spec)
+    y_next, out, crossed, nonfinite = step_fn(t, carry.y, p, spec)
     running = mt.update(carry.running, out, carry.y, p, step, alive, spec)
     code, var = mt.classify(crossed, nonfinite, spec.plant.order)
     fails = alive & (code != mt.OK)
@@ -141,14 +141,17 @@ def _finish(carry: Carry, p: Params, spec: Spec):
     return cols
 
 
-def simulate(p: Params, spec: Spec) -> dict[str, jnp.ndarray]:
+def simulate(p: Params, spec: Spec, step_fn=rk4_step) -> dict[str, jnp.ndarray]:
     """One closed-loop run, reduced to the SPEC 4 metrics (a dict of scalars).
 
     Pure and traceable: `jax.vmap(lambda q: simulate(q, spec))` is the batched rollout.
+    `step_fn` is `rk4_step` (the plain reference) or `fast.rk4_step_factored` (the same
+    step with the weights in factored form, what a sweep runs).
     """
     carry = _initial_carry(p, spec)
     steps = jnp.arange(spec.n_steps)
-    carry, _ = jax.lax.scan(lambda c, k: (_advance(c, k, p, spec), None), carry, steps)
+    body = lambda c, k: (_advance(c, k, p, spec, step_fn), None)  # noqa: E731
+    carry, _ = jax.lax.scan(body, carry, steps)
     return _finish(carry, p, spec)
 
 

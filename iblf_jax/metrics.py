@@ -39,15 +39,23 @@ def _margins(state: State, p: Params, plant: Plant) -> jnp.ndarray:
     )
 
 
-def violations(state: State, p: Params, plant: Plant) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """`(crossed, nonfinite)`: per bounded quantity, margin <= 0; per variable, non-finite."""
+def violations(
+    state: State, p: Params, plant: Plant, theta_finite=None
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """`(crossed, nonfinite)`: per bounded quantity, margin <= 0; per variable, non-finite.
+
+    `theta_finite` (one boolean per network) replaces the check of the weight vectors
+    where the caller knows it without reading them (the fast rollout).
+    """
     crossed = _margins(state, p, plant) <= 0  # NaN compares False: left to `nonfinite`
+    if theta_finite is None:
+        theta_finite = [jnp.all(jnp.isfinite(th)) for th in state.theta]
     nonfinite = jnp.concatenate(
         [
             ~jnp.isfinite(state.x),
             ~jnp.isfinite(state.u)[None],
             ~jnp.isfinite(state.alpha_d),
-            *(~jnp.all(jnp.isfinite(th))[None] for th in state.theta),
+            *(~jnp.asarray(ok)[None] for ok in theta_finite),
         ]
     )
     return crossed, nonfinite

@@ -75,13 +75,25 @@ def raised_cosine_direct(x: jnp.ndarray, centres, radius: float) -> jnp.ndarray:
     return jnp.where(jnp.abs(u) <= 1.0, 0.5 + 0.5 * jnp.cos(jnp.pi * u), 0.0)
 
 
+def factors(net: RBFNetwork, x: jnp.ndarray) -> tuple[jnp.ndarray, ...]:
+    """The per-input factors `xi(x_j; c_sj, sigma_j)` of a network, one array per input."""
+    return tuple(
+        raised_cosine(x[j], cs, radius)
+        for j, (cs, radius) in enumerate(zip(net.centres, net.radii, strict=True))
+    )
+
+
+def outer(factor_list: tuple[jnp.ndarray, ...]) -> jnp.ndarray:
+    """The flattened outer product of per-input factors, first input slowest."""
+    phi = factor_list[0]
+    for f in factor_list[1:]:
+        phi = (phi[:, None] * f[None, :]).reshape(-1)
+    return phi
+
+
 def features(net: RBFNetwork, x: jnp.ndarray) -> jnp.ndarray:
     """`Phi(x_1..x_i)`, eq. (5): per-input factors, then their outer product, flattened.
 
-    With the factors computed once per input, a 5 x 11 grid costs 16 cosines, not 55.
+    With the factors computed once per input, a 5 x 11 grid costs 16 factors, not 55.
     """
-    phi = None
-    for j, (cs, radius) in enumerate(zip(net.centres, net.radii, strict=True)):
-        factor = raised_cosine(x[j], cs, radius)
-        phi = factor if phi is None else (phi[:, None] * factor[None, :]).reshape(-1)
-    return phi
+    return outer(factors(net, x))
