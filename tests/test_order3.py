@@ -1,0 +1,58 @@
+"""The order-3 example plant of experiments/: a user-defined plant runs end to end."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import iblf_jax as ib
+from iblf_jax import metrics as mt
+from iblf_jax.sweep.runner import batched_rollout
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+from order3_plant import ORDER3
+
+
+def test_order3_names_and_shapes():
+    names = ib.param_names(ORDER3)
+    for expected in ("k4", "tau3", "p3", "c_theta3", "kc3", "x3_0", "a3", "b"):
+        assert expected in names
+    assert "margin_alpha3d" in mt.metric_names(ORDER3)
+
+
+def test_order3_tracks_and_keeps_its_bounds():
+    spec = ib.Spec.from_times(ORDER3, 8.0, 1e-3, 4.0)
+    values = ib.default_params(ORDER3)
+    cols, rec = ib.compiled_simulate(spec, 10)(ib.as_params(values, spec))
+    row = mt.decode(jax.device_get(cols), ORDER3)
+    assert row["status"] == "ok"
+    assert row["margin_rel_min"] > 0
+    # tracking: the tail error is far below the reference amplitude
+    assert row["z1_tail_max"] < 0.05 * values["yd_amp"]
+    # the recorded states respect their constraints, independently of the metrics
+    x = np.asarray(rec.state.x)
+    for i in range(3):
+        assert np.all(np.abs(x[:, i]) < values[f"kc{i + 1}"])
+    # the third network really learns and stays in its ball
+    theta3 = np.linalg.norm(np.asarray(rec.state.theta[2]), axis=-1)
+    assert theta3.max() > 0 and theta3.max() <= values["c_theta3"] * (1 + 1e-12)
+
+
+@pytest.mark.parametrize("x1_0", [0.2])
+def test_order3_initial_error_breaks_it_and_batches(x1_0):
+    """With an initial tracking error the fast filters saturate u (see the plant's note);
+    the batched fast path agrees with the single run on it."""
+    spec = ib.Spec.from_times(ORDER3, 1.0, 1e-3, 0.5)
+    values = dict(ib.default_params(ORDER3), x1_0=x1_0)
+    single = mt.decode(
+        jax.device_get(ib.compiled_simulate(spec)(ib.as_params(values, spec))), ORDER3
+    )
+    batch = {k: np.asarray([v, ib.default_params(ORDER3)[k]]) for k, v in values.items()}
+    rows = mt.decode(jax.device_get(batched_rollout(spec)(batch)), ORDER3)
+    assert single["status"] != "ok"
+    assert rows["status"][0] == single["status"] and rows["status"][1] == "ok"
+    assert rows["fail_var"][0] == single["fail_var"]
