@@ -34,6 +34,7 @@ class Outputs(NamedTuple):
     fhat: jnp.ndarray  # the estimates (the true f_i where it is known)
     u_dot: jnp.ndarray
     sliding: tuple[jnp.ndarray, ...]  # the projection mode used, per network
+    theta_norm_sq: tuple[jnp.ndarray, ...]  # |theta_i|^2, per network
 
 
 class Controls(NamedTuple):
@@ -87,7 +88,7 @@ def closed_loop(t, x, u, alpha_d, fhat_learned, norm_sq, p: Params, plant: Plant
     )
     z = jnp.concatenate([steps.z, z_last[None]])
     modes = tuple(w.sliding for w in weights)
-    return rates, Outputs(yd, z, steps.alpha, f_true, fhat, rates.u, modes)
+    return rates, Outputs(yd, z, steps.alpha, f_true, fhat, rates.u, modes, tuple(norm_sq))
 
 
 def vector_field(t, state: State, p: Params, plant: Plant, sliding=None, tol=0.0):

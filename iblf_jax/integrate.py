@@ -141,14 +141,18 @@ def _finish(carry: Carry, p: Params, spec: Spec):
     return cols
 
 
-def simulate(p: Params, spec: Spec, step_fn=rk4_step) -> dict[str, jnp.ndarray]:
+def simulate(p: Params, spec: Spec, fast: bool = False) -> dict[str, jnp.ndarray]:
     """One closed-loop run, reduced to the SPEC 4 metrics (a dict of scalars).
 
     Pure and traceable: `jax.vmap(lambda q: simulate(q, spec))` is the batched rollout.
-    `step_fn` is `rk4_step` (the plain reference) or `fast.rk4_step_factored` (the same
-    step with the weights in factored form, what a sweep runs).
+    `fast=False` steps with the plain `rk4_step`; `fast=True` with
+    `fast.rk4_step_factored`, the same step with the weights in factored form (what a
+    sweep runs).
     """
     carry = _initial_carry(p, spec)
+    step_fn = rk4_step
+    if fast:
+        from iblf_jax.fast import rk4_step_factored as step_fn
     steps = jnp.arange(spec.n_steps)
     body = lambda c, k: (_advance(c, k, p, spec, step_fn), None)  # noqa: E731
     carry, _ = jax.lax.scan(body, carry, steps)

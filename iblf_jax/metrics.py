@@ -120,7 +120,7 @@ def update(run: Running, out: Outputs, state: State, p: Params, step, alive, spe
     f_err = jnp.stack([err[i] for i in learned]) if learned else run.f_err_tail_max
     c_theta = [p[f"c_theta{i}"] for i in plant.learned]
     ratio = jnp.stack(
-        [jnp.sqrt(jnp.dot(th, th)) / c for th, c in zip(state.theta, c_theta, strict=True)]
+        [jnp.sqrt(n2) / c for n2, c in zip(out.theta_norm_sq, c_theta, strict=True)]
     ) if learned else run.theta_ratio_max  # fmt: skip
     first = run.count == 0
     new = Running(

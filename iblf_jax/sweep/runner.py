@@ -23,9 +23,8 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config, to_toml
-from iblf_jax.fast import rk4_step_factored
 from iblf_jax.files import write_atomic, write_text_atomic
-from iblf_jax.integrate import rk4_step, simulate
+from iblf_jax.integrate import simulate
 from iblf_jax.params import Spec, param_names
 from iblf_jax.sweep.sampling import draw_samples, grid_size
 
@@ -64,15 +63,14 @@ def sample_table(cfg: Config) -> pd.DataFrame:
 def batched_rollout(spec: Spec, fast: bool = True) -> Callable:
     """The jitted `vmap` of `simulate` over a chunk: a dict of `(chunk,)` arrays in.
 
-    `fast` selects the factored-weights RK4 step (`iblf_jax.fast`); `False` runs the plain
-    reference step, which the accuracy test compares it with.
+    `fast` selects the factored-weights RK4 step (`iblf_jax.fast`); `False` runs
+    the plain reference step, which the accuracy test compares it with.
     """
-    step_fn = rk4_step_factored if fast else rk4_step
 
     def run(params):
         global TRACE_COUNT
         TRACE_COUNT += 1
-        return jax.vmap(lambda p: simulate(p, spec, step_fn))(params)
+        return jax.vmap(lambda p: simulate(p, spec, fast))(params)
 
     return jax.jit(run)
 
