@@ -93,9 +93,9 @@ class _Net:
         """`|A theta + sum_l B_l Phi_l|^2` from the known products."""
         total = A * A * self.norm_sq0
         for l_, b in enumerate(B):
-            total = total + 2.0 * A * b * self.theta_phi[l_]
-            for m_, b2 in enumerate(B):
-                total = total + b * b2 * self.gram(l_, m_)
+            total = total + 2.0 * A * b * self.theta_phi[l_] + b * b * self.gram(l_, l_)
+            for m_ in range(l_):
+                total = total + 2.0 * b * B[m_] * self.gram(l_, m_)
         return total
 
 
