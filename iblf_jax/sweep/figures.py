@@ -40,11 +40,16 @@ def _log_axis(cfg: Config, name: str) -> bool:
 
 
 def worst_vs_parameter(rows: pd.DataFrame, bins: pd.DataFrame, cfg: Config, name: str):
-    """Worst relative margin and tail tracking error against one varied parameter."""
-    fig, (ax_m, ax_e) = plt.subplots(1, 2, figsize=(11, 3.8), layout="constrained")
-    _by_status(ax_m, rows, name, "margin_rel_min")
+    """Feasible fraction, worst relative margin and tail tracking error against one
+    varied parameter."""
+    fig, (ax_f, ax_m, ax_e) = plt.subplots(1, 3, figsize=(15, 3.8), layout="constrained")
     b = bins[bins["parameter"] == name]
     mid = 0.5 * (b["bin_low"] + b["bin_high"])
+    ax_f.hlines(b["ok_fraction"], b["bin_low"], b["bin_high"], color="tab:green", lw=2.5)
+    ax_f.plot(mid, b["ok_fraction"], "o", color="tab:green", ms=4)
+    ax_f.set(xlabel=name, ylabel="fraction of samples ok", ylim=(-0.03, 1.03),
+             title="feasible fraction per bin")  # fmt: skip
+    _by_status(ax_m, rows, name, "margin_rel_min")
     _bin_worst(ax_m, b, mid, "margin_rel_min")
     ax_m.axhline(0, color="0.5", lw=0.6)
     ax_m.set(xlabel=name, ylabel="margin_rel_min (worst relative margin)")
@@ -56,7 +61,7 @@ def worst_vs_parameter(rows: pd.DataFrame, bins: pd.DataFrame, cfg: Config, name
     if (ok["z1_tail_max"] > 0).any():
         ax_e.set_yscale("log")
     ax_e.legend(fontsize=7, loc="best")
-    for ax in (ax_m, ax_e):
+    for ax in (ax_f, ax_m, ax_e):
         if _log_axis(cfg, name):
             ax.set_xscale("log")
     fig.suptitle(f"{cfg.name}: worst cases against {name}")
