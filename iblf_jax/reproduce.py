@@ -105,9 +105,9 @@ def claims_markdown(items: list[Claim], timings: dict[str, float]) -> str:
         "| run | claim in the paper | measured | reproduced |",
         "|---|---|---|---|",
     ]
-    lines += [
-        f"| {c.run} | {c.text} | {c.measured} | {'yes' if c.holds else '**no**'} |" for c in items
-    ]
+    for c in items:
+        verdict = "yes" if c.holds else "**no**"
+        lines.append(f"| {c.run} | {_cell(c.text)} | {_cell(c.measured)} | {verdict} |")
     lines += ["", "Wall time per run (s), compile included: "
               + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), ""]  # fmt: skip
     return "\n".join(lines)

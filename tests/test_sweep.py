@@ -147,17 +147,24 @@ def test_a_failing_sample_does_not_change_its_neighbours():
     margins = [m for m in mt.metric_names(CASE1) if m.startswith("margin_")]
     assert np.isfinite(with_fail.loc[3, margins].to_numpy(dtype=float)).all()  # up to t_fail
 
+    # Same slots, the failing sample swapped for an ok one: the others are bitwise equal.
+    swapped = frame.copy()
+    swapped.loc[1, list(a)] = list(a.values())
+    healed = run_chunk(spec, swapped, CHUNK)
+    assert healed.loc[1, "status"] == "ok"
+    assert_frame_equal(healed.iloc[[0, 2, 3]], with_fail.iloc[[0, 2, 3]], check_exact=True)
+    # Other slots (the failing sample dropped, moved, twice): equal to rounding. XLA may
+    # round a sample differently in another lane of the vector loops, by an ulp or so.
     keep = [0, 2, 3]
     without = run_chunk(spec, frame.iloc[keep], CHUNK)  # padded with a repeat of c
-    assert_frame_equal(without, with_fail.iloc[keep].reset_index(drop=True), check_exact=True)
-    # the failing sample in another slot, and twice: still no effect on the others
+    assert_frame_equal(without, with_fail.iloc[keep].reset_index(drop=True), rtol=1e-12)
     moved = run_chunk(spec, frame.iloc[[1, 0, 2, 1]].reset_index(drop=True), CHUNK)
     assert_frame_equal(
         moved.iloc[[1, 2]].reset_index(drop=True),
         with_fail.iloc[[0, 2]].reset_index(drop=True),
-        check_exact=True,
+        rtol=1e-12,
     )
-    assert_frame_equal(moved.iloc[[0]], moved.iloc[[3]].set_axis([0]), check_exact=True)
+    assert_frame_equal(moved.iloc[[0]], moved.iloc[[3]].set_axis([0]), rtol=1e-12)
 
 
 # ---------------------------------------------------------------- (c) padding
