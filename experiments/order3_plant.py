@@ -18,9 +18,7 @@ from iblf_jax import Plant, RBFNetwork
 
 
 def drift(x, p):
-    return jnp.stack(
-        [p["a1"] * jnp.sin(x[0]), p["a2"] * x[0] * x[1], p["a3"] * x[1] ** 2 * x[2]]
-    )
+    return jnp.stack([p["a1"] * jnp.sin(x[0]), p["a2"] * x[0] * x[1], p["a3"] * x[1] ** 2 * x[2]])
 
 
 ORDER3 = Plant(
@@ -31,16 +29,27 @@ ORDER3 = Plant(
     networks=(
         RBFNetwork.grid([np.linspace(-1, 1, 9)], [0.5]),
         RBFNetwork.grid([np.linspace(-1, 1, 5), np.linspace(-2, 2, 5)], [0.75, 1.5]),
-        RBFNetwork.grid([np.linspace(-1, 1, 3)] + [np.linspace(-b, b, 3) for b in (2, 4)],
-                        [1.0, 2.0, 4.0]),  # fmt: skip
+        RBFNetwork.grid(
+            [np.linspace(-1, 1, 3)] + [np.linspace(-b, b, 3) for b in (2, 4)], [1.0, 2.0, 4.0]
+        ),
     ),
     constants=(("a1", 0.5), ("a2", 0.3), ("a3", 0.1), ("b", 1.5)),
     defaults=(
-        ("kc1", 1.0), ("kc2", 2.0), ("kc3", 4.0), ("uc", 20.0),
-        ("k1", 1.0), ("k2", 4.0), ("k3", 8.0), ("k4", 8.0),
-        ("tau1", 0.02), ("tau2", 0.01), ("tau3", 0.005),
-        ("x1_0", 0.0), ("x2_0", 0.0), ("x3_0", 0.0),
-    ),  # fmt: skip
+        ("kc1", 1.0),
+        ("kc2", 2.0),
+        ("kc3", 4.0),
+        ("uc", 20.0),
+        ("k1", 1.0),
+        ("k2", 4.0),
+        ("k3", 8.0),
+        ("k4", 8.0),
+        ("tau1", 0.02),
+        ("tau2", 0.01),
+        ("tau3", 0.005),
+        ("x1_0", 0.0),
+        ("x2_0", 0.0),
+        ("x3_0", 0.0),
+    ),
     # With an initial tracking error (x1_0 = 0.2) this chain of three fast filters drives
     # u to its bound within milliseconds: a sweep over x1_0 shows where it breaks.
     description="an order-3 example plant (experiments/order3_plant.py)",
@@ -53,9 +62,8 @@ if __name__ == "__main__":
     from iblf_jax.run import simulate_config
 
     register(ORDER3)
-    cfg = parse_config(
-        {"name": "order3_example", "plant": "order3", "simulation": {"t_final": 20.0, "settle_time": 10.0}}
-    )
+    sim = {"t_final": 20.0, "settle_time": 10.0}
+    cfg = parse_config({"name": "order3_example", "plant": "order3", "simulation": sim})
     result = simulate_config(cfg)
     m = result.metrics
     print(f"status {m['status']}, tail max |z1| {m['z1_tail_max']:.3g}, wrote {result.out}")
