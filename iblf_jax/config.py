@@ -119,17 +119,17 @@ def _check_values(params: Mapping[str, float], vary: Mapping[str, VarySpec], pla
         for v in _extremes(spec):
             _check_sign(f"sweep.vary.{name}", name, v, plant)
     for name, bound in _bounded_pairs(plant):
-        if bound in vary:
-            continue  # both sides may vary: a sample outside fails at t = 0 (SPEC 3)
-        limit = params[bound]
+        if bound in vary and name != "yd_amp":
+            continue  # a sample whose initial state is outside fails at t = 0 (SPEC 3)
+        # yd_amp has no runtime check (rho_1 needs |yd| < kc1): its worst case must hold.
+        limit = min(_extremes(vary[bound])) if bound in vary else params[bound]
         values = _extremes(vary[name]) if name in vary else [params[name]]
         key = f"sweep.vary.{name}" if name in vary else f"params.{name}"
         worst = max(values, key=abs)
         if not abs(worst) < limit:
             what = "the reference amplitude" if name == "yd_amp" else "the initial state"
-            raise ValueError(
-                f"{key} = {worst!r}: {what} must satisfy |{name}| < {bound} = {limit:g}"
-            )
+            of = f"the smallest {bound} of sweep.vary.{bound}" if bound in vary else bound
+            raise ValueError(f"{key} = {worst!r}: {what} must satisfy |{name}| < {of} = {limit:g}")
 
 
 # ---------------------------------------------------------------- parsing

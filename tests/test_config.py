@@ -550,3 +550,13 @@ def test_name_with_a_newline_is_rejected_or_round_trips():
     except ValueError:
         return  # rejecting it at load time is fine too
     assert parse_config(tomllib.loads(to_toml(cfg))) == cfg
+
+
+def test_reference_amplitude_checked_against_the_smallest_varied_kc1():
+    """rho_1 needs |yd| < kc1 at every t and nothing checks it at run time: a varied kc1
+    must keep every value above |yd_amp| (x1_0, by contrast, fails at t = 0 in its row)."""
+    sweep = {"method": "grid", "vary": {"kc1": {"values": [0.4, 0.8]}}}
+    with pytest.raises(ValueError, match=r"params\.yd_amp = 0\.5.*smallest kc1.*0\.4"):
+        parse_config({"name": "x", "plant": "case1", "sweep": sweep})
+    ok = parse_config({"name": "x", "plant": "case1", "params": {"yd_amp": 0.3}, "sweep": sweep})
+    assert ok.params["yd_amp"] == 0.3

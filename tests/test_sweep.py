@@ -471,6 +471,20 @@ def test_grid_sweep_covers_every_combination(tmp_path):
     assert heat.is_file() and is_png(heat)
 
 
+def test_grid_heatmap_with_a_column_that_always_fails(tmp_path):
+    """A grid column in which every sample fails has no tail metric at all (NaN): the
+    heatmap must still cover every cell, and the failed ones are marked."""
+    vary = {"kc1": {"values": [0.5, 0.8]}, "x1_0": {"values": [0.0, 0.2, 0.6]}}
+    cfg = config(vary, samples=None, method="grid", params={"yd_amp": 0.2})
+    out = run_sweep(cfg, tmp_path, quiet=True)
+    rows = read_rows(out)
+    doomed = rows[rows["x1_0"] == 0.6]
+    assert (doomed["status"] != "ok").all() and doomed["z1_tail_max"].isna().all()
+    assert (rows[rows["x1_0"] == 0.0]["status"] == "ok").all()
+    heat = out / "figures" / "heatmap_kc1_x1_0.png"
+    assert heat.is_file() and is_png(heat)
+
+
 # ---------------------------------------------------------------- (j) command line, sweep
 
 

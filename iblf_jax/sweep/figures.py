@@ -90,15 +90,22 @@ def scatter_pair(rows: pd.DataFrame, cfg: Config, a: str, b: str):
 def grid_heatmap(rows: pd.DataFrame, cfg: Config, a: str, b: str):
     """A 2-D grid sweep as heatmaps of the margin and the tail error; failed cells hatched."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), layout="constrained")
+    xs, ys = np.sort(rows[a].unique()), np.sort(rows[b].unique())
+
+    def grid(values: pd.Series) -> np.ndarray:  # every cell, NaN where a metric is undefined
+        table = rows.assign(v=values).pivot_table(index=b, columns=a, values="v",
+                                                  aggfunc="first", dropna=False)  # fmt: skip
+        return table.reindex(index=ys, columns=xs).to_numpy(dtype=float)
+
+    ok = grid((rows["status"] == "ok").astype(float)) > 0
     for ax, metric in zip(axes, ("margin_rel_min", "z1_tail_max"), strict=True):
-        table = rows.pivot_table(index=b, columns=a, values=metric, aggfunc="first")
-        ok = rows.assign(ok=(rows["status"] == "ok").astype(float)).pivot_table(
-            index=b, columns=a, values="ok", aggfunc="first")  # fmt: skip
-        shown = table.where(ok > 0) if metric != "margin_rel_min" else table
-        im = ax.pcolormesh(table.columns, table.index, shown.to_numpy(), shading="nearest")
+        shown = grid(rows[metric])
+        if metric != "margin_rel_min":
+            shown = np.where(ok, shown, np.nan)
+        im = ax.pcolormesh(xs, ys, shown, shading="nearest")
         fig.colorbar(im, ax=ax, label=metric)
-        fail = np.ma.masked_where(ok.to_numpy() > 0, np.ones(ok.shape))
-        ax.pcolormesh(table.columns, table.index, fail, shading="nearest", cmap="Greys",
+        fail = np.ma.masked_where(ok, np.ones(ok.shape))
+        ax.pcolormesh(xs, ys, fail, shading="nearest", cmap="Greys",
                       vmin=0, vmax=2, alpha=0.6, hatch="xx")  # fmt: skip
         ax.set(xlabel=a, ylabel=b, title=f"{metric} (grey: failed)")
     fig.suptitle(f"{cfg.name}: grid over {a} and {b}")
