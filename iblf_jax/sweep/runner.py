@@ -279,10 +279,9 @@ def run_sweep(
 
 def _write_meta(cfg, out: Path, spec: Spec, started, wall: float, ran: int, n: int, complete: bool):
     counts = {}
-    try:
-        counts = read_rows(out)["status"].value_counts().to_dict()
-    except ValueError:
-        pass
+    folder = out / SAMPLES_DIR
+    if folder.is_dir() and any(folder.glob("part-*.parquet")):  # one column, not the table
+        counts = pd.read_parquet(folder, columns=["status"])["status"].value_counts().to_dict()
     # Timing adds up over the invocations of one sweep (a resumed sweep keeps its start).
     previous = {}
     if (out / "meta.json").is_file():
