@@ -26,10 +26,9 @@ from iblf_jax.params import Params, Spec
 
 def contract(theta: jnp.ndarray, factor_list: tuple[jnp.ndarray, ...]) -> jnp.ndarray:
     """`theta . outer(factors)` without forming the outer product (eq. 7)."""
-    shape = tuple(f.shape[0] for f in factor_list)
-    acc = theta.reshape(shape)
-    for axis in reversed(range(len(factor_list))):  # contract the last input first
-        acc = jnp.sum(acc * factor_list[axis], axis=-1) if axis else jnp.sum(acc * factor_list[0])
+    acc = theta.reshape(tuple(f.shape[0] for f in factor_list))
+    for f in reversed(factor_list):  # contract the last input first
+        acc = jnp.tensordot(acc, f, axes=1)
     return acc
 
 
