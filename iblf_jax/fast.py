@@ -22,6 +22,7 @@ from iblf_jax import controller as ctl
 from iblf_jax import metrics as mt
 from iblf_jax.closed_loop import State, closed_loop, network_factors
 from iblf_jax.params import Params, Spec
+from iblf_jax.rbf import outer
 
 
 def contract(theta: jnp.ndarray, factor_list: tuple[jnp.ndarray, ...]) -> jnp.ndarray:
@@ -39,13 +40,11 @@ def gram(fa: tuple[jnp.ndarray, ...], fb: tuple[jnp.ndarray, ...]) -> jnp.ndarra
 
 def expand(theta, coeff_theta, coeffs, stage_factors) -> jnp.ndarray:
     """`A theta + sum_l B_l outer(factors_l)`: the one full write of a step."""
-    out = coeff_theta * theta
-    for b, fl in zip(coeffs, stage_factors, strict=True):
-        phi = fl[0]
-        for f in fl[1:]:
-            phi = (phi[:, None] * f[None, :]).reshape(-1)
-        out = out + b * phi
-    return out
+    first = jnp.stack([b * fl[0] for b, fl in zip(coeffs, stage_factors, strict=True)])
+    if len(stage_factors[0]) == 1:
+        return coeff_theta * theta + jnp.sum(first, axis=0)
+    rest = jnp.stack([outer(fl[1:]) for fl in stage_factors])
+    return coeff_theta * theta + jnp.tensordot(first, rest, axes=(0, 0)).reshape(-1)
 
 
 class _Net:
