@@ -97,18 +97,9 @@ class _Net:
         return total
 
 
-def _axpy_plain(y, dt, row, ks):
-    """`y + dt sum_j row_j k_j` for x, u, alpha_d (arrays), skipping zero coefficients."""
-    out = y
-    for a, k in zip(row, ks, strict=False):
-        if a != 0.0:
-            out = out + (dt * a) * k
-    return out
-
-
 def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
     """`integrate.rk4_step` with the weights in factored form; same returns and checks."""
-    from iblf_jax.integrate import RK4, _first_bad, _start_tol
+    from iblf_jax.integrate import RK4, _axpy, _first_bad, _start_tol
 
     tableau = tableau or RK4
     plant, dt = spec.plant, spec.dt
@@ -131,11 +122,11 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
     r1, out, _ = evaluate(t, y.x, y.u, y.alpha_d, start, None, _start_tol(spec))
     mode = out.sliding if frozen else None
     rates = [r1]
-    flags = mt.violations(y, p, plant, [jnp.isfinite(n.norm_sq0) for n in nets])
+    flags = mt.no_violations(plant)  # the start state passed as the last step's result
     for row, c in zip(tableau.a, tableau.c[1:], strict=True):
-        x = _axpy_plain(y.x, dt, row, [r.x for r in rates])
-        u = _axpy_plain(y.u, dt, row, [r.u for r in rates])
-        a_d = _axpy_plain(y.alpha_d, dt, row, [r.alpha_d for r in rates])
+        x = _axpy(y.x, dt, row, [r.x for r in rates])
+        u = _axpy(y.u, dt, row, [r.u for r in rates])
+        a_d = _axpy(y.alpha_d, dt, row, [r.alpha_d for r in rates])
         coeffs = [net.combine(row, dt) for net in nets]
         r, _, norm_sq = evaluate(t + c * dt, x, u, a_d, coeffs, mode, 0.0)
         stage = State(x, u, a_d, y.theta)
@@ -143,9 +134,9 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
             flags, mt.violations(stage, p, plant, [jnp.isfinite(n) for n in norm_sq])
         )
         rates.append(r)
-    x = _axpy_plain(y.x, dt, tableau.b, [r.x for r in rates])
-    u = _axpy_plain(y.u, dt, tableau.b, [r.u for r in rates])
-    a_d = _axpy_plain(y.alpha_d, dt, tableau.b, [r.alpha_d for r in rates])
+    x = _axpy(y.x, dt, tableau.b, [r.x for r in rates])
+    u = _axpy(y.u, dt, tableau.b, [r.u for r in rates])
+    a_d = _axpy(y.alpha_d, dt, tableau.b, [r.alpha_d for r in rates])
     theta, finite = [], []
     for net in nets:
         A, B = net.combine(tableau.b, dt)

@@ -78,7 +78,7 @@ def rk4_step(t, y: State, p: Params, spec: Spec, tableau: ButcherTableau = RK4):
     k1, out = vector_field(t, y, p, plant, tol=_start_tol(spec))
     mode = out.sliding if frozen else None
     ks = [k1]
-    flags = mt.violations(y, p, plant)
+    flags = mt.no_violations(plant)  # the start state passed as the last step's result
     for row, c in zip(tableau.a, tableau.c[1:], strict=True):
         y_stage = _axpy(y, dt, row, ks)
         flags = _first_bad(flags, mt.violations(y_stage, p, plant))
@@ -120,7 +120,10 @@ def _advance(carry: Carry, step, p: Params, spec: Spec, step_fn=rk4_step) -> Car
     status = Status(
         code=jnp.where(fails, code, carry.status.code),
         var=jnp.where(fails, var, carry.status.var),
-        t_fail=jnp.where(fails, t + jnp.asarray(spec.dt, dtype), carry.status.t_fail),
+        # (step + 1) dt, one rounding: the same in every path, however XLA fuses it
+        t_fail=jnp.where(
+            fails, (step + 1).astype(dtype) * jnp.asarray(spec.dt, dtype), carry.status.t_fail
+        ),
     )
     accept = alive & ~fails
     y = jax.tree.map(lambda new, old: jnp.where(accept, new, old), y_next, carry.y)

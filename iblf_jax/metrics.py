@@ -61,6 +61,12 @@ def violations(
     return crossed, nonfinite
 
 
+def no_violations(plant: Plant) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """All-clear `(crossed, nonfinite)` flags, shaped as `violations` returns them."""
+    n = plant.order
+    return jnp.zeros(2 * n + 1, bool), jnp.zeros(2 * n + 1 + len(plant.learned), bool)
+
+
 def classify(crossed: jnp.ndarray, nonfinite: jnp.ndarray, n: int):
     """Status code and `fail_var` index from the flags, first match wins (SPEC 3)."""
     groups = (

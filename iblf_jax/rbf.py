@@ -54,8 +54,8 @@ def raised_cosine(x: jnp.ndarray, centres, radius: float) -> jnp.ndarray:
     One cosine and one sine of `pi x / sigma` serve every centre, by the angle-difference
     identity `cos(a - b) = cos a cos b + sin a sin b` with `b = pi c / sigma` constant:
     exact up to rounding (absolute error a few ulp), and 2 transcendentals per input
-    instead of one per centre. `raised_cosine_direct` is the textbook form it is tested
-    against.
+    instead of one per centre (tests/test_rbf.py checks it against a per-neuron loop of
+    the textbook form).
     """
     c = np.asarray(centres, dtype=np.float64)
     angle = np.pi / radius
@@ -66,13 +66,6 @@ def raised_cosine(x: jnp.ndarray, centres, radius: float) -> jnp.ndarray:
     inside = jnp.abs(x - jnp.asarray(c, dtype=x.dtype)) <= radius
     # At the support edge the identity can round a hair past -1: clip to [0, 1].
     return jnp.where(inside, jnp.clip(0.5 + 0.5 * cos_u, 0.0, 1.0), 0.0)
-
-
-def raised_cosine_direct(x: jnp.ndarray, centres, radius: float) -> jnp.ndarray:
-    """Eq. (6) as printed: one cosine per centre (the reference for `raised_cosine`)."""
-    c = jnp.asarray(centres, dtype=x.dtype)
-    u = (x - c) / radius
-    return jnp.where(jnp.abs(u) <= 1.0, 0.5 + 0.5 * jnp.cos(jnp.pi * u), 0.0)
 
 
 def factors(net: RBFNetwork, x: jnp.ndarray) -> tuple[jnp.ndarray, ...]:
