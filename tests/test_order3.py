@@ -56,3 +56,19 @@ def test_order3_initial_error_breaks_it_and_batches(x1_0):
     assert single["status"] != "ok"
     assert rows["status"][0] == single["status"] and rows["status"][1] == "ok"
     assert rows["fail_var"][0] == single["fail_var"]
+
+
+def test_a_redefined_plant_is_not_served_a_stale_compile():
+    """Plants compare their f_i by identity, so the per-spec compile cache cannot hand a
+    redefined plant of the same name the rollout of the old one."""
+    import dataclasses
+
+    faster = dataclasses.replace(ORDER3, drift=lambda x, p: 2.0 * ORDER3.drift(x, p))
+    assert faster != ORDER3
+    spec_a = ib.Spec.from_times(ORDER3, 0.2, 1e-3, 0.1)
+    spec_b = ib.Spec.from_times(faster, 0.2, 1e-3, 0.1)
+    values = ib.default_params(ORDER3)
+    a = ib.compiled_simulate(spec_a)(ib.as_params(values, spec_a))
+    b = ib.compiled_simulate(spec_b)(ib.as_params(values, spec_b))
+    assert ib.compiled_simulate(spec_a) is not ib.compiled_simulate(spec_b)
+    assert float(a["u_abs_max"]) != float(b["u_abs_max"])

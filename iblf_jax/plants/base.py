@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import jax.numpy as jnp
 
@@ -31,8 +31,8 @@ class Plant:
 
     name: str
     order: int
-    drift: Drift = field(compare=False)
-    input_gain: InputGain = field(compare=False)
+    drift: Drift  # compared and hashed by identity: a redefined f_i is a new plant
+    input_gain: InputGain
     networks: tuple[RBFNetwork | None, ...]
     constants: tuple[tuple[str, float], ...]
     defaults: tuple[tuple[str, float], ...] = ()
@@ -52,9 +52,6 @@ class Plant:
                     f"plant {self.name!r}: network {i} approximates f_{i}(x_1..x_{i}) and "
                     f"needs {i} inputs, got {net.n_inputs}"
                 )
-
-    def __hash__(self) -> int:  # callables are compared by identity of the plant name
-        return hash((self.name, self.order, self.networks, self.constants))
 
     @property
     def learned(self) -> tuple[int, ...]:

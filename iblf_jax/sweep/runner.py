@@ -26,7 +26,7 @@ from iblf_jax.config import Config, to_toml
 from iblf_jax.files import write_atomic, write_text_atomic
 from iblf_jax.integrate import simulate
 from iblf_jax.params import Spec, param_names
-from iblf_jax.sweep.sampling import draw_samples, grid_size
+from iblf_jax.sweep.sampling import check_design, draw_samples
 
 SAMPLES_DIR = "samples"
 PART = "part-{:05d}.parquet"
@@ -38,9 +38,7 @@ TRACE_COUNT = 0
 def sample_count(cfg: Config) -> int:
     """Samples in a sweep: `sweep.samples`, or the grid size for method `grid`."""
     sw = cfg.sweep
-    if sw.method == "grid" and sw.samples is None:
-        return grid_size(dict(sw.vary))
-    return sw.samples
+    return check_design(dict(sw.vary), sw.method, sw.samples)
 
 
 def sample_table(cfg: Config) -> pd.DataFrame:
