@@ -21,6 +21,7 @@ number). The observed errors are well inside these.
 from __future__ import annotations
 
 import decimal
+import functools
 import itertools
 import math
 from decimal import Decimal
@@ -207,36 +208,73 @@ def test_rho_at_zero_is_eq14(k, a, dtype):
 @pytest.mark.parametrize(("k", "a"), BOUNDS_AND_A)
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 def test_rho_near_zero(k, a, sign, dtype):
-    """|z| from 1e-12 to 1e-3 of k (the series branch holds up to |z| ~ 1e-2 k)."""
+    """|z| from 1e-12 to 1e-3 of k (the series branch holds up to w = 1e-3, about
+    |z| = 5e-4 k at a = 0)."""
     rels = []
     for mag in [1e-12, 1e-8, 1e-6, 1e-5, 1e-4, 1e-3]:
         rels.append(_check(sign * mag * k, a, k, dtype))
     assert max(rels) < (1e-13 if dtype == "float64" else 1e-5)
 
 
-def _z_for_r(r: float, a: float, k: float) -> float:
-    """The z with `z k / (k^2 - a (a + z)) = r`: `z = r (k^2 - a^2) / (k + r a)`."""
-    return r * (k * k - a * a) / (k + r * a)
+def _z_for_w(w: float, a: float, k: float) -> float:
+    """The z of either sign with `w = 2 |z| k / G = |w|`, `G` the gap product of the side
+    `z` moves towards (`barrier.rho`): `G = (k - a - z)(k + a)` for `z > 0`,
+    `(k + a + z)(k - a)` for `z < 0`. Solving `|w| G = 2 |z| k` for z:
+    `z = w (k^2 - a^2) / (2k + w (k + a))` for `w > 0`, `w (k^2 - a^2) / (2k + |w| (k - a))`
+    for `w < 0` (the sign of `w` is the side)."""
+    side = k + a if w > 0 else k - a
+    return w * (k * k - a * a) / (2.0 * k + abs(w) * side)
+
+
+def _w_of(z: float, a: float, k: float) -> float:
+    """`w` as the code forms it (float64), to check which side of the threshold z is."""
+    x = a + z
+    gap = (k - x) * (k + a) if z >= 0 else (k + x) * (k - a)
+    return 2.0 * abs(z) * k / gap
+
+
+# Where `rho` hands over from the series of `log1p(w) / w` to the closed form (`barrier.py`,
+# `_SERIES_BELOW`), written out here so that moving it in the code fails the test below.
+SERIES_W = 1e-3
+
+
+@functools.cache
+def _fifth_derivative_of_log1p_over_w(w: float) -> float:
+    """d^5/dw^5 of the code's `log1p(w) / w` by autodiff, in float64. The series branch is
+    a polynomial of degree 4, so this is exactly 0 there; on the closed-form branch it is
+    not (about -20 near w = 0, whatever rounding does to it): it tells the branch apart."""
+    import jax
+
+    from iblf_jax.barrier import _log1p_over_w
+
+    d = _log1p_over_w
+    for _ in range(5):
+        d = jax.grad(d)
+    return float(d(jnp.asarray(w, "float64")))
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize(("k", "a"), BOUNDS_AND_A)
 def test_rho_either_side_of_series_threshold(k, a, dtype):
-    """Across `|r| = 1e-2`, where the series gives way to `atanh(r) / r`: both sides agree
-    with the quadrature, and rho does not jump there (its change across 2e-9 in r is
-    the slope times the step, to rounding)."""
+    """Across `w = 1e-3`, where the series of `log1p(w)/w` gives way to the closed form:
+    both sides agree with the quadrature, for z of either sign; in float64, the branch
+    taken changes exactly there (the series below, the closed form above) and rho does
+    not jump (its change across `2e-9` in w is the slope times the step, to rounding)."""
     rels = []
-    for r in [0.9e-2, 0.999e-2, 1e-2 * (1 - 1e-7), 1e-2, 1e-2 * (1 + 1e-7), 1.001e-2, 1.1e-2]:
+    for w in [0.9e-3, 0.999e-3, 1e-3 * (1 - 1e-7), 1e-3, 1e-3 * (1 + 1e-7), 1.001e-3, 1.1e-3]:
         for sgn in (1.0, -1.0):
-            rels.append(_check(_z_for_r(sgn * r, a, k), a, k, dtype))
+            rels.append(_check(_z_for_w(sgn * w, a, k), a, k, dtype))
     assert max(rels) < (1e-13 if dtype == "float64" else 1e-5)
     if dtype == "float64":
-        z_lo, z_hi = _z_for_r(1e-2 * (1 - 1e-9), a, k), _z_for_r(1e-2 * (1 + 1e-9), a, k)
-        assert abs(z_lo * k / (k * k - a * (a + z_lo))) < 1e-2  # really either side
-        assert abs(z_hi * k / (k * k - a * (a + z_hi))) > 1e-2
-        lo, hi = _rho_np([z_lo, z_hi], a, k, "float64")
-        change = rho_quadrature(z_hi, a, k) - rho_quadrature(z_lo, a, k)
-        assert abs((hi - lo) - change) <= 16 * U64 * (1 + k / _gap(z_hi, a, k)) * abs(hi)
+        for sgn in (1.0, -1.0):
+            w_lo, w_hi = SERIES_W * (1 - 1e-9), SERIES_W * (1 + 1e-9)
+            z_lo, z_hi = _z_for_w(sgn * w_lo, a, k), _z_for_w(sgn * w_hi, a, k)
+            assert _w_of(z_lo, a, k) < SERIES_W < _w_of(z_hi, a, k)  # really either side
+            assert _fifth_derivative_of_log1p_over_w(w_lo) == 0.0  # series
+            assert _fifth_derivative_of_log1p_over_w(w_hi) != 0.0  # closed form
+            lo, hi = _rho_np([z_lo, z_hi], a, k, "float64")
+            change = rho_quadrature(z_hi, a, k) - rho_quadrature(z_lo, a, k)
+            assert abs((hi - lo) - change) <= 16 * U64 * (1 + k / _gap(z_hi, a, k)) * abs(hi)
 
 
 BULK = [
