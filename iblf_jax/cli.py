@@ -1,8 +1,14 @@
-"""The `iblf` command: a thin layer over the documented Python functions."""
+"""The `iblf` command: a thin layer over the documented Python functions.
+
+Every error a user can cause is one line on stderr and exit code 2; Ctrl-C at any moment
+exits with code 130 (the process ends without running interpreter shutdown, during which
+XLA's threads could crash it).
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 
@@ -17,6 +23,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", help="output folder (default results/NAME)")
     sim.add_argument("--set", dest="overrides", action="append", default=[],
                      metavar="NAME=VALUE", help="override a parameter or setting")  # fmt: skip
+    sim.add_argument("--overwrite", action="store_true", help="replace a previous run in DIR")
 
     sw = sub.add_parser("sweep", help="batched Monte-Carlo sweep to parquet and tables")
     sw.add_argument("config")
@@ -26,53 +33,85 @@ def _parser() -> argparse.ArgumentParser:
     mode = sw.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true", help="complete an interrupted sweep")
     mode.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
-    sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    sw.add_argument("--scheduler", metavar="ADDRESS",
+                    help="run the chunks on Dask: local:N (N worker processes) or a "
+                    "scheduler address such as tcp://HOST:8786")  # fmt: skip
+    sw.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress bar and no notes on re-run parts (the headline stays)",
+    )
 
     sm = sub.add_parser("summarize", help="worst-case tables of a (partial) sweep folder")
     sm.add_argument("dir")
 
     rp = sub.add_parser("reproduce", help="the paper's four runs, Figs. 1-13, claims.md")
     rp.add_argument("--out", default="results/reproduce")
+    rp.add_argument("--overwrite", action="store_true", help="replace a previous reproduce in DIR")
     return ap
 
 
+def _simulate(args) -> None:
+    from iblf_jax.config import load_config
+    from iblf_jax.run import simulate_config
+
+    cfg = load_config(args.config, args.overrides)
+    result = simulate_config(cfg, args.out, overwrite=args.overwrite)
+    m = result.metrics
+    print(f"{cfg.name}: status {m['status']}"
+          + (f" ({m['fail_var']} at t = {m['t_fail']:g} s)" if m["status"] != "ok" else "")
+          + f", max |z1| {m['z1_max']:.4g}, tail max |z1| {m['z1_tail_max']:.4g},"
+          f" smallest relative margin {m['margin_rel_min']:.3g}")  # fmt: skip
+    print(f"wrote {result.out}/trajectory.parquet, metrics.json and figures")
+
+
+def _sweep(args) -> None:
+    from iblf_jax.config import load_config, with_samples
+    from iblf_jax.sweep.runner import run_sweep
+    from iblf_jax.sweep.summary import summarize
+
+    cfg = load_config(args.config, args.overrides)
+    if args.samples is not None:
+        cfg = with_samples(cfg, args.samples)
+    out = run_sweep(cfg, args.out, resume=args.resume, overwrite=args.overwrite,
+                    quiet=args.quiet, scheduler=args.scheduler, report=False)  # fmt: skip
+    print(summarize(out, figures=True).headline)
+
+
+def _summarize(args) -> None:
+    from iblf_jax.sweep.summary import summarize
+
+    print(summarize(args.dir).headline)
+
+
+def _reproduce(args) -> None:
+    from iblf_jax.reproduce import reproduce
+
+    reproduce(args.out, overwrite=args.overwrite)
+
+
+COMMANDS = {"simulate": _simulate, "sweep": _sweep, "summarize": _summarize,
+            "reproduce": _reproduce}  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
     try:
-        if args.command == "simulate":
-            from iblf_jax.config import load_config
-            from iblf_jax.run import simulate_config
-
-            cfg = load_config(args.config, args.overrides)
-            result = simulate_config(cfg, args.out)
-            m = result.metrics
-            print(f"{cfg.name}: status {m['status']}"
-                  + (f" ({m['fail_var']} at t = {m['t_fail']:g} s)" if m["status"] != "ok" else "")
-                  + f", max |z1| {m['z1_max']:.4g}, tail max |z1| {m['z1_tail_max']:.4g},"
-                  f" smallest relative margin {m['margin_rel_min']:.3g}")  # fmt: skip
-            print(f"wrote {result.out}/trajectory.parquet, metrics.json and figures")
-        elif args.command == "sweep":
-            from iblf_jax.config import load_config, with_samples
-            from iblf_jax.sweep.runner import run_sweep
-
-            cfg = load_config(args.config, args.overrides)
-            if args.samples is not None:
-                cfg = with_samples(cfg, args.samples)
-            run_sweep(cfg, args.out, resume=args.resume, overwrite=args.overwrite,
-                      quiet=args.quiet)  # fmt: skip
-        elif args.command == "summarize":
-            from iblf_jax.sweep.summary import summarize
-
-            print(summarize(args.dir).markdown)
-        elif args.command == "reproduce":
-            from iblf_jax.reproduce import reproduce
-
-            reproduce(args.out)
-    except ValueError as err:
-        print(f"iblf {args.command}: error: {err}", file=sys.stderr)
-        return 2
+        args = _parser().parse_args(argv)
+        try:
+            COMMANDS[args.command](args)
+        except ValueError as err:
+            print(f"iblf {args.command}: error: {err}", file=sys.stderr)
+            return 2
+        except OSError as err:  # a filesystem error the checks could not foresee
+            where = f" ({err.filename})" if err.filename else ""
+            print(f"iblf {args.command}: error: {err.strerror or err}{where}", file=sys.stderr)
+            return 2
     except KeyboardInterrupt:
-        print(f"iblf {args.command}: interrupted", file=sys.stderr)
+        print("iblf: interrupted", file=sys.stderr)
+        if argv is None:  # the console script: end now, before XLA's threads are torn down
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
         return 130
     return 0
 

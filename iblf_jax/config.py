@@ -14,16 +14,19 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from iblf_jax.params import DTYPES, PROJECTIONS, Spec, default_params, param_names
+from iblf_jax.params import CONTROLLERS, DTYPES, PROJECTIONS, Spec, default_params, param_names
 from iblf_jax.plants import Plant, get_plant
+from iblf_jax.search.settings import Search, parse_search
 from iblf_jax.sweep.sampling import METHODS, Choice, Range, VarySpec, check_design, parse_vary
 
 _NAME = re.compile(r"[A-Za-z0-9_\-][A-Za-z0-9_.\-]*")
-TOP_KEYS = ("name", "plant", "params", "simulation", "sweep")
+TOP_KEYS = ("name", "plant", "params", "simulation", "sweep", "sensitivity", "execution", "search")
 STATIC_KEYS = (
     "plant", "dt", "t_final", "settle_time", "dtype", "projection", "record_dt",
-    "samples", "chunk_size", "method", "seed",
+    "samples", "chunk_size", "method", "seed", "audit", "audit_tol", "controller",
 )  # fmt: skip
+# Outputs of `iblf sensitivity` (each with its rule for failed samples in iblf_jax.sensitivity).
+SENSITIVITY_OUTPUTS = ("margin_rel_min", "z1_tail_max", "u_abs_max", "failed")
 
 
 @dataclass(frozen=True)
@@ -33,7 +36,10 @@ class Simulation:
     settle_time: float = 15.0
     dtype: str = "float64"
     projection: str = "frozen"
-    record_dt: float = 0.01  # simulate only
+    record_dt: float | None = None  # simulate only; None: max(0.01 s, dt)
+    audit: int = 32  # sweeps: samples re-run at dt / 2 in float64 (0: no audit)
+    audit_tol: float = 1e-3  # relative difference of margins and tail errors that flags
+    controller: str = "iblf"  # "iblf", "blf" or "quadratic" (docs/baselines.md)
 
 
 @dataclass(frozen=True)
@@ -46,6 +52,22 @@ class Sweep:
 
 
 @dataclass(frozen=True)
+class Sensitivity:
+    base: int = 256  # N, a power of two: the Saltelli design runs N (D + 2) samples
+    outputs: tuple[str, ...] = SENSITIVITY_OUTPUTS
+    resamples: int = 1000  # bootstrap resamples for the confidence intervals
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Execution:
+    """Where a sweep's chunks run: not part of the results, so never in `to_toml`."""
+
+    scheduler: str | None = None  # None: in this process; "local:N" or a Dask address
+    retries: int = 2  # re-tries of a chunk whose task raises (Dask only)
+
+
+@dataclass(frozen=True)
 class Config:
     """A resolved config: every parameter present, every setting validated."""
 
@@ -54,6 +76,9 @@ class Config:
     params: Mapping[str, float]
     simulation: Simulation = Simulation()
     sweep: Sweep | None = None
+    sensitivity: Sensitivity | None = None
+    execution: Execution = Execution()
+    search: Search | None = None  # `iblf search` (iblf_jax/search/settings.py)
 
     @property
     def plant_model(self) -> Plant:
@@ -63,8 +88,13 @@ class Config:
         s = self.simulation
         return Spec.from_times(
             self.plant_model, s.t_final, s.dt, s.settle_time,
-            projection=s.projection, dtype=s.dtype,
+            projection=s.projection, dtype=s.dtype, controller=s.controller,
         )  # fmt: skip
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        """The flat parameter names (result columns) of this config's plant and controller."""
+        return param_names(self.plant_model, self.simulation.controller)
 
     @property
     def record_every(self) -> int:
@@ -81,7 +111,7 @@ def _is_number(v: Any) -> bool:
 def _rule(name: str, plant: Plant) -> tuple[str, float] | None:
     """`(">", 0)` for a positive parameter, `(">=", 0)` for a non-negative one."""
     stem = name.rstrip("0123456789")
-    if stem in ("tau", "p", "c_theta", "kc") or name in ("uc", "b_hat"):
+    if stem in ("tau", "p", "c_theta", "kc", "kb") or name in ("uc", "b_hat"):
         return (">", 0.0)
     if stem == "k" or name in ("yd_freq", "d_freq"):
         return (">=", 0.0)
@@ -112,9 +142,17 @@ def _extremes(spec: VarySpec) -> list[float]:
 
 
 def _check_values(params: Mapping[str, float], vary: Mapping[str, VarySpec], plant) -> None:
+    # Every value that is simulated passes the same rules: the [params] values (what
+    # `iblf simulate` runs, varied or not) and every value a sweep may draw.
     for name, value in params.items():
-        if name not in vary:
-            _check_sign(f"params.{name}", name, value, plant)
+        _check_sign(f"params.{name}", name, value, plant)
+    for name, bound in _bounded_pairs(plant):
+        if not abs(params[name]) < params[bound]:
+            what = "the reference amplitude" if name == "yd_amp" else "the initial state"
+            raise ValueError(
+                f"params.{name} = {params[name]!r}: {what} must satisfy "
+                f"|{name}| < {bound} = {params[bound]:g}"
+            )
     for name, spec in vary.items():
         for v in _extremes(spec):
             _check_sign(f"sweep.vary.{name}", name, v, plant)
@@ -186,8 +224,15 @@ def _parse_simulation(table: Mapping) -> Simulation:
         projection=_choice(
             "simulation.projection", table.get("projection", d.projection), PROJECTIONS
         ),
-        record_dt=_number(
-            "simulation.record_dt", table.get("record_dt", d.record_dt), positive=True
+        record_dt=None
+        if table.get("record_dt") is None
+        else _number("simulation.record_dt", table["record_dt"], positive=True),
+        audit=_integer("simulation.audit", table.get("audit", d.audit), minimum=0),
+        audit_tol=_number(
+            "simulation.audit_tol", table.get("audit_tol", d.audit_tol), positive=True
+        ),
+        controller=_choice(
+            "simulation.controller", table.get("controller", d.controller), CONTROLLERS
         ),
     )
     if sim.settle_time > sim.t_final:
@@ -196,8 +241,14 @@ def _parse_simulation(table: Mapping) -> Simulation:
         )
     if sim.dt > sim.t_final:
         raise ValueError(f"simulation.dt = {sim.dt!r}: must be <= t_final = {sim.t_final!r}")
+    if sim.record_dt is None:
+        sim = replace(sim, record_dt=min(max(0.01, sim.dt), sim.t_final))
     if sim.record_dt < sim.dt:
         raise ValueError(f"simulation.record_dt = {sim.record_dt!r}: must be >= dt = {sim.dt!r}")
+    if sim.record_dt > sim.t_final:
+        raise ValueError(
+            f"simulation.record_dt = {sim.record_dt!r}: must be <= t_final = {sim.t_final!r}"
+        )
     n_steps = round(sim.t_final / sim.dt)
     if not math.isclose(n_steps * sim.dt, sim.t_final, rel_tol=1e-9):
         raise ValueError(
@@ -226,6 +277,43 @@ def _parse_sweep(table: Mapping, allowed: Sequence[str]) -> Sweep:
         raise ValueError(f"sweep.samples is required for method = {sweep.method!r}")
     check_design(dict(sweep.vary), sweep.method, sweep.samples)
     return sweep
+
+
+def _parse_sensitivity(table: Mapping) -> Sensitivity:
+    _known(table, tuple(Sensitivity.__dataclass_fields__), "sensitivity.")
+    d = Sensitivity()
+    base = _integer("sensitivity.base", table.get("base", d.base), minimum=2)
+    if base & (base - 1):
+        raise ValueError(f"sensitivity.base = {base!r}: must be a power of two (e.g. 256)")
+    outputs = table.get("outputs", list(d.outputs))
+    if not isinstance(outputs, list | tuple) or not outputs:
+        raise ValueError(
+            f"sensitivity.outputs = {outputs!r}: must be a non-empty list of "
+            + ", ".join(SENSITIVITY_OUTPUTS)
+        )
+    for out in outputs:
+        _choice("sensitivity.outputs", out, SENSITIVITY_OUTPUTS)
+    if len(set(outputs)) < len(outputs):
+        raise ValueError(f"sensitivity.outputs = {outputs!r}: names must not repeat")
+    return Sensitivity(
+        base=base,
+        outputs=tuple(outputs),
+        resamples=_integer(
+            "sensitivity.resamples", table.get("resamples", d.resamples), minimum=10
+        ),
+        seed=_integer("sensitivity.seed", table.get("seed", d.seed), minimum=0),
+    )
+
+
+def _parse_execution(table: Mapping) -> Execution:
+    _known(table, tuple(Execution.__dataclass_fields__), "execution.")
+    scheduler = table.get("scheduler")
+    if scheduler is not None and (not isinstance(scheduler, str) or not scheduler):
+        raise ValueError(
+            f"execution.scheduler = {scheduler!r}: must be \"local:N\" or a scheduler address"
+        )
+    retries = _integer("execution.retries", table.get("retries", 2), minimum=0)
+    return Execution(scheduler=scheduler, retries=retries)
 
 
 def parse_override(item: str) -> tuple[str, Any]:
@@ -258,8 +346,9 @@ def apply_overrides(raw: Mapping, overrides: Sequence[str]) -> dict:
             out[name] = value
         elif "." in name:
             table, key = name.split(".", 1)
-            if table not in ("simulation", "sweep", "params"):
-                raise ValueError(f"--set {name}: tables are simulation, sweep, params")
+            tables = ("simulation", "sweep", "params", "sensitivity", "execution", "search")
+            if table not in tables:
+                raise ValueError(f"--set {name}: tables are {', '.join(tables)}")
             out.setdefault(table, {})[key] = value
         else:
             out.setdefault("params", {})[name] = value
@@ -281,9 +370,13 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
     if not isinstance(raw["plant"], str):
         raise ValueError(f"plant = {raw['plant']!r}: must be a plant name (a string)")
     plant = get_plant(raw["plant"])
-    allowed = param_names(plant)
+    sim_table = _table(raw, "simulation")
+    controller = _choice(
+        "simulation.controller", sim_table.get("controller", "iblf"), CONTROLLERS
+    )  # first: it decides the parameter names
+    allowed = param_names(plant, controller)
     given = _table(raw, "params")
-    params = default_params(plant)
+    params = default_params(plant, controller)
     for key, value in given.items():
         if key in STATIC_KEYS:
             raise ValueError(
@@ -291,23 +384,41 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
             )
         if key not in allowed:
             raise ValueError(
-                f"params.{key} is not a parameter of plant {plant.name!r}; allowed: "
-                + ", ".join(allowed)
+                f"params.{key} is not a parameter of plant {plant.name!r}"
+                + (f" with controller {controller!r}" if controller != "iblf" else "")
+                + "; allowed: " + ", ".join(allowed)
             )
         params[key] = _number(f"params.{key}", value)
     simulation = _parse_simulation(_table(raw, "simulation"))
     sweep = _parse_sweep(_table(raw, "sweep"), allowed) if "sweep" in raw else None
     _check_values(params, sweep.vary if sweep else {}, plant)
-    return Config(name=name, plant=plant.name, params=params, simulation=simulation, sweep=sweep)
+    sens = _parse_sensitivity(_table(raw, "sensitivity")) if "sensitivity" in raw else None
+    execution = _parse_execution(_table(raw, "execution"))
+    search = None
+    if "search" in raw:
+        from iblf_jax.metrics import metric_names
+
+        search = parse_search(raw["search"], metric_names(plant))
+    return Config(name=name, plant=plant.name, params=params, simulation=simulation, sweep=sweep,
+                  sensitivity=sens, execution=execution, search=search)  # fmt: skip
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
     """Read a TOML config file and validate it (SPEC 5)."""
     path = Path(path)
-    if not path.is_file():
+    if path.is_dir():
+        raise ValueError(f"config file {str(path)!r} is a folder, not a TOML file")
+    if not path.exists():
         raise ValueError(f"config file {str(path)!r} does not exist")
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except OSError as err:
+        raise ValueError(f"config file {str(path)!r}: cannot read it ({err.strerror})") from None
+    except UnicodeDecodeError as err:
+        raise ValueError(
+            f"config file {str(path)!r}: not UTF-8 text (byte {err.object[err.start]:#04x} "
+            f"at offset {err.start})"
+        ) from None
     except tomllib.TOMLDecodeError as err:
         raise ValueError(f"{path}: not valid TOML: {err}") from None
     return parse_config(raw, overrides)
@@ -366,4 +477,8 @@ def to_toml(cfg: Config) -> str:
                 lines.append(f"{k} = {_toml_value(v)}")
         lines += ["", "[sweep.vary]"]
         lines += [f"{k} = {_vary_entry(v)}" for k, v in cfg.sweep.vary.items()]
+    if cfg.sensitivity is not None:
+        lines += ["", "[sensitivity]"]
+        lines += [f"{k} = {_toml_value(getattr(cfg.sensitivity, k))}"
+                  for k in Sensitivity.__dataclass_fields__]  # fmt: skip
     return "\n".join(lines) + "\n"

@@ -8,8 +8,8 @@ from pathlib import Path
 
 from iblf_jax import report
 from iblf_jax.config import Config, parse_config
-from iblf_jax.files import write_text_atomic
-from iblf_jax.run import simulate_config
+from iblf_jax.files import prepare_output, write_text_atomic
+from iblf_jax.run import OUTPUTS, simulate_config
 
 # The plants' defaults are the paper's values, so each run only names what differs.
 PAPER_RUNS = {
@@ -113,9 +113,14 @@ def claims_markdown(items: list[Claim], timings: dict[str, float]) -> str:
     return "\n".join(lines)
 
 
-def reproduce(out: str | Path = "results/reproduce", quiet: bool = False) -> Path:
-    """Run the paper's four simulations; write per-run outputs, Figs. 1-13, `claims.md`."""
-    out = Path(out)
+def reproduce(out: str | Path = "results/reproduce", quiet: bool = False, *,
+              overwrite: bool = False) -> Path:  # fmt: skip
+    """Run the paper's four simulations; write per-run outputs, Figs. 1-13, `claims.md`.
+
+    A non-empty `out` needs `overwrite`, which replaces only what `reproduce` writes.
+    """
+    outputs = ("claims.md", "figures/*.png", *(f"{run}/{p}" for run in PAPER_RUNS for p in OUTPUTS))
+    out = prepare_output(out, outputs, overwrite, "iblf reproduce")  # before any compute
     rows, trajs, cfgs, timings = {}, {}, {}, {}
     for run in PAPER_RUNS:
         cfg = paper_config(run)

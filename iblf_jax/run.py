@@ -14,7 +14,7 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config
-from iblf_jax.files import write_atomic, write_text_atomic
+from iblf_jax.files import prepare_output, write_atomic, write_text_atomic
 from iblf_jax.integrate import Record, compiled_simulate
 from iblf_jax.params import as_params
 
@@ -68,16 +68,25 @@ class RunResult:
     trajectory: pd.DataFrame  # the SPEC 6 trajectory table
 
 
-def simulate_config(cfg: Config, out: str | Path | None = None, figures: bool = True) -> RunResult:
+# What `iblf simulate` writes into its folder (and all that `--overwrite` may remove).
+OUTPUTS = ("trajectory.parquet", "metrics.json", "*.png")
+
+
+def simulate_config(
+    cfg: Config, out: str | Path | None = None, figures: bool = True, *, overwrite: bool = False
+) -> RunResult:
     """`iblf simulate`: write `trajectory.parquet`, `metrics.json` and PNG figures to `out`
-    (default `results/NAME`)."""
+    (default `results/NAME`).
+
+    A non-empty `out` needs `overwrite`, which replaces only the files a run writes.
+    """
     from iblf_jax import report
 
     out = Path(out) if out is not None else Path("results") / cfg.name
+    prepare_output(out, OUTPUTS, overwrite, "iblf simulate")  # before any compute
     start = time.perf_counter()
     row, traj = run_single(cfg)
     wall = time.perf_counter() - start
-    out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "trajectory.parquet", lambda f: traj.to_parquet(f, index=False))
     meta = {"name": cfg.name, "plant": cfg.plant, "dtype": cfg.simulation.dtype,
             "dt": cfg.simulation.dt, "t_final": cfg.simulation.t_final,

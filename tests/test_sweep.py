@@ -22,7 +22,8 @@ import pandas as pd
 import pytest
 from pandas.testing import assert_frame_equal
 
-import iblf_jax.sweep.runner as runner
+import iblf_jax.sweep.chunks as chunks
+import iblf_jax.sweep.store as store_mod
 from iblf_jax import cli, files
 from iblf_jax import metrics as mt
 from iblf_jax.config import load_config, parse_config
@@ -85,15 +86,15 @@ def is_png(path: Path) -> bool:
 
 def test_one_trace_per_spec_and_chunk_size(tmp_path):
     batched_rollout.cache_clear()
-    before = runner.TRACE_COUNT
+    before = chunks.TRACE_COUNT
     cfg = config(samples=14)  # 4 chunks, the last one padded
     sweep(cfg, tmp_path / "a")
     assert len(read_rows(tmp_path / "a")) == 14
-    assert runner.TRACE_COUNT - before == 1
+    assert chunks.TRACE_COUNT - before == 1
     # new values of the varied parameters, other varied names, new fixed values: no trace
     sweep(config(samples=14, seed=5), tmp_path / "b")
     sweep(config(GOOD, samples=10, params={"k2": 3.0, "d_amp": 0.1}), tmp_path / "c")
-    assert runner.TRACE_COUNT - before == 1
+    assert chunks.TRACE_COUNT - before == 1
     assert not read_rows(tmp_path / "a")["k1"].equals(read_rows(tmp_path / "b")["k1"])
 
 
@@ -212,7 +213,7 @@ def test_resumed_equals_uninterrupted(tmp_path, reference):
     sweep(cfg, out, resume=True)
     assert_frame_equal(read_rows(out), reference, check_exact=True)
     meta = json.loads((out / "meta.json").read_text())
-    assert meta["complete"] is True and meta["invocations"] == 3
+    assert meta["complete"] is True and len(meta["invocations"]) == 3
     assert sum(meta["status_counts"].values()) == 12
     # resuming a complete sweep runs nothing and changes nothing
     sweep(cfg, out, resume=True)
@@ -222,7 +223,7 @@ def test_resumed_equals_uninterrupted(tmp_path, reference):
 def test_crash_mid_chunk_leaves_whole_parts_and_resumes(tmp_path, reference, monkeypatch):
     cfg = config()
     out = tmp_path / "crash"
-    real = runner.run_chunk
+    real = chunks.run_chunk
     calls = []
 
     def flaky(*args, **kw):
@@ -231,10 +232,10 @@ def test_crash_mid_chunk_leaves_whole_parts_and_resumes(tmp_path, reference, mon
             raise KeyboardInterrupt
         return real(*args, **kw)
 
-    monkeypatch.setattr(runner, "run_chunk", flaky)
+    monkeypatch.setattr(chunks, "run_chunk", flaky)
     with pytest.raises(KeyboardInterrupt):
         sweep(cfg, out)
-    monkeypatch.setattr(runner, "run_chunk", real)
+    monkeypatch.setattr(chunks, "run_chunk", real)
     assert listing(out / "samples") == ["part-00000.parquet"]
     assert list(pd.read_parquet(out / "samples")["sample_id"]) == [0, 1, 2, 3]
     assert json.loads((out / "meta.json").read_text())["complete"] is False
@@ -248,7 +249,7 @@ def test_crash_mid_chunk_leaves_whole_parts_and_resumes(tmp_path, reference, mon
 def test_crash_while_writing_a_part_leaves_no_partial_file(tmp_path, reference, monkeypatch):
     cfg = config()
     out = tmp_path / "crash"
-    real = runner.write_atomic
+    real = store_mod.write_atomic
     calls = []
 
     def half_written(path, write):
@@ -262,10 +263,10 @@ def test_crash_while_writing_a_part_leaves_no_partial_file(tmp_path, reference, 
             return real(path, broken)
         return real(path, write)
 
-    monkeypatch.setattr(runner, "write_atomic", half_written)
+    monkeypatch.setattr(store_mod, "write_atomic", half_written)
     with pytest.raises(KeyboardInterrupt):
         sweep(cfg, out)
-    monkeypatch.setattr(runner, "write_atomic", real)
+    monkeypatch.setattr(store_mod, "write_atomic", real)
     assert listing(out / "samples") == ["part-00000.parquet"]
     assert len(pd.read_parquet(out / "samples")) == 4
     sweep(cfg, out, resume=True)
@@ -512,12 +513,16 @@ def test_smoke_sweep_through_the_command_line(tmp_path, monkeypatch, capsys):
     capsys.readouterr()
     # `iblf summarize` rewrites the tables; its figures (drawn above) are skipped to save time
     drawn = []
-    monkeypatch.setattr(figures, "sweep_figures", lambda rows, cfg, folder: drawn.append(folder))
+    monkeypatch.setattr(figures, "sweep_figures",
+                        lambda rows, bins, cfg, folder: drawn.append(folder) or [])  # fmt: skip
     (out / "summary.md").unlink()
     assert cli.main(["summarize", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "worst cases" in printed and "Partial" not in printed
-    assert (out / "summary.md").read_text() in printed
+    # a short headline: the status counts, the worst main metrics, where the summary is
+    assert f"{n} samples:" in printed and "feasible fraction" in printed
+    assert "worst margin_rel_min" in printed and str(out / "summary.md") in printed
+    assert len(printed.splitlines()) <= 8 and "Partial" not in printed
+    assert "worst cases" in (out / "summary.md").read_text()
     assert drawn == [out / "figures"]
     # a second run into the same folder is refused with exit code 2
     assert cli.main(["sweep", rel, "--out", str(out), "--quiet"]) == 2

@@ -112,18 +112,31 @@ def grid_heatmap(rows: pd.DataFrame, cfg: Config, a: str, b: str):
     return fig
 
 
-def sweep_figures(rows: pd.DataFrame, cfg: Config, out: Path) -> list[Path]:
-    """All sweep figures into `out`; returns their paths."""
-    from iblf_jax.sweep.summary import bins_table
+def _safe(problems: list[str], name: str, make) -> Path | None:
+    """Draw one figure; a figure with nothing to show is skipped and named, never fatal."""
+    try:
+        return make()
+    except Exception as err:  # matplotlib raises many kinds on degenerate data
+        plt.close("all")
+        problems.append(f"{name}: {type(err).__name__}: {str(err).splitlines()[0][:120]}")
+        return None
 
+
+def sweep_figures(rows: pd.DataFrame, bins: pd.DataFrame, cfg: Config, out: Path) -> list[str]:
+    """All sweep figures into `out`, from the rows and the summary's bin table.
+
+    Returns the problems of the figures that had to be skipped (empty when all were drawn).
+    """
     out = Path(out)
     varied = list(cfg.sweep.vary)
-    bins = bins_table(rows, cfg)
-    paths = [save(worst_vs_parameter(rows, bins, cfg, name), out / f"worst_vs_{name}.png")
-             for name in varied]  # fmt: skip
+    problems: list[str] = []
+    jobs = [(f"worst_vs_{name}.png", worst_vs_parameter, (rows, bins, cfg, name))
+            for name in varied]  # fmt: skip
     if len(varied) >= 2:
         a, b = varied[0], varied[1]
-        paths.append(save(scatter_pair(rows, cfg, a, b), out / f"scatter_{a}_{b}.png"))
+        jobs.append((f"scatter_{a}_{b}.png", scatter_pair, (rows, cfg, a, b)))
         if cfg.sweep.method == "grid" and len(varied) == 2:
-            paths.append(save(grid_heatmap(rows, cfg, a, b), out / f"heatmap_{a}_{b}.png"))
-    return paths
+            jobs.append((f"heatmap_{a}_{b}.png", grid_heatmap, (rows, cfg, a, b)))
+    for file, draw, args in jobs:
+        _safe(problems, file, lambda draw=draw, args=args, file=file: save(draw(*args), out / file))
+    return problems

@@ -1,20 +1,20 @@
-"""`iblf sweep`: config -> samples -> compiled chunks -> parquet parts (no numerics here).
+"""`iblf sweep`: config -> chunk tasks -> an executor -> verified parts (no numerics here).
 
-One `jax.vmap` of the single-sample rollout, jitted once per sweep for a fixed chunk size;
-the last chunk is padded and its padding never written. Each chunk becomes one parquet
-part, written to a temporary name and renamed, so an interrupted sweep leaves only whole
-parts behind and `--resume` runs just the missing ones.
+The run owns its result folder for its whole life (`Store.lock`), checks every part on
+disk against its plan and its config fingerprint (invalid parts are named and re-run),
+hands the missing chunks to an executor (`executors.py`: in-process or Dask) and keeps
+`meta.json` up to date, so an interrupted or killed sweep resumes without losing or
+duplicating rows. Nothing here holds the table of all samples: a chunk's samples are
+generated where it runs (`chunks.py`).
 """
 
 from __future__ import annotations
 
-import functools
-import json
-import math
+import os
 import platform
+import socket
+import sys
 import time
-from collections.abc import Callable
-from datetime import UTC, datetime
 from pathlib import Path
 
 import jax
@@ -23,132 +23,116 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config, to_toml
-from iblf_jax.files import write_atomic, write_text_atomic
-from iblf_jax.integrate import simulate
-from iblf_jax.params import Spec, param_names
-from iblf_jax.sweep.sampling import check_design, draw_samples
+from iblf_jax.params import param_names
+from iblf_jax.sweep.chunks import (
+    ChunkTask,
+    batch_sharding,
+    batched_rollout,
+    chunk_size,
+    plan,
+    run_chunk,
+    sample_count,
+    sample_table,
+)
+from iblf_jax.sweep.executors import LocalExecutor, make_executor, parse_scheduler
+from iblf_jax.sweep.sampling import design_bytes
+from iblf_jax.sweep.store import Store, fingerprint, new_invocation_id, now_iso
 
-SAMPLES_DIR = "samples"
-PART = "part-{:05d}.parquet"
+__all__ = [
+    "IncompleteSweep",
+    "batch_sharding",
+    "batched_rollout",
+    "read_rows",
+    "run_chunk",
+    "run_sweep",
+    "sample_count",
+    "sample_table",
+]
 
-# Incremented each time the batched rollout is traced: a test counts recompiles with it.
-TRACE_COUNT = 0
+
+class IncompleteSweep(ValueError):
+    """Some chunks failed on every try; the others were written and `--resume` retries."""
 
 
-def sample_count(cfg: Config) -> int:
-    """Samples in a sweep: `sweep.samples`, or the grid size for method `grid`."""
+def read_rows(out: str | Path) -> pd.DataFrame:
+    """All rows written so far under `DIR/samples`, sorted by `sample_id`."""
+    return Store(out).read_rows()
+
+
+def _mem_available() -> int | None:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def host_bytes(cfg: Config) -> int:
+    """Host memory a sweep needs beyond the interpreter: the design a method must hold
+    whole (LHS only), one chunk's tables and buffers, and the per-part bookkeeping."""
+    n, size = sample_count(cfg), chunk_size(cfg)
+    columns = len(param_names(cfg.plant_model)) + len(mt.metric_names(cfg.plant_model)) + 4
+    parts = -(-n // size)
     sw = cfg.sweep
-    return check_design(dict(sw.vary), sw.method, sw.samples)
+    return (
+        design_bytes(dict(sw.vary), sw.method, sw.samples) + 16 * 8 * size * columns + 400 * parts
+    )
 
 
-def sample_table(cfg: Config) -> pd.DataFrame:
-    """`sample_id` and every parameter (varied or not) for every sample, in order.
-
-    Deterministic: the same config always gives the same table, so a resumed sweep
-    regenerates exactly the samples of its missing parts.
-    """
-    if cfg.sweep is None:
-        raise ValueError("the config has no [sweep] table: nothing to sweep")
-    n = sample_count(cfg)
-    drawn = draw_samples(dict(cfg.sweep.vary), cfg.sweep.method, cfg.sweep.samples, cfg.sweep.seed)
-    cols = {"sample_id": np.arange(n, dtype=np.int64)}
-    for name in param_names(cfg.plant_model):
-        cols[name] = drawn[name] if name in drawn else np.full(n, cfg.params[name], np.float64)
-    return pd.DataFrame(cols)
+def check_size(cfg: Config) -> None:
+    """Refuse, before allocating anything, a sweep whose host-side tables cannot fit."""
+    need, have = host_bytes(cfg), _mem_available()
+    if have is not None and need > 0.8 * have:
+        raise ValueError(
+            f"sweep.samples = {sample_count(cfg)}: needs about {need / 2**30:.1f} GiB of host "
+            f"memory ({cfg.sweep.method} design, chunk_size {cfg.sweep.chunk_size}), "
+            f"{have / 2**30:.1f} GiB available; use fewer samples, a smaller chunk_size, "
+            "or method sobol/random (which never hold the whole design)"
+        )
 
 
-@functools.lru_cache(maxsize=16)
-def batched_rollout(spec: Spec, fast: bool = True) -> Callable:
-    """The jitted `vmap` of `simulate` over a chunk: a dict of `(chunk,)` arrays in.
-
-    `fast` selects the factored-weights RK4 step (`iblf_jax.fast`); `False` runs
-    the plain reference step, which the accuracy test compares it with.
-    """
-
-    def run(params):
-        global TRACE_COUNT
-        TRACE_COUNT += 1
-        return jax.vmap(lambda p: simulate(p, spec, fast))(params)
-
-    return jax.jit(run)
-
-
-def batch_sharding(size: int):
-    """Shard a batch of `size` across the local devices (every CPU core, or the GPUs).
-
-    Returns `(sharding, padded size)`: the size rounded up to a multiple of the devices.
-    """
-    devices = jax.local_devices()
-    mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
-    padded = -(-size // len(devices)) * len(devices)
-    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")), padded
-
-
-def run_chunk(spec: Spec, chunk: pd.DataFrame, size: int) -> pd.DataFrame:
-    """Run one chunk of samples padded to `size`; the rows of the real samples only.
-
-    The padding repeats the last sample (so it fails or not like a real one) and is
-    dropped before anything is returned.
-    """
-    names = param_names(spec.plant)
-    m = len(chunk)
-    if m > size:
-        raise ValueError(f"chunk of {m} rows exceeds chunk_size {size}")
-    sharding, size = batch_sharding(size)
-    pad = np.concatenate([np.arange(m), np.full(size - m, m - 1)])
-    dtype = spec.jnp_dtype
-    params = {n: np.asarray(chunk[n].to_numpy()[pad], dtype=dtype) for n in names}
-    params = jax.device_put(params, sharding)
-    cols = jax.device_get(batched_rollout(spec)(params))
-    decoded = mt.decode({k: np.asarray(v)[:m] for k, v in cols.items()}, spec.plant)
-    rows = chunk.reset_index(drop=True).copy()
-    for key in ("status", "t_fail", "fail_var", *mt.metric_names(spec.plant)):
-        rows[key] = decoded[key]
-    return rows
-
-
-def _part_path(out: Path, index: int) -> Path:
-    return out / SAMPLES_DIR / PART.format(index)
-
-
-def _done_parts(out: Path, n_parts: int, chunk: int, n: int) -> set[int]:
-    """Parts already on disk whose row count is what they must hold."""
-    import pyarrow.parquet as pq
-
-    done = set()
-    for i in range(n_parts):
-        path = _part_path(out, i)
-        if path.is_file():
-            expected = min(chunk, n - i * chunk)
-            if pq.ParquetFile(path).metadata.num_rows == expected:
-                done.add(i)
-    return done
-
-
-def _prepare_dir(cfg: Config, out: Path, resume: bool, overwrite: bool) -> None:
-    """Refuse to mix sweeps: a non-empty DIR needs `--resume` (same config) or `--overwrite`."""
-    text = to_toml(cfg)
-    existing = out / "config.toml"
-    nonempty = out.exists() and any(out.iterdir())
-    if resume:
-        if not existing.is_file():
-            raise ValueError(f"--resume: {out} holds no sweep (no config.toml); run without it")
-        old = existing.read_text()
-        if old != text:
-            diff = _config_diff(old, text)
+def _precheck(store: Store, resume: bool, overwrite: bool) -> None:
+    """The refusals `_prepare` would make, checked before the lock file is created, so a
+    refused sweep leaves nothing behind (`_prepare` repeats them under the lock)."""
+    if store.out.exists() and not store.out.is_dir():
+        raise ValueError(f"output folder {str(store.out)!r} is a file, not a folder")
+    if resume and not store.exists() and not (store.out / ".lock").exists():
+        raise ValueError(f"--resume: {store.out} holds no sweep (no config.toml); run without it")
+    if not resume and not overwrite and not store.is_empty():
+        if any(p.name != ".lock" for p in store.out.iterdir()):
             raise ValueError(
-                f"--resume: the config differs from the one in {existing}: {diff}. "
-                "Resume with the same config, or use --overwrite to start again"
+                f"{store.out} is not empty; use --resume to complete the sweep in it, "
+                "or --overwrite to replace it"
+            )
+
+
+def _prepare(store: Store, text: str, resume: bool, overwrite: bool) -> None:
+    """Refuse to mix sweeps: a non-empty DIR needs `--resume` (same config) or `--overwrite`."""
+    if resume:
+        if not store.exists():
+            raise ValueError(
+                f"--resume: {store.out} holds no sweep (no config.toml); run without it"
+            )
+        old = store.read_config_text()
+        if old != text:
+            raise ValueError(
+                f"--resume: the config differs from the one in {store.config_path}: "
+                f"{_config_diff(old, text)}. Resume with the same config, or use --overwrite "
+                "to start again"
             )
         return
-    if nonempty and not overwrite:
+    others = [p for p in store.out.iterdir() if p.name != ".lock"]
+    if others and not overwrite:
         raise ValueError(
-            f"{out} is not empty; use --resume to complete the sweep in it, "
+            f"{store.out} is not empty; use --resume to complete the sweep in it, "
             "or --overwrite to replace it"
         )
-    if nonempty and overwrite:
-        _clear(out)
-    write_text_atomic(existing, text)
+    if others:
+        store.clear()
+    store.write_config(text)
 
 
 def _config_diff(old: str, new: str) -> str:
@@ -157,24 +141,6 @@ def _config_diff(old: str, new: str) -> str:
     gone = [line for line in a if line not in b]
     added = [line for line in b if line not in a]
     return f"on disk {gone[:4]} vs now {added[:4]}"
-
-
-def _clear(out: Path) -> None:
-    """Remove what a sweep writes (and nothing else) from `out`."""
-    import shutil
-
-    files = ("config.toml", "meta.json", "summary.md", "summary.parquet", "summary_bins.parquet")
-    folders = (SAMPLES_DIR, "figures")
-    foreign = [p.name for p in out.iterdir() if p.name not in files + folders]
-    if foreign:  # checked before anything is deleted
-        raise ValueError(
-            f"--overwrite: {out} holds files a sweep did not write: {foreign[:5]}; "
-            "nothing was deleted"
-        )
-    for name in files:
-        (out / name).unlink(missing_ok=True)
-    for name in folders:
-        shutil.rmtree(out / name, ignore_errors=True)
 
 
 def _versions() -> dict:
@@ -196,21 +162,54 @@ def _versions() -> dict:
     }
 
 
-def read_rows(out: str | Path) -> pd.DataFrame:
-    """All rows written so far under `DIR/samples`, sorted by `sample_id`."""
-    folder = Path(out) / SAMPLES_DIR
-    if not folder.is_dir() or not any(folder.glob("part-*.parquet")):
-        raise ValueError(f"{out}: no result parts under {folder}")
-    return pd.read_parquet(folder).sort_values("sample_id").reset_index(drop=True)
-
-
 def _progress(total: int, initial: int, quiet: bool):
     if quiet:
         return None
     from tqdm import tqdm
 
     return tqdm(total=total, initial=initial, unit="sample", unit_scale=True, smoothing=0.1,
-                desc="sweep", dynamic_ncols=True)  # fmt: skip
+                desc="sweep", dynamic_ncols=True, file=sys.stderr)  # fmt: skip
+
+
+def _settle_killed(store: Store, meta: dict) -> None:
+    """Invocations recorded as running whose process is gone (we hold the lock now): mark
+    them killed and recover their samples and time from the proofs of the parts they wrote."""
+    records = None
+    for inv in meta.get("invocations", []):
+        if inv.get("state") != "running":
+            continue
+        records = records if records is not None else store.invocation_records()
+        rec = records.get(inv["id"], {"samples": 0, "compute_s": 0.0, "last": ""})
+        inv.update(state="killed", samples_run=rec["samples"], compute_s=rec["compute_s"],
+                   end_time=rec["last"] or inv["start_time"])  # fmt: skip
+        if rec["last"]:
+            from datetime import datetime
+
+            t0 = datetime.fromisoformat(inv["start_time"])
+            inv["wall_time_s"] = (datetime.fromisoformat(rec["last"]) - t0).total_seconds()
+        else:
+            inv["wall_time_s"] = 0.0
+
+
+def _meta(cfg: Config, store: Store, meta: dict, n: int, complete: bool, failed) -> dict:
+    spec = cfg.spec()
+    invs = meta.get("invocations", [])
+    wall = sum(i.get("wall_time_s", 0.0) for i in invs)
+    ran = sum(i.get("samples_run", 0) for i in invs)
+    meta.update({
+        "name": cfg.name, "plant": cfg.plant, "versions": _versions(),
+        "devices": [str(d) for d in jax.devices()], "backend": jax.default_backend(),
+        "dtype": spec.dtype, "dt": spec.dt, "t_final": spec.t_final, "n_steps": spec.n_steps,
+        "projection": spec.projection, "samples": n, "chunk_size": cfg.sweep.chunk_size,
+        "fingerprint": fingerprint(to_toml(cfg)), "complete": complete,
+        "start_time": invs[0]["start_time"] if invs else now_iso(), "end_time": now_iso(),
+        "wall_time_s": wall, "invocations": invs, "samples_run": ran,
+        "samples_per_second": ran / wall if wall > 0 and ran else None,
+        "failed_parts": [{"part": o.task.index, "samples": [o.task.start, o.task.stop - 1],
+                          "error": o.error} for o in failed],
+        "status_counts": store.status_counts(),
+    })  # fmt: skip
+    return meta
 
 
 def run_sweep(
@@ -222,90 +221,101 @@ def run_sweep(
     quiet: bool = False,
     max_parts: int | None = None,
     report: bool = True,
+    scheduler: str | None = None,
+    executor=None,
 ) -> Path:
     """`iblf sweep`: run every missing chunk of a sweep and write its results to `out`.
 
-    `out` defaults to `results/NAME`. `max_parts` stops after that many new parts (for
-    tests and for splitting long sweeps by hand); the folder is then resumable.
-    Returns the output folder.
+    `out` defaults to `results/NAME`. `scheduler` runs the chunks on Dask (`local:N` or
+    a scheduler address; `None` runs them in this process); `executor` passes one
+    directly. `max_parts` stops after that many new parts (for tests and for splitting
+    long sweeps by hand); the folder is then resumable. `quiet` hides the progress bar
+    and the notes about re-run parts. Raises `IncompleteSweep` (after writing every
+    other part and `meta.json`) when some chunks failed on every try. Returns the folder.
     """
     if cfg.sweep is None:
         raise ValueError("the config has no [sweep] table: nothing to sweep")
+    if resume and overwrite:
+        raise ValueError("--resume and --overwrite exclude each other")
     out = Path(out) if out is not None else Path("results") / cfg.name
-    spec = cfg.spec()
-    samples = sample_table(cfg)  # validates the [sweep] table before anything is written
-    n, chunk = len(samples), cfg.sweep.chunk_size
-    chunk = min(chunk, n)
-    n_parts = math.ceil(n / chunk)
-    _prepare_dir(cfg, out, resume, overwrite)
-    done = _done_parts(out, n_parts, chunk, n)
-    todo = [i for i in range(n_parts) if i not in done]
-    if max_parts is not None:
-        todo = todo[:max_parts]
+    n, size = sample_count(cfg), chunk_size(cfg)
+    check_size(cfg)
+    scheduler = scheduler or cfg.execution.scheduler
+    if scheduler is not None:
+        parse_scheduler(scheduler)  # a bad address fails before anything is written
+    text = to_toml(cfg)
+    fp = fingerprint(text)
+    store = Store(out)
+    _precheck(store, resume, overwrite)
+    with store.lock("run a sweep"):
+        _prepare(store, text, resume, overwrite)
+        parts = list(plan(cfg))
+        done = set()
+        for check in store.check_parts(parts, fp):
+            if check.problem is None:
+                done.add(check.index)
+                continue
+            if not quiet:
+                print(f"{check.path}: {check.problem}; running it again", file=sys.stderr)
+            store.remove_part(check.index)
+        inv = new_invocation_id()
+        todo = [p for p in parts if p[0] not in done]
+        if max_parts is not None:
+            todo = todo[:max_parts]
+        tasks = [ChunkTask(str(out), fp, i, a, b, size, inv) for i, a, b in todo]
 
-    started = datetime.now(UTC)
-    t0 = time.perf_counter()
-    bar = _progress(n, sum(min(chunk, n - i * chunk) for i in done), quiet)
-    ran = 0
-    interrupted = False
-    try:
-        for i in todo:
-            rows = run_chunk(spec, samples.iloc[i * chunk : (i + 1) * chunk], chunk)
-            write_atomic(_part_path(out, i), lambda f, rows=rows: rows.to_parquet(f, index=False))
-            ran += len(rows)
+        meta = store.read_meta()
+        _settle_killed(store, meta)
+        record = {"id": inv, "pid": os.getpid(), "host": socket.gethostname(),
+                  "executor": "local" if scheduler is None and executor is None else
+                  (scheduler or getattr(executor, "name", "custom")),
+                  "start_time": now_iso(), "state": "running", "samples_run": 0,
+                  "wall_time_s": 0.0}  # fmt: skip
+        meta.setdefault("invocations", []).append(record)
+        store.write_meta(_meta(cfg, store, meta, n, False, []))
+
+        t0 = time.perf_counter()
+        already = sum(b - a for i, a, b in parts if i in done)
+        bar = _progress(n, already, quiet)
+        failed, ran, state = [], 0, "interrupted"
+        own = executor is None
+        try:
+            executor = executor or make_executor(scheduler, cfg.execution.retries)
+            for outcome in executor.run(tasks):
+                if outcome.result is None:
+                    failed.append(outcome)
+                    if not quiet:
+                        print(f"{outcome.task.describe()} failed: {outcome.error}", file=sys.stderr)
+                    continue
+                ran += 0 if outcome.result.reused else outcome.result.rows
+                if bar is not None:
+                    bar.update(outcome.result.rows)
+            state = "incomplete" if failed else "finished"
+        finally:
             if bar is not None:
-                bar.update(len(rows))
-    except KeyboardInterrupt:
-        interrupted = True
-        raise
-    finally:
-        if bar is not None:
-            bar.close()
-        wall = time.perf_counter() - t0
-        complete = len(_done_parts(out, n_parts, chunk, n)) == n_parts
-        _write_meta(cfg, out, spec, started, wall, ran, n, complete)
-        if interrupted:
-            print(f"interrupted: {out} is resumable with `iblf sweep CONFIG --resume --out {out}`")
-    if complete and report:
-        from iblf_jax.sweep.summary import summarize
+                bar.close()
+            if own and executor is not None:
+                executor.close()
+            record.update(state=state, end_time=now_iso(), samples_run=ran,
+                          wall_time_s=time.perf_counter() - t0)  # fmt: skip
+            valid = {c.index for c in store.check_parts(parts, fp) if c.problem is None}
+            complete = len(valid) == len(parts)
+            store.write_meta(_meta(cfg, store, meta, n, complete, failed))
+            if state == "interrupted":
+                print(f"interrupted: {out} is resumable with "
+                      f"`iblf sweep CONFIG --resume --out {out}`", file=sys.stderr)  # fmt: skip
+        if failed:
+            names = ", ".join(f"{o.task.describe()}: {o.error}" for o in failed[:3])
+            raise IncompleteSweep(
+                f"{len(failed)} of {len(tasks)} chunks failed on every try ({names}"
+                f"{', ...' if len(failed) > 3 else ''}); the other parts are written and "
+                f"`iblf sweep CONFIG --resume --out {out}` retries the failed ones"
+            )
+        if complete and report:
+            from iblf_jax.sweep.summary import summarize
 
-        result = summarize(out, figures=True)
-        if not quiet:
-            print(result.markdown)
+            summarize(out, figures=True, store=store)
     return out
 
 
-def _write_meta(cfg, out: Path, spec: Spec, started, wall: float, ran: int, n: int, complete: bool):
-    counts = {}
-    folder = out / SAMPLES_DIR
-    if folder.is_dir() and any(folder.glob("part-*.parquet")):  # one column, not the table
-        counts = pd.read_parquet(folder, columns=["status"])["status"].value_counts().to_dict()
-    # Timing adds up over the invocations of one sweep (a resumed sweep keeps its start).
-    previous = {}
-    if (out / "meta.json").is_file():
-        previous = json.loads((out / "meta.json").read_text())
-    wall_total = previous.get("wall_time_s", 0.0) + wall
-    ran_total = previous.get("samples_run", 0) + ran
-    meta = {
-        "name": cfg.name,
-        "plant": cfg.plant,
-        "versions": _versions(),
-        "devices": [str(d) for d in jax.devices()],
-        "backend": jax.default_backend(),
-        "dtype": spec.dtype,
-        "dt": spec.dt,
-        "t_final": spec.t_final,
-        "n_steps": spec.n_steps,
-        "projection": spec.projection,
-        "samples": n,
-        "chunk_size": cfg.sweep.chunk_size,
-        "complete": complete,
-        "start_time": previous.get("start_time", started.isoformat()),
-        "end_time": datetime.now(UTC).isoformat(),
-        "wall_time_s": wall_total,
-        "invocations": previous.get("invocations", 0) + 1,
-        "samples_run": ran_total,
-        "samples_per_second": ran_total / wall_total if wall_total > 0 and ran_total else None,
-        "status_counts": {k: int(v) for k, v in counts.items()},
-    }
-    write_text_atomic(out / "meta.json", json.dumps(meta, indent=2))
+__all__ += ["LocalExecutor"]

@@ -17,6 +17,7 @@ arrays.
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 import warnings
@@ -33,6 +34,7 @@ __all__ = [
     "Range",
     "VarySpec",
     "check_design",
+    "draw_chunk",
     "draw_samples",
     "grid_size",
     "parse_vary",
@@ -352,3 +354,76 @@ def draw_samples(
     _reject_counts(method, vary)
     unit = _UNIT_CUBE[method](n, len(vary), seed)
     return {name: _map_column(spec, unit[:, j]) for j, (name, spec) in enumerate(vary.items())}
+
+
+# --------------------------------------------------------------------------- chunks
+
+
+def _random_rows(d: int, seed: int, start: int, stop: int) -> np.ndarray:
+    """Rows `start:stop` of `_unit_random(n, d, seed)`: PCG64 skipped ahead, no earlier rows.
+
+    `Generator.random` takes one 64-bit draw per double, row-major, so row `r` starts at
+    draw `r d`.
+    """
+    bits = np.random.PCG64(seed)
+    bits.advance(start * d)
+    return np.random.Generator(bits).random((stop - start, d))
+
+
+def _sobol_rows(d: int, seed: int, start: int, stop: int) -> np.ndarray:
+    """Rows `start:stop` of `_unit_sobol(n, d, seed)`: the sequence fast-forwarded."""
+    engine = qmc.Sobol(d, scramble=True, seed=seed)
+    if start:
+        engine.fast_forward(start)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*balance properties.*", category=UserWarning)
+        return engine.random(stop - start)
+
+
+@functools.lru_cache(maxsize=2)
+def _lhs_whole(n: int, d: int, seed: int) -> np.ndarray:
+    # A Latin hypercube's strata are permutations of all n rows: no row is known without
+    # the whole design. Held once per process (n d floats; the sweep's size guard counts it).
+    out = _unit_lhs(n, d, seed)
+    out.setflags(write=False)
+    return out
+
+
+def draw_chunk(
+    vary: dict[str, VarySpec], method: str, samples: int | None, seed: int, start: int, stop: int
+) -> dict[str, np.ndarray]:
+    """Rows `start:stop` of :func:`draw_samples`, equal to them bit for bit.
+
+    Memory and work are those of the chunk alone for ``"grid"`` (index arithmetic),
+    ``"random"`` (the generator skipped ahead) and ``"sobol"`` (the sequence
+    fast-forwarded); ``"lhs"`` builds its whole design once per process and slices it.
+    """
+    n = check_design(vary, method, samples)
+    if not 0 <= start <= stop <= n:
+        raise ValueError(f"rows {start}:{stop} outside a design of {n} samples")
+    if not vary:
+        return {}
+    names, specs = list(vary), list(vary.values())
+    if method == "grid":
+        axes = [_grid_axis(name, spec) for name, spec in vary.items()]
+        idx = np.unravel_index(np.arange(start, stop), [len(a) for a in axes])
+        return {name: a[i] for name, a, i in zip(names, axes, idx, strict=True)}
+    d = len(vary)
+    if method == "random":
+        unit = _random_rows(d, seed, start, stop)
+    elif method == "sobol":
+        unit = _sobol_rows(d, seed, start, stop)
+    else:
+        unit = _lhs_whole(n, d, seed)[start:stop]
+    return {
+        name: _map_column(spec, unit[:, j])
+        for j, (name, spec) in enumerate(zip(names, specs, strict=True))
+    }
+
+
+def design_bytes(vary: dict[str, VarySpec], method: str, samples: int | None) -> int:
+    """Host memory a design holds beyond one chunk (only ``"lhs"`` holds all its rows)."""
+    if method != "lhs" or not vary:
+        return 0
+    n = check_design(vary, method, samples)
+    return 3 * 8 * n * len(vary)  # the design, scipy's permutations and its jitter

@@ -1,23 +1,32 @@
 """Worst-case tables of a sweep folder: `DIR/summary.md`, `summary.parquet`, `summary_bins.parquet`.
 
-Works on a partly finished sweep: it reads whatever parts are on disk.
+Reads the store only (never the runner) and works on a partly finished sweep. Memory is
+bounded whatever the sample count: the tables are reduced part by part (`WorstCases`,
+`BinStats`: every column is a count, a minimum, a maximum or a tally, so reducing part
+by part gives exactly the table of all rows at once), and the figures plot at most
+`FIGURE_ROWS` samples (every k-th `sample_id` beyond that; the per-bin lines still come
+from all samples).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import sys
+from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from iblf_jax import metrics as mt
-from iblf_jax.config import Config, load_config
+from iblf_jax.config import Config, parse_config
 from iblf_jax.files import write_atomic, write_text_atomic
-from iblf_jax.sweep.runner import read_rows, sample_count
-from iblf_jax.sweep.sampling import Choice, Range
+from iblf_jax.sweep.sampling import Choice, Range, check_design
+from iblf_jax.sweep.store import Store, fingerprint
 
 N_BINS = 8
+FIGURE_ROWS = 50_000
+MAIN_METRICS = ("margin_rel_min", "z1_tail_max", "z1_tail_rms", "u_abs_max")
 
 
 @dataclass(frozen=True)
@@ -25,7 +34,8 @@ class Summary:
     markdown: str
     worst: pd.DataFrame  # one row per metric: its worst value and the sample behind it
     bins: pd.DataFrame  # per varied parameter and bin: counts, feasibility, worst values
-    rows: pd.DataFrame  # the sample rows read
+    rows: pd.DataFrame  # the sample rows the figures show (all of them up to FIGURE_ROWS)
+    headline: str = ""  # a few lines for the terminal
 
 
 def is_margin(metric: str) -> bool:
@@ -34,26 +44,50 @@ def is_margin(metric: str) -> bool:
     return metric.startswith("margin_")
 
 
-def worst_table(rows: pd.DataFrame, cfg: Config) -> pd.DataFrame:
-    """For every metric: the worst value, the sample that produced it and its parameters."""
-    ok = rows["status"] == "ok"
-    varied = list(cfg.sweep.vary)
-    out = []
-    for metric in mt.metric_names(cfg.plant_model):
-        pool = rows if is_margin(metric) else rows[ok]
-        values = pool[metric].dropna()
-        rec = {"metric": metric, "worst": np.nan, "over": "all" if is_margin(metric) else "ok"}
-        if len(values):
+# ---------------------------------------------------------------- reductions, part by part
+
+
+@dataclass
+class WorstCases:
+    """The worst value of every metric and the sample behind it, reduced part by part.
+
+    Ties keep the first sample in `sample_id` order (parts are added in that order).
+    """
+
+    metrics: tuple[str, ...]
+    varied: tuple[str, ...]
+    best: dict = field(default_factory=dict)  # metric -> (value, row dict)
+
+    def add(self, rows: pd.DataFrame) -> WorstCases:
+        ok = rows["status"] == "ok"
+        for metric in self.metrics:
+            pool = rows if is_margin(metric) else rows[ok]
+            values = pool[metric].dropna()
+            if not len(values):
+                continue
             idx = values.idxmin() if is_margin(metric) else values.idxmax()
-            best = rows.loc[idx]
-            rec.update(worst=float(best[metric]), sample_id=int(best["sample_id"]),
-                       status=best["status"], fail_var=best["fail_var"])  # fmt: skip
-            rec.update({p: float(best[p]) for p in varied})
-        out.append(rec)
-    return pd.DataFrame(out)
+            value = float(values[idx])
+            old = self.best.get(metric)
+            if old is None or (value < old[0] if is_margin(metric) else value > old[0]):
+                r = rows.loc[idx]
+                rec = {"sample_id": int(r["sample_id"]), "status": r["status"],
+                       "fail_var": r["fail_var"]}  # fmt: skip
+                rec.update({p: float(r[p]) for p in self.varied})
+                self.best[metric] = (value, rec)
+        return self
+
+    def table(self) -> pd.DataFrame:
+        out = []
+        for metric in self.metrics:
+            rec = {"metric": metric, "worst": np.nan, "over": "all" if is_margin(metric) else "ok"}
+            if metric in self.best:
+                value, row = self.best[metric]
+                rec.update(worst=value, **row)
+            out.append(rec)
+        return pd.DataFrame(out)
 
 
-def _edges(spec, values: pd.Series) -> np.ndarray | None:
+def _edges(spec) -> np.ndarray | None:
     if isinstance(spec, Choice) or (isinstance(spec, Range) and spec.count is not None):
         return None  # one bin per distinct value
     if spec.scale == "log":
@@ -61,28 +95,89 @@ def _edges(spec, values: pd.Series) -> np.ndarray | None:
     return np.linspace(spec.low, spec.high, N_BINS + 1)
 
 
+@dataclass
+class _Bin:
+    samples: int = 0
+    ok: int = 0
+    margin: float = np.nan
+    tail: float = np.nan
+    tail_rms: float = np.nan
+    fail_vars: Counter = field(default_factory=Counter)
+
+
+def _nanmin(a: float, b) -> float:
+    return float(np.fmin(a, b))
+
+
+def _nanmax(a: float, b) -> float:
+    return float(np.fmax(a, b))
+
+
+@dataclass
+class BinStats:
+    """Per varied parameter and bin: samples, ok fraction, worst margin (all samples),
+    worst tail errors (ok samples), the commonest first quantity to cross (failed samples;
+    ties go to the name first in sort order)."""
+
+    vary: dict
+    stats: dict = field(default_factory=dict)  # (name, key) -> _Bin, key: bin index or value
+
+    def add(self, rows: pd.DataFrame) -> BinStats:
+        ok = (rows["status"] == "ok").to_numpy()
+        for name, spec in self.vary.items():
+            edges = _edges(spec)
+            if edges is None:
+                keys = rows[name].to_numpy()
+            else:
+                keys = np.clip(np.searchsorted(edges, rows[name], side="right") - 1, 0, N_BINS - 1)
+            for key in np.unique(keys):
+                sel = keys == key
+                g, gok = rows[sel], rows[sel & ok]
+                b = self.stats.setdefault((name, key.item()), _Bin())
+                b.samples += int(sel.sum())
+                b.ok += int((sel & ok).sum())
+                b.margin = _nanmin(b.margin, g["margin_rel_min"].min())
+                b.tail = _nanmax(b.tail, gok["z1_tail_max"].max())
+                b.tail_rms = _nanmax(b.tail_rms, gok["z1_tail_rms"].max())
+                b.fail_vars.update(rows.loc[sel & ~ok, "fail_var"].tolist())
+        return self
+
+    def table(self) -> pd.DataFrame:
+        out = []
+        for name, spec in self.vary.items():
+            edges = _edges(spec)
+            if edges is None:
+                keys = sorted(k for (n, k) in self.stats if n == name)
+                bounds = [(k, k, k) for k in keys]
+            else:
+                bounds = [(b, edges[b], edges[b + 1]) for b in range(N_BINS)]
+            for key, low, high in bounds:
+                b = self.stats.get((name, key), _Bin())
+                first = ""
+                if b.fail_vars:
+                    top = max(b.fail_vars.values())
+                    first = min(k for k, v in b.fail_vars.items() if v == top)
+                out.append({
+                    "parameter": name, "bin_low": float(low), "bin_high": float(high),
+                    "samples": b.samples, "ok_fraction": b.ok / b.samples if b.samples else np.nan,
+                    "margin_rel_min": b.margin, "z1_tail_max": b.tail,
+                    "z1_tail_rms_max": b.tail_rms, "first_to_fail": first,
+                })  # fmt: skip
+        return pd.DataFrame(out)
+
+
+def worst_table(rows: pd.DataFrame, cfg: Config) -> pd.DataFrame:
+    """For every metric: the worst value, the sample that produced it and its parameters."""
+    metrics = tuple(mt.metric_names(cfg.plant_model))
+    return WorstCases(metrics, tuple(cfg.sweep.vary)).add(rows).table()
+
+
 def bins_table(rows: pd.DataFrame, cfg: Config) -> pd.DataFrame:
     """Per varied parameter and bin: where the controller breaks and how it tracks."""
-    out = []
-    for name, spec in cfg.sweep.vary.items():
-        edges = _edges(spec, rows[name])
-        if edges is None:
-            keys = rows[name]
-            groups = [(v, v, rows[keys == v]) for v in sorted(keys.unique())]
-        else:
-            which = np.clip(np.searchsorted(edges, rows[name], side="right") - 1, 0, N_BINS - 1)
-            groups = [(edges[b], edges[b + 1], rows[which == b]) for b in range(N_BINS)]
-        for low, high, g in groups:
-            ok = g[g["status"] == "ok"]
-            failed = g[g["status"] != "ok"]
-            out.append({
-                "parameter": name, "bin_low": float(low), "bin_high": float(high),
-                "samples": len(g), "ok_fraction": len(ok) / len(g) if len(g) else np.nan,
-                "margin_rel_min": g["margin_rel_min"].min(),
-                "z1_tail_max": ok["z1_tail_max"].max(), "z1_tail_rms_max": ok["z1_tail_rms"].max(),
-                "first_to_fail": failed["fail_var"].mode().iloc[0] if len(failed) else "",
-            })  # fmt: skip
-    return pd.DataFrame(out)
+    return BinStats(dict(cfg.sweep.vary)).add(rows).table()
+
+
+# ---------------------------------------------------------------- text
 
 
 def _fmt(v) -> str:
@@ -99,15 +194,22 @@ def _md_table(frame: pd.DataFrame) -> list[str]:
     return lines
 
 
-def markdown(rows: pd.DataFrame, cfg: Config, worst: pd.DataFrame, bins: pd.DataFrame) -> str:
-    total = sample_count(cfg)
-    counts = rows["status"].value_counts()
+def rerun_command(out: Path, row: pd.Series, varied) -> str:
+    """The `iblf simulate` command that re-runs one sample alone, as it works when printed."""
+    sets = " ".join(f"--set {p}={float(row[p])!r}" for p in varied)
+    sid = int(row["sample_id"])
+    return f"iblf simulate {out / 'config.toml'} --out {out / 'rerun' / f'sample-{sid}'} {sets}"
+
+
+def markdown(counts: dict, n_rows: int, cfg: Config, worst: pd.DataFrame, bins: pd.DataFrame,
+             out: Path = Path("DIR")) -> str:  # fmt: skip
+    total = check_design(dict(cfg.sweep.vary), cfg.sweep.method, cfg.sweep.samples)
     ok = int(counts.get("ok", 0))
     lines = [f"# Sweep `{cfg.name}`: worst cases", ""]
-    if len(rows) < total:
-        lines += [f"**Partial sweep: {len(rows)} of {total} samples on disk.**", ""]
+    if n_rows < total:
+        lines += [f"**Partial sweep: {n_rows} of {total} samples on disk.**", ""]
     lines += [
-        f"{len(rows)} samples, plant `{cfg.plant}`, method `{cfg.sweep.method}`, "
+        f"{n_rows} samples, plant `{cfg.plant}`, method `{cfg.sweep.method}`, "
         f"dt = {cfg.simulation.dt:g}, t_final = {cfg.simulation.t_final:g} s, "
         f"settle_time = {cfg.simulation.settle_time:g} s, {cfg.simulation.dtype}.",
         "",
@@ -116,44 +218,121 @@ def markdown(rows: pd.DataFrame, cfg: Config, worst: pd.DataFrame, bins: pd.Data
     ]
     for status in mt.STATUSES:
         c = int(counts.get(status, 0))
-        lines.append(f"| {status} | {c} | {c / len(rows):.3f} |")
-    lines += ["", f"Feasible (status ok) fraction: **{ok / len(rows):.3f}**.", ""]
-    failed = rows[rows["status"] != "ok"]
-    if len(failed):
-        fv = failed["fail_var"].value_counts()
+        lines.append(f"| {status} | {c} | {c / n_rows:.3f} |")
+    lines += ["", f"Feasible (status ok) fraction: **{ok / n_rows:.3f}**.", ""]
+    fails = counts.get("_fail_vars", {})
+    if fails:
         lines += ["First quantity to cross, among failed samples: "
-                  + ", ".join(f"`{k}` {v}" for k, v in fv.items()) + ".", ""]  # fmt: skip
+                  + ", ".join(f"`{k}` {v}" for k, v in sorted(fails.items(), key=lambda kv: -kv[1]))
+                  + ".", ""]  # fmt: skip
     lines += [
         "## Worst value of each metric",
         "",
         "Margins (`margin_*`, bound minus |value|) are worst at their minimum over all "
         "samples, up to the failure of a failed one; errors and efforts are worst at their "
-        "maximum over the samples that stayed `ok`. Re-run a row alone with "
-        "`iblf simulate DIR/config.toml --set NAME=VALUE ...` using its parameters.",
+        "maximum over the samples that stayed `ok`.",
         "",
     ]
     lines += _md_table(worst)
+    shown = worst.dropna(subset=["sample_id"]) if "sample_id" in worst else worst.iloc[:0]
+    if len(shown):
+        row = shown.iloc[0]
+        lines += ["", f"Re-run a row alone (here the worst `{row['metric']}`, sample "
+                  f"{int(row['sample_id'])}):", "", "```",
+                  rerun_command(out, row, cfg.sweep.vary), "```"]  # fmt: skip
     for name in cfg.sweep.vary:
         lines += ["", f"## By `{name}`", ""]
         lines += _md_table(bins[bins["parameter"] == name].drop(columns="parameter"))
     return "\n".join(lines) + "\n"
 
 
-def summarize(out: str | Path, figures: bool = True) -> Summary:
-    """Worst-case tables (and figures) of the sweep in `out`; works on a partial sweep."""
-    out = Path(out)
-    if not (out / "config.toml").is_file():
-        raise ValueError(f"{out}: not a sweep folder (no config.toml)")
-    cfg = load_config(out / "config.toml")
-    rows = read_rows(out)
-    worst = worst_table(rows, cfg)
-    bins = bins_table(rows, cfg)
-    text = markdown(rows, cfg, worst, bins)
-    write_text_atomic(out / "summary.md", text)
-    write_atomic(out / "summary.parquet", lambda f: worst.to_parquet(f, index=False))
-    write_atomic(out / "summary_bins.parquet", lambda f: bins.to_parquet(f, index=False))
-    if figures:
-        from iblf_jax.sweep.figures import sweep_figures
+def headline(counts: dict, n_rows: int, worst: pd.DataFrame, out: Path) -> str:
+    """The few lines a sweep prints when it ends: statuses, feasibility, worst cases."""
+    parts = ", ".join(f"{s} {int(counts.get(s, 0))}" for s in mt.STATUSES if counts.get(s))
+    ok = int(counts.get("ok", 0))
+    lines = [f"{n_rows} samples: {parts}; feasible fraction {ok / n_rows:.3f}"]
+    w = worst.set_index("metric")
+    for metric in MAIN_METRICS:
+        if metric in w.index and np.isfinite(w.loc[metric, "worst"]):
+            lines.append(
+                f"  worst {metric} = {w.loc[metric, 'worst']:.4g} "
+                f"(sample {int(w.loc[metric, 'sample_id'])}, over {w.loc[metric, 'over']})"
+            )
+    lines.append(f"full summary: {out / 'summary.md'}")
+    return "\n".join(lines)
 
-        sweep_figures(rows, cfg, out / "figures")
-    return Summary(text, worst, bins, rows)
+
+# ---------------------------------------------------------------- the folder
+
+
+def _verified(store: Store, cfg: Config, text: str) -> int:
+    """Refuse a folder whose parts do not prove their contents; returns the rows on disk."""
+    from iblf_jax.sweep.chunks import plan
+
+    checks = store.check_parts(list(plan(cfg)), fingerprint(text))
+    bad = [c for c in checks if c.problem]
+    if bad:
+        named = "; ".join(f"{c.path.name}: {c.problem}" for c in bad[:4])
+        raise ValueError(
+            f"{store.out}: {len(bad)} part(s) do not hold what they claim ({named}"
+            f"{'; ...' if len(bad) > 4 else ''}); `iblf sweep {store.config_path} --resume "
+            f"--out {store.out}` runs them again"
+        )
+    return sum(c.proof.rows for c in checks)
+
+
+def _figure_rows(store: Store, cfg: Config, n_rows: int) -> pd.DataFrame:
+    """The rows the figures plot: all, or every k-th sample_id beyond FIGURE_ROWS."""
+    step = max(1, -(-n_rows // FIGURE_ROWS))
+    cols = ["sample_id", "status", "fail_var", "margin_rel_min", "z1_tail_max", *cfg.sweep.vary]
+    frames = [p[p["sample_id"] % step == 0] for p in store.iter_parts(list(dict.fromkeys(cols)))]
+    return pd.concat(frames, ignore_index=True).sort_values("sample_id").reset_index(drop=True)
+
+
+def summarize(out: str | Path, figures: bool = True, store: Store | None = None) -> Summary:
+    """Worst-case tables (and figures) of the sweep in `out`; works on a partial sweep.
+
+    Takes the folder's owner lock while it writes (pass `store` when already holding it),
+    and refuses a folder with a part that does not prove its contents.
+    """
+    store = store or Store(out)
+    out = store.out
+    if not store.config_path.is_file():
+        raise ValueError(f"{out}: not a sweep folder (no config.toml)")
+    text = store.read_config_text()
+    try:
+        import tomllib
+
+        cfg = parse_config(tomllib.loads(text))
+    except (ValueError, UnicodeDecodeError) as err:
+        raise ValueError(f"{store.config_path}: {err}") from None
+    if cfg.sweep is None:
+        raise ValueError(f"{store.config_path}: no [sweep] table: not a sweep folder")
+    with store.lock("write its summary"):
+        n_rows = _verified(store, cfg, text)
+        if n_rows == 0:
+            raise ValueError(f"{out}: no result parts under {store.samples}")
+        metrics = tuple(mt.metric_names(cfg.plant_model))
+        worst_acc = WorstCases(metrics, tuple(cfg.sweep.vary))
+        bin_acc = BinStats(dict(cfg.sweep.vary))
+        counts: dict = {}
+        fails: Counter = Counter()
+        for part in store.iter_parts():
+            worst_acc.add(part)
+            bin_acc.add(part)
+            for k, v in part["status"].value_counts().items():
+                counts[k] = counts.get(k, 0) + int(v)
+            fails.update(part.loc[part["status"] != "ok", "fail_var"].tolist())
+        counts["_fail_vars"] = dict(fails)
+        worst, bins = worst_acc.table(), bin_acc.table()
+        text_md = markdown(counts, n_rows, cfg, worst, bins, out)
+        write_text_atomic(out / "summary.md", text_md)
+        write_atomic(out / "summary.parquet", lambda f: worst.to_parquet(f, index=False))
+        write_atomic(out / "summary_bins.parquet", lambda f: bins.to_parquet(f, index=False))
+        rows = _figure_rows(store, cfg, n_rows)
+        if figures:
+            from iblf_jax.sweep.figures import sweep_figures
+
+            for problem in sweep_figures(rows, bins, cfg, store.figures):
+                print(f"figure skipped: {problem}", file=sys.stderr)
+    return Summary(text_md, worst, bins, rows, headline(counts, n_rows, worst, out))

@@ -1,0 +1,203 @@
+"""What a chunk is, and how one is run: the task an executor hands to a worker.
+
+A chunk is plain data (`ChunkTask`: the result folder, the config fingerprint, the part
+index and its `sample_id` range): tiny, picklable, the same on every machine. A worker
+reads the config from the folder, checks its fingerprint, generates the chunk's samples
+from the design alone (`sampling.draw_chunk`: no table of all samples anywhere), builds
+(or reuses) its jitted rollout once per process, runs the chunk and writes its part
+through the store. It returns a few numbers, never rows.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import time
+import tomllib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import numpy as np
+import pandas as pd
+
+from iblf_jax import metrics as mt
+from iblf_jax.config import Config, parse_config
+from iblf_jax.integrate import simulate
+from iblf_jax.params import Spec, param_names
+from iblf_jax.sweep.sampling import check_design, draw_chunk
+from iblf_jax.sweep.store import PartProof, Store, fingerprint, now_iso
+
+# Incremented each time the batched rollout is traced: a test counts recompiles with it.
+TRACE_COUNT = 0
+
+
+def sample_count(cfg: Config) -> int:
+    """Samples in a sweep: `sweep.samples`, or the grid size for method `grid`."""
+    if cfg.sweep is None:
+        raise ValueError("the config has no [sweep] table: nothing to sweep")
+    sw = cfg.sweep
+    return check_design(dict(sw.vary), sw.method, sw.samples)
+
+
+def chunk_size(cfg: Config) -> int:
+    return min(cfg.sweep.chunk_size, sample_count(cfg))
+
+
+def plan(cfg: Config) -> Iterator[tuple[int, int, int]]:
+    """`(part index, first sample_id, one past the last)` of every chunk, lazily."""
+    n, size = sample_count(cfg), chunk_size(cfg)
+    for index in range(-(-n // size)):
+        yield index, index * size, min(n, (index + 1) * size)
+
+
+def chunk_table(cfg: Config, start: int, stop: int) -> pd.DataFrame:
+    """`sample_id` and every parameter (varied or not) for samples `start..stop-1`.
+
+    Deterministic and chunk-local: equal, row for row, to the same rows of the whole
+    design, so a resumed sweep or another worker regenerates exactly the same samples.
+    """
+    sw = cfg.sweep
+    drawn = draw_chunk(dict(sw.vary), sw.method, sw.samples, sw.seed, start, stop)
+    m = stop - start
+    cols = {"sample_id": np.arange(start, stop, dtype=np.int64)}
+    for name in param_names(cfg.plant_model):
+        cols[name] = drawn[name] if name in drawn else np.full(m, cfg.params[name], np.float64)
+    return pd.DataFrame(cols)
+
+
+def sample_table(cfg: Config) -> pd.DataFrame:
+    """Every sample of a sweep (all N rows: for small sweeps, tests and notebooks)."""
+    return chunk_table(cfg, 0, sample_count(cfg))
+
+
+@functools.lru_cache(maxsize=16)
+def batched_rollout(spec: Spec, fast: bool = True) -> Callable:
+    """The jitted `vmap` of `simulate` over a chunk: a dict of `(chunk,)` arrays in.
+
+    `fast` selects the factored-weights RK4 step (`iblf_jax.fast`); `False` runs
+    the plain reference step, which the accuracy test compares it with.
+    """
+
+    def run(params):
+        global TRACE_COUNT
+        TRACE_COUNT += 1
+        return jax.vmap(lambda p: simulate(p, spec, fast))(params)
+
+    return jax.jit(run)
+
+
+def batch_sharding(size: int, devices=None):
+    """Shard a batch of `size` across `devices` (default: every local device).
+
+    Returns `(sharding, padded size)`: the size rounded up to a multiple of the devices.
+    """
+    devices = list(devices) if devices is not None else jax.local_devices()
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
+    padded = -(-size // len(devices)) * len(devices)
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")), padded
+
+
+def run_chunk(spec: Spec, chunk: pd.DataFrame, size: int, devices=None) -> pd.DataFrame:
+    """Run one chunk of samples padded to `size`; the rows of the real samples only.
+
+    The padding repeats the last sample (so it fails or not like a real one) and is
+    dropped before anything is returned.
+    """
+    names = param_names(spec.plant)
+    m = len(chunk)
+    if m > size:
+        raise ValueError(f"chunk of {m} rows exceeds chunk_size {size}")
+    sharding, size = batch_sharding(size, devices)
+    pad = np.concatenate([np.arange(m), np.full(size - m, m - 1)])
+    dtype = spec.jnp_dtype
+    params = {n: np.asarray(chunk[n].to_numpy()[pad], dtype=dtype) for n in names}
+    params = jax.device_put(params, sharding)
+    cols = jax.device_get(batched_rollout(spec)(params))
+    decoded = mt.decode({k: np.asarray(v)[:m] for k, v in cols.items()}, spec.plant)
+    rows = chunk.reset_index(drop=True).copy()
+    for key in ("status", "t_fail", "fail_var", *mt.metric_names(spec.plant)):
+        rows[key] = decoded[key]
+    return rows
+
+
+# ---------------------------------------------------------------- the task
+
+
+@dataclass(frozen=True)
+class ChunkTask:
+    """One chunk to run: plain data, all a worker needs besides the shared folder."""
+
+    out: str  # the result folder (a path every worker sees)
+    fingerprint: str  # of the config in `out/config.toml`
+    index: int
+    start: int
+    stop: int
+    size: int  # the compiled batch size (the sweep's chunk size)
+    invocation: str = ""
+
+    @property
+    def key(self) -> str:
+        """A deterministic task key that names the part (Dask's task key)."""
+        return f"iblf-{self.fingerprint[:12]}-part-{self.index:05d}"
+
+    def describe(self) -> str:
+        return f"part {self.index} (samples {self.start}..{self.stop - 1})"
+
+
+@dataclass(frozen=True)
+class ChunkResult:
+    """What a task returns: a few numbers."""
+
+    index: int
+    rows: int
+    compute_s: float
+    reused: bool = False  # a valid part was already there (a re-run after a lost worker)
+
+
+@functools.lru_cache(maxsize=4)
+def _config_from_text(text: str) -> Config:
+    return parse_config(tomllib.loads(text))
+
+
+def _test_hooks(index: int) -> None:
+    """Fault injection for the test suite only (environment variables, unset otherwise)."""
+    if os.environ.get("IBLF_TEST_RAISE_AT_PART") == str(index):
+        raise RuntimeError(f"test hook: part {index} always raises")
+    if os.environ.get("IBLF_TEST_EXIT_AT_PART") == str(index):
+        marker = os.environ.get("IBLF_TEST_EXIT_MARKER", "")
+        try:  # exit once: the first worker to reach the part dies, its re-run succeeds
+            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except (FileExistsError, FileNotFoundError):
+            return
+        os.close(fd)
+        os._exit(17)
+    delay = os.environ.get("IBLF_TEST_DELAY_S")
+    if delay:
+        time.sleep(float(delay))
+
+
+def execute(task: ChunkTask, devices=None) -> ChunkResult:
+    """Run one chunk and write its part (on whichever process executes the task)."""
+    store = Store(task.out)
+    text = store.read_config_text()
+    if fingerprint(text) != task.fingerprint:
+        raise RuntimeError(f"{store.config_path} changed since the sweep started; not writing")
+    check = store.verify_part(task.index, task.start, task.stop, task.fingerprint)
+    if check.problem is None:  # written already, e.g. by a worker that died after writing
+        return ChunkResult(task.index, task.stop - task.start, 0.0, reused=True)
+    _test_hooks(task.index)
+    cfg = _config_from_text(text)
+    t0 = time.perf_counter()
+    rows = run_chunk(cfg.spec(), chunk_table(cfg, task.start, task.stop), task.size, devices)
+    compute = time.perf_counter() - t0
+    proof = PartProof(task.index, task.start, task.stop, task.fingerprint, task.invocation,
+                      compute, now_iso())  # fmt: skip
+    store.write_part(rows, proof)
+    return ChunkResult(task.index, len(rows), compute)
+
+
+def task_for(cfg_fp: str, out: Path, part: tuple[int, int, int], size: int, inv: str) -> ChunkTask:
+    index, start, stop = part
+    return ChunkTask(str(out), cfg_fp, index, start, stop, size, inv)

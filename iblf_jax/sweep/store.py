@@ -1,0 +1,382 @@
+"""Where a sweep's results live: the one module that touches a result folder.
+
+A result folder `DIR` holds
+
+    DIR/config.toml                 the resolved config (its SHA-256 is the fingerprint)
+    DIR/meta.json                   versions, devices, timing, invocations, status counts
+    DIR/.lock                       the owner lock (see `Store.lock`)
+    DIR/samples/part-NNNNN.parquet  one part per chunk
+    DIR/summary.md, summary.parquet, summary_bins.parquet, figures/
+
+Guarantees (the README's "What the tool guarantees about result folders"):
+
+- **One owner at a time.** A writer holds an exclusive `flock` on `DIR/.lock` for as
+  long as it writes; a second writer is refused with the owner's pid, host, command and
+  start time, read from the lock file. The kernel drops the lock when its process dies
+  (SIGKILL included), so a dead owner never blocks: a stale `.lock` file whose lock is
+  free is simply taken over.
+- **Every part proves what it holds.** A part's parquet metadata records its index, its
+  `sample_id` range, its row count and the fingerprint of the config that wrote it.
+  `verify_part` checks all of these and the `sample_id` column itself; a part that is
+  unreadable, truncated, copied under another name or written by another config is
+  invalid, is named, and is re-run by `--resume`.
+- **Nothing deleted that a sweep did not write**: `clear` removes only the files and
+  part names listed here, and refuses (before deleting anything) a folder holding
+  anything else.
+- Every file is written to a temporary name and renamed; permissions follow the umask.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import os
+import re
+import socket
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from iblf_jax.files import check_writable_dir, write_atomic, write_text_atomic
+
+SAMPLES_DIR = "samples"
+FIGURES_DIR = "figures"
+PART = "part-{:05d}.parquet"
+PART_RE = re.compile(r"part-(\d{5,})\.parquet")
+LOCK = ".lock"
+META_KEY = b"iblf"  # parquet schema metadata key of a part's proof
+FORMAT = 1
+TOP_FILES = ("config.toml", "meta.json", "summary.md", "summary.parquet", "summary_bins.parquet")
+TMP_RE = re.compile(r"\..+\.[A-Za-z0-9_]+\.tmp")  # `write_atomic`'s temporary names
+
+
+def fingerprint(config_text: str) -> str:
+    """The SHA-256 of a resolved config's TOML: which config wrote a part."""
+    return hashlib.sha256(config_text.encode()).hexdigest()
+
+
+class FolderBusy(ValueError):
+    """The result folder is owned by another live process."""
+
+
+@dataclass(frozen=True)
+class PartProof:
+    """What a part claims to hold, stored in its parquet metadata."""
+
+    index: int
+    start: int
+    stop: int
+    fingerprint: str
+    invocation: str = ""  # which run wrote it (meta.json's invocations)
+    compute_s: float = 0.0  # seconds its chunk took to run
+    written: str = ""  # ISO time of the write
+
+    @property
+    def rows(self) -> int:
+        return self.stop - self.start
+
+    def to_json(self) -> bytes:
+        d = {"format": FORMAT, "part": self.index, "start": self.start, "stop": self.stop,
+             "rows": self.rows, "fingerprint": self.fingerprint, "invocation": self.invocation,
+             "compute_s": self.compute_s, "written": self.written}  # fmt: skip
+        return json.dumps(d).encode()
+
+    @classmethod
+    def from_json(cls, raw: bytes) -> PartProof:
+        d = json.loads(raw)
+        if d.get("format") != FORMAT or d["rows"] != d["stop"] - d["start"]:
+            raise ValueError("unknown part format")
+        return cls(int(d["part"]), int(d["start"]), int(d["stop"]), str(d["fingerprint"]),
+                   str(d.get("invocation", "")), float(d.get("compute_s", 0.0)),
+                   str(d.get("written", "")))  # fmt: skip
+
+
+@dataclass(frozen=True)
+class PartCheck:
+    """The verdict on one part file: `None` problem means valid."""
+
+    index: int
+    path: Path
+    problem: str | None
+    proof: PartProof | None = None
+
+
+class Store:
+    """A result folder: paths, atomic writes, the owner lock, part proofs, `meta.json`."""
+
+    def __init__(self, out: str | Path):
+        self.out = Path(out)
+        self._lock_fd: int | None = None
+
+    # ------------------------------------------------------------ paths
+
+    @property
+    def config_path(self) -> Path:
+        return self.out / "config.toml"
+
+    @property
+    def meta_path(self) -> Path:
+        return self.out / "meta.json"
+
+    @property
+    def samples(self) -> Path:
+        return self.out / SAMPLES_DIR
+
+    @property
+    def figures(self) -> Path:
+        return self.out / FIGURES_DIR
+
+    def part_path(self, index: int) -> Path:
+        return self.samples / PART.format(index)
+
+    def exists(self) -> bool:
+        return self.config_path.is_file()
+
+    def is_empty(self) -> bool:
+        return not self.out.exists() or not any(self.out.iterdir())
+
+    # ------------------------------------------------------------ the owner lock
+
+    def owner(self) -> str:
+        """Who holds (or last held) the lock, from the lock file; '' when unknown."""
+        try:
+            info = json.loads((self.out / LOCK).read_text())
+        except (OSError, ValueError):
+            return ""
+        return (f"pid {info.get('pid')} on {info.get('host')} since {info.get('since')}"
+                f" ({info.get('command')})")  # fmt: skip
+
+    def acquire(self, what: str) -> None:
+        """Take the folder's owner lock or refuse, naming the live owner.
+
+        `what` says what the caller is about to do (for the message). Creates the folder.
+        """
+        if self._lock_fd is not None:
+            return
+        check_writable_dir(self.out)
+        path = self.out / LOCK
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            owner = self.owner() or "another process"
+            raise FolderBusy(
+                f"{self.out} is being written by {owner}; refusing to {what} until it ends "
+                "(one writer at a time)"
+            ) from None
+        info = {"pid": os.getpid(), "host": socket.gethostname(),
+                "since": datetime.now(UTC).isoformat(timespec="seconds"),
+                "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])[:300]}  # fmt: skip
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(info).encode(), 0)
+        self._lock_fd = fd
+        self._clean_temporaries()
+
+    def release(self) -> None:
+        if self._lock_fd is not None:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    @contextlib.contextmanager
+    def lock(self, what: str) -> Iterator[Store]:
+        """`with store.lock("run a sweep"):` the folder is ours inside the block."""
+        held = self._lock_fd is not None
+        self.acquire(what)
+        try:
+            yield self
+        finally:
+            if not held:
+                self.release()
+
+    def _clean_temporaries(self) -> None:
+        """Remove the temporary files of writes killed mid-way (we own the folder now)."""
+        for folder in (self.out, self.samples, self.figures):
+            if folder.is_dir():
+                for p in folder.iterdir():
+                    if p.is_file() and TMP_RE.fullmatch(p.name):
+                        p.unlink(missing_ok=True)
+
+    # ------------------------------------------------------------ clearing
+
+    def clear(self) -> None:
+        """Remove what a sweep writes, and nothing else; refuse before deleting anything."""
+        foreign = []
+        for p in self.out.iterdir():
+            if p.name in (*TOP_FILES, LOCK) or TMP_RE.fullmatch(p.name):
+                continue
+            if p.name == SAMPLES_DIR and p.is_dir():
+                foreign += [f"{SAMPLES_DIR}/{q.name}" for q in p.iterdir()
+                            if not (q.is_file() and (PART_RE.fullmatch(q.name)
+                                                     or TMP_RE.fullmatch(q.name)))]  # fmt: skip
+            elif p.name == FIGURES_DIR and p.is_dir():
+                foreign += [f"{FIGURES_DIR}/{q.name}" for q in p.iterdir()
+                            if not (q.is_file() and (q.suffix == ".png"
+                                                     or TMP_RE.fullmatch(q.name)))]  # fmt: skip
+            else:
+                foreign.append(p.name)
+        if foreign:
+            raise ValueError(
+                f"--overwrite: {self.out} holds files a sweep did not write: "
+                f"{sorted(foreign)[:5]}; nothing was deleted"
+            )
+        for name in TOP_FILES:
+            (self.out / name).unlink(missing_ok=True)
+        for folder in (self.samples, self.figures):
+            if folder.is_dir():
+                for q in folder.iterdir():
+                    q.unlink()
+                folder.rmdir()
+
+    # ------------------------------------------------------------ parts
+
+    def write_part(self, rows: pd.DataFrame, proof: PartProof) -> Path:
+        """Write a chunk's rows atomically, with its proof in the parquet metadata."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        if len(rows) != proof.rows or not np.array_equal(
+            rows["sample_id"].to_numpy(), np.arange(proof.start, proof.stop)
+        ):
+            raise RuntimeError(f"part {proof.index}: rows do not match {proof.start}..{proof.stop}")
+        table = pa.Table.from_pandas(rows, preserve_index=False)
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}),
+                                               META_KEY: proof.to_json()})  # fmt: skip
+        return write_atomic(self.part_path(proof.index), lambda f: pq.write_table(table, f))
+
+    def part_files(self) -> dict[int, Path]:
+        """Part index -> path of every `part-NNNNN.parquet` on disk (other names ignored)."""
+        if not self.samples.is_dir():
+            return {}
+        out = {}
+        for p in self.samples.iterdir():
+            m = PART_RE.fullmatch(p.name)
+            if m and p.is_file():
+                out[int(m.group(1))] = p
+        return dict(sorted(out.items()))
+
+    def verify_part(self, index: int, start: int, stop: int, fp: str) -> PartCheck:
+        """Is `part-{index}` the part it claims to be, for this plan and this config?"""
+        import pyarrow.parquet as pq
+
+        path = self.part_path(index)
+        try:
+            pf = pq.ParquetFile(path)
+            raw = (pf.schema_arrow.metadata or {}).get(META_KEY)
+            if raw is None:
+                return PartCheck(index, path, "no proof of its contents in its metadata")
+            proof = PartProof.from_json(raw)
+            if proof.fingerprint != fp:
+                return PartCheck(index, path, "written by a different config", proof)
+            if (proof.index, proof.start, proof.stop) != (index, start, stop):
+                return PartCheck(index, path, f"claims part {proof.index}, samples "
+                                 f"{proof.start}..{proof.stop - 1}; expected samples "
+                                 f"{start}..{stop - 1}", proof)  # fmt: skip
+            if pf.metadata.num_rows != stop - start:
+                return PartCheck(index, path, f"{pf.metadata.num_rows} rows, expected "
+                                 f"{stop - start}", proof)  # fmt: skip
+            ids = pf.read(columns=["sample_id"]).column(0).to_numpy()
+            if not np.array_equal(ids, np.arange(start, stop)):
+                return PartCheck(index, path, f"its sample_ids are not {start}..{stop - 1}", proof)
+        except (OSError, ValueError, KeyError, TypeError) as err:  # pyarrow's errors included
+            first = str(err).splitlines()[0] if str(err) else type(err).__name__
+            return PartCheck(index, path, f"unreadable ({first[:120]})")
+        return PartCheck(index, path, None, proof)
+
+    def check_parts(self, plan: Sequence[tuple[int, int, int]], fp: str) -> list[PartCheck]:
+        """Verify every part file on disk against `plan` (index, start, stop).
+
+        A part file whose index is outside the plan is invalid too.
+        """
+        planned = {i: (a, b) for i, a, b in plan}
+        checks = []
+        for index, path in self.part_files().items():
+            if index not in planned:
+                checks.append(PartCheck(index, path, "not a part of this sweep's plan"))
+            else:
+                checks.append(self.verify_part(index, *planned[index], fp))
+        return checks
+
+    def remove_part(self, index: int) -> None:
+        self.part_path(index).unlink(missing_ok=True)
+
+    def iter_parts(self, columns: Sequence[str] | None = None) -> Iterator[pd.DataFrame]:
+        """The rows of each part on disk, in part order (bounded memory: one part at a time)."""
+        import pyarrow.parquet as pq
+
+        for path in self.part_files().values():
+            yield pq.read_table(path, columns=list(columns) if columns else None).to_pandas()
+
+    def read_rows(self, columns: Sequence[str] | None = None) -> pd.DataFrame:
+        """All rows on disk (or just `columns`), sorted by `sample_id`."""
+        frames = list(self.iter_parts(columns))
+        if not frames:
+            raise ValueError(f"{self.out}: no result parts under {self.samples}")
+        rows = pd.concat(frames, ignore_index=True)
+        if "sample_id" in rows:
+            rows = rows.sort_values("sample_id", kind="stable").reset_index(drop=True)
+        return rows
+
+    # ------------------------------------------------------------ config and meta
+
+    def read_config_text(self) -> str:
+        try:
+            return self.config_path.read_text()
+        except OSError as err:
+            raise ValueError(f"{self.config_path}: cannot read ({err.strerror})") from None
+
+    def write_config(self, text: str) -> None:
+        write_text_atomic(self.config_path, text)
+
+    def read_meta(self) -> dict:
+        try:
+            return json.loads(self.meta_path.read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def write_meta(self, meta: dict) -> None:
+        write_text_atomic(self.meta_path, json.dumps(meta, indent=2))
+
+    def status_counts(self) -> dict[str, int]:
+        """Status counts over the parts on disk, one column read at a time."""
+        counts: dict[str, int] = {}
+        for part in self.iter_parts(["status"]):
+            for k, v in part["status"].value_counts().items():
+                counts[k] = counts.get(k, 0) + int(v)
+        return counts
+
+    def invocation_records(self) -> dict[str, dict]:
+        """Per invocation id: the samples, compute seconds and last write time of its parts."""
+        import pyarrow.parquet as pq
+
+        out: dict[str, dict] = {}
+        for path in self.part_files().values():
+            try:
+                raw = (pq.read_schema(path).metadata or {}).get(META_KEY)
+                proof = PartProof.from_json(raw) if raw else None
+            except (OSError, ValueError, KeyError, TypeError):
+                proof = None
+            if proof is None or not proof.invocation:
+                continue
+            rec = out.setdefault(proof.invocation, {"samples": 0, "compute_s": 0.0, "last": ""})
+            rec["samples"] += proof.rows
+            rec["compute_s"] += proof.compute_s
+            rec["last"] = max(rec["last"], proof.written)
+        return out
+
+
+def now_iso() -> str:
+    return datetime.now(UTC).isoformat()
+
+
+def new_invocation_id() -> str:
+    return f"{os.getpid()}-{time.time_ns()}"
