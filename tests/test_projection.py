@@ -84,7 +84,7 @@ SLICES = (slice(5, 5 + SIZES[0]), slice(5 + SIZES[0], 5 + SIZES[0] + SIZES[1]))
 
 
 def controller(t, y, P, init: bool = False):
-    """Case 1 (n = 2, b = 1), SPEC 1; state `[x1, x2, u, a1d, a2d, theta1, theta2]`.
+    """Case 1 (n = 2, b = 1), docs/design.md 1.4-1.6; state `[x1, x2, u, a1d, a2d, theta1, theta2]`.
     Returns the unprojected weight rates and everything the metrics need. `init`: each
     filter at its target (the given `a1d`, `a2d` are ignored)."""
     x1, x2, u, a1d, a2d = y[:5]
@@ -178,7 +178,8 @@ def rk4_rollout(P, dt: float, n_steps: int, projection: str):
 
 
 def metrics_of(ys, P, dt: float, settle_time: float) -> dict[str, float]:
-    """SPEC 4 metrics from every step end of a run that stayed ok (t = 0 included)."""
+    """The metrics (docs/design.md 4) from every step end of a run that stayed ok,
+    `t = 0` included."""
     t = np.arange(len(ys)) * dt
     tail = t >= settle_time - 1e-9
     cs = [controller(ti, yi, P) for ti, yi in zip(t, ys, strict=True)]

@@ -1,4 +1,4 @@
-"""Status priority within one state (SPEC 3): state, then input, then infeasible, then
+"""Status priority within one state (docs/design.md 3.3): state, then input, then infeasible, then
 non-finite; `fail_var` is the first flagged quantity of the winning group.
 
 Ground truth: a plain-Python statement of the rule (`expected_status`), applied to every
@@ -24,13 +24,13 @@ PRIORITY = ("state_violation", "input_violation", "infeasible", "nonfinite")
 
 def flag_names(n: int, learned: tuple[int, ...]) -> tuple[list[str], list[str]]:
     """Names of the `crossed` flags (x_i, u, alpha_{i,d}) and of the `nonfinite` flags
-    (the same, then one per network), as SPEC 3-4 name the quantities."""
+    (the same, then one per network), as `fail_var` names the quantities."""
     bounded = [f"x{i}" for i in range(1, n + 1)] + ["u"] + [f"alpha{i}d" for i in range(1, n + 1)]
     return bounded, bounded + [f"theta{i}" for i in learned]
 
 
 def expected_status(crossed, nonfinite, n: int, learned) -> tuple[str, str]:
-    """SPEC 3 as a rule: the first status whose condition holds, and its first quantity."""
+    """The priority as a rule: the first status whose condition holds, and its first quantity."""
     bounded, all_names = flag_names(n, learned)
     groups = {
         "state_violation": [bounded[i] for i in range(n) if crossed[i]],
@@ -120,7 +120,7 @@ def _rho(z, a, k):
 
 
 def alpha1_at_start(P) -> float:
-    """`alpha_1(0)` of Case 1 (theta = 0, `yd(0) = 0`), SPEC 1, in numpy."""
+    """`alpha_1(0)` of Case 1 (theta = 0, `yd(0) = 0`), docs/design.md 1.4, in numpy."""
     x1, kc1 = P["x1_0"], P["kc1"]
     beta1 = kc1**2 / (kc1**2 - x1**2)
     yd_dot = P["yd_amp"] * P["yd_freq"]
