@@ -130,7 +130,7 @@ def _check(z, a, k, dtype, c=64.0):
     """`rho` at dtype against quadrature at the same (rounded) inputs; returns rel. err.
 
     Bound `c u (1 + k / gap + 1 / (1 - |r|))`: the problem's own conditioning, plus the
-    amplification of the rounding of `r` by `atanh` that the SPEC closed form adds (the
+    amplification of the rounding of `r` by `atanh` that the `atanh(r) / r` closed form adds (the
     two are of the same size except when `|a|` and `|a + z|` approach `k` on opposite
     sides; see `test_rho_opposite_edges`).
     """
