@@ -1,0 +1,265 @@
+"""Step-size audit of a sweep: re-run a few samples at `dt / 2` in float64 and compare.
+
+A fixed-step RK4 sweep carries a discretisation error nobody sees. The audit re-runs
+`simulation.audit` samples of a finished sweep (the worst samples of the main metrics,
+then a seeded random draw of the others) with the same rollout at half the step in
+float64, and reports, per metric, the largest absolute and relative difference from the
+sweep's rows, and the fraction of samples whose `status` or `fail_var` changed. The sweep
+is flagged when a margin or the tail tracking error `z1_tail_max` moves by more than
+`simulation.audit_tol` (relative), or when any status changes. Tables in, a small record
+out; no files here.
+
+Relative differences: a margin (`margin_x{i}`, `margin_u`, `margin_alpha{i}d`) is
+measured against its bound (`kc_i`, `uc`, `kc_{i+1}` or `uc` for `alpha_{n,d}`), the
+relative margin `margin_rel_min` as it is, every other metric against its own value.
+Metrics are compared over the samples that stay `ok` in both runs: a failed sample's
+metrics end at its failure, whose step moves with `dt`; for samples that fail in both,
+the shift of `t_fail` is reported instead.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from iblf_jax import metrics as mt
+from iblf_jax.config import Config
+from iblf_jax.params import Spec
+
+TINY = 1e-12  # floor of a metric's own scale (a zero tail error)
+
+
+@dataclass(frozen=True)
+class MetricDiff:
+    metric: str
+    max_abs: float | None  # None: no sample stayed ok in both runs
+    max_rel: float | None
+    sample_id: int | None  # the sample with the largest relative difference
+    checked: bool  # margins and tail errors count for the flag
+
+
+@dataclass(frozen=True)
+class Audit:
+    samples: int
+    dt: float
+    dtype: str
+    dt_ref: float
+    dtype_ref: str
+    tol: float
+    sample_ids: tuple[int, ...]
+    metrics: tuple[MetricDiff, ...]
+    status_changed: float  # fraction of the audited samples
+    fail_var_changed: float
+    t_fail_max_shift: float | None  # over samples that fail in both runs
+    changed_ids: tuple[int, ...]  # status or fail_var changed
+    flagged_ids: tuple[int, ...]  # a checked metric beyond tol, or a status change
+    flagged: bool
+    wall_time_s: float
+    worst: dict = field(default_factory=dict)  # metric -> sample_id of the worst rows picked
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @property
+    def largest(self) -> MetricDiff | None:
+        """The checked metric with the largest relative difference."""
+        checked = [m for m in self.metrics if m.checked and m.max_rel is not None]
+        return max(checked, key=lambda m: m.max_rel) if checked else None
+
+
+def checked_metric(name: str) -> bool:
+    """Margins and the tail tracking error decide the flag; the rest is reported only.
+
+    Not `z1_tail_rms` nor `z1_iae`: they average or sum over step ends, so the
+    quadrature itself moves with `dt` (to first order for the RMS), not only the solution.
+    """
+    return name.startswith("margin_") or name == "z1_tail_max"
+
+
+def _worst_ids(rows: pd.DataFrame) -> dict[str, int]:
+    """The sample behind the worst value of each main metric (margins: all and ok)."""
+    ok = rows[rows["status"] == "ok"]
+    picks = {}
+
+    def pick(label, frame, metric, smallest):
+        values = frame[metric].dropna()
+        if len(values):
+            idx = values.idxmin() if smallest else values.idxmax()
+            picks[label] = int(frame.loc[idx, "sample_id"])
+
+    pick("margin_rel_min (all)", rows, "margin_rel_min", True)
+    for metric in [c for c in rows.columns if c.startswith("margin_")]:
+        pick(metric, ok, metric, True)
+    for metric in ("z1_tail_max", "z1_tail_rms", "u_abs_max", "udot_abs_max"):
+        if metric in rows:
+            pick(metric, ok, metric, False)
+    return picks
+
+
+def audit_ids(rows: pd.DataFrame, n: int, seed: int) -> tuple[np.ndarray, dict[str, int]]:
+    """`n` sample ids: the worst samples first, then a seeded random draw of the rest."""
+    worst = _worst_ids(rows)
+    chosen = list(dict.fromkeys(worst.values()))[:n]
+    rest = np.setdiff1d(rows["sample_id"].to_numpy(), chosen)
+    extra = np.random.default_rng(seed).permutation(rest)[: max(0, n - len(chosen))]
+    ids = np.sort(np.concatenate([np.asarray(chosen, dtype=np.int64), extra]))
+    return ids, worst
+
+
+def reference_spec(cfg: Config) -> Spec:
+    """The sweep's rollout at half its step, in float64."""
+    s = cfg.simulation
+    return Spec.from_times(cfg.plant_model, s.t_final, s.dt / 2, s.settle_time,
+                           projection=s.projection, dtype="float64")  # fmt: skip
+
+
+def _scale(metric: str, rows: pd.DataFrame, ref: pd.DataFrame, n: int) -> np.ndarray:
+    """What a metric's difference is relative to (see the module docstring)."""
+    if metric == "margin_rel_min":
+        return np.ones(len(rows))
+    if metric.startswith("margin_x"):
+        return rows[f"kc{metric[len('margin_x') :]}"].to_numpy(float)
+    if metric == "margin_u":
+        return rows["uc"].to_numpy(float)
+    if metric.startswith("margin_alpha"):
+        i = int(metric[len("margin_alpha") : -1])
+        return rows[f"kc{i + 1}" if i < n else "uc"].to_numpy(float)
+    return np.maximum(np.abs(ref[metric].to_numpy(float)), TINY)
+
+
+def compare(rows: pd.DataFrame, ref: pd.DataFrame, cfg: Config, tol: float) -> dict:
+    """The audit's numbers from the sweep's rows and the reference rows of the same samples."""
+    rows, ref = rows.reset_index(drop=True), ref.reset_index(drop=True)
+    if not np.array_equal(rows["sample_id"], ref["sample_id"]):
+        raise ValueError("audit: the reference rows are not the same samples")
+    n = cfg.plant_model.order
+    ids = rows["sample_id"].to_numpy()
+    changed = (rows["status"] != ref["status"]).to_numpy()
+    var_changed = (rows["fail_var"] != ref["fail_var"]).to_numpy()
+    both_ok = ((rows["status"] == "ok") & (ref["status"] == "ok")).to_numpy()
+    both_failed = ((rows["status"] != "ok") & ~changed).to_numpy()
+    flagged = set(ids[changed].tolist())
+    diffs = []
+    for metric in mt.metric_names(cfg.plant_model):
+        a, b = rows[metric].to_numpy(float), ref[metric].to_numpy(float)
+        err = np.abs(a - b)
+        rel = err / _scale(metric, rows, ref, n)
+        use = both_ok & np.isfinite(err)
+        if not use.any():
+            diffs.append(MetricDiff(metric, None, None, None, checked_metric(metric)))
+            continue
+        k = int(np.flatnonzero(use)[np.argmax(rel[use])])
+        diffs.append(MetricDiff(metric, float(err[use].max()), float(rel[k]), int(ids[k]),
+                                checked_metric(metric)))  # fmt: skip
+        if checked_metric(metric):
+            flagged |= set(ids[use & (rel > tol)].tolist())
+    shift = np.abs(rows["t_fail"].to_numpy(float) - ref["t_fail"].to_numpy(float))[both_failed]
+    return {
+        "metrics": tuple(diffs),
+        "status_changed": float(changed.mean()) if len(ids) else 0.0,
+        "fail_var_changed": float(var_changed.mean()) if len(ids) else 0.0,
+        "t_fail_max_shift": float(shift.max()) if len(shift) else None,
+        "changed_ids": tuple(int(i) for i in ids[changed | var_changed]),
+        "flagged_ids": tuple(sorted(int(i) for i in flagged)),
+    }
+
+
+def run_audit(cfg: Config, rows: pd.DataFrame, n: int | None = None) -> Audit:
+    """Re-run `n` (default `simulation.audit`) samples of a sweep at `dt / 2` in float64.
+
+    `rows` are the sweep's result rows (every parameter, status and metric per sample).
+    """
+    from iblf_jax.sweep.chunks import run_chunk
+
+    sim = cfg.simulation
+    n = sim.audit if n is None else n
+    if n < 1:
+        raise ValueError(f"simulation.audit = {n!r}: the audit needs at least one sample")
+    t0 = time.perf_counter()
+    rows = rows.sort_values("sample_id").reset_index(drop=True)
+    ids, worst = audit_ids(rows, min(n, len(rows)), cfg.sweep.seed if cfg.sweep else 0)
+    picked = rows[rows["sample_id"].isin(ids)].reset_index(drop=True)
+    spec = reference_spec(cfg)
+    ref = run_chunk(spec, picked, len(picked))
+    numbers = compare(picked, ref, cfg, sim.audit_tol)
+    return Audit(
+        samples=len(picked), dt=sim.dt, dtype=sim.dtype, dt_ref=spec.dt, dtype_ref=spec.dtype,
+        tol=sim.audit_tol, sample_ids=tuple(int(i) for i in ids),
+        flagged=bool(numbers["flagged_ids"]), wall_time_s=time.perf_counter() - t0,
+        worst=worst, **numbers,
+    )  # fmt: skip
+
+
+def _g(v) -> str:
+    return "—" if v is None else f"{v:.3g}"
+
+
+def verdict(audit: Audit | dict) -> str:
+    """One line: passed, or flagged with the samples involved."""
+    a = audit if isinstance(audit, dict) else audit.to_dict()
+    checked = [m for m in a["metrics"] if m["checked"] and m["max_rel"] is not None]
+    top = max(checked, key=lambda m: m["max_rel"]) if checked else None
+    biggest = f"largest relative difference {_g(top['max_rel'])} ({top['metric']})" if top else (
+        "no sample stayed ok in both runs")  # fmt: skip
+    head = (f"step-size audit ({a['samples']} samples at dt = {a['dt_ref']:g} in "
+            f"{a['dtype_ref']} against the sweep's dt = {a['dt']:g}, {a['dtype']}): {biggest}, "
+            f"status changed for {a['status_changed']:.0%}")  # fmt: skip
+    if not a["flagged"]:
+        return f"{head}: passed (tolerance {a['tol']:g})"
+    ids = a["flagged_ids"]
+    more = f" and {len(ids) - 10} more" if len(ids) > 10 else ""
+    return (f"{head}: FLAGGED beyond tolerance {a['tol']:g}, samples "
+            f"{', '.join(map(str, ids[:10]))}{more}; try a smaller simulation.dt")  # fmt: skip
+
+
+def markdown(audit: Audit | dict) -> list[str]:
+    """The audit as lines of markdown for the top of `summary.md`."""
+    a = audit if isinstance(audit, dict) else audit.to_dict()
+    lines = ["## Step-size audit", "", verdict(a) + ".", ""]
+    lines += [
+        f"Re-run samples (the worst of the main metrics, then drawn at random): "
+        f"{', '.join(map(str, a['sample_ids']))}. Differences over the samples `ok` in both "
+        "runs; margins relative to their bound, other metrics to their own value; "
+        f"`fail_var` changed for {a['fail_var_changed']:.0%}; largest `t_fail` shift "
+        f"{_g(a['t_fail_max_shift'])} s. Audit time {a['wall_time_s']:.1f} s.",
+        "",
+        "| metric | max abs diff | max rel diff | sample | decides the flag |",
+        "|---|---|---|---|---|",
+    ]
+    for m in a["metrics"]:
+        sid = "—" if m["sample_id"] is None else str(m["sample_id"])
+        lines.append(f"| {m['metric']} | {_g(m['max_abs'])} | {_g(m['max_rel'])} | {sid} | "
+                     f"{'yes' if m['checked'] else 'no'} |")  # fmt: skip
+    return lines
+
+
+def audit_sweep(cfg: Config, store) -> dict | None:
+    """Audit a complete sweep once and keep the record in its `meta.json` under "audit".
+
+    Skipped when `simulation.audit = 0`, or when `meta.json` already holds the audit of
+    this config (a resumed or re-summarised sweep does not pay for it again).
+    """
+    if not cfg.simulation.audit:
+        return None
+    meta = store.read_meta()
+    old = meta.get("audit")
+    if old and old.get("fingerprint") == meta.get("fingerprint"):
+        return old
+    record = run_audit(cfg, store.read_rows()).to_dict()
+    record["fingerprint"] = meta.get("fingerprint")
+    meta["audit"] = record
+    store.write_meta(meta)
+    return record
+
+
+def warning(out) -> str | None:
+    """The one-line warning of a flagged audit in the sweep folder `out`, else None."""
+    from iblf_jax.sweep.store import Store
+
+    audit = Store(out).read_meta().get("audit")
+    if not audit or not audit["flagged"]:
+        return None
+    return f"{verdict(audit)}; see {Store(out).out / 'summary.md'}"

@@ -1,0 +1,149 @@
+"""The step-size audit of every sweep (`iblf_jax.sweep.audit`).
+
+Ground truths: RK4's stability interval (a filter `tau2 = 0.005` has `lambda dt = -4` at
+`dt = 0.02`, outside RK4's real interval `(-2.785, 0)`, and `-2` at `dt / 2`, inside), the
+smoke sweep at its own `dt` (RK4 error far below 1e-3), and planted differences in
+synthetic rows.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from iblf_jax import cli
+from iblf_jax import metrics as mt
+from iblf_jax.config import load_config, parse_config
+from iblf_jax.plants import CASE1
+from iblf_jax.sweep.audit import audit_ids, compare, verdict
+from iblf_jax.sweep.runner import run_sweep
+
+STIFF = {
+    "name": "stiff",
+    "plant": "case1",
+    "simulation": {"t_final": 2.0, "dt": 0.02, "settle_time": 1.0, "audit": 8},
+    "sweep": {"method": "grid", "chunk_size": 6,
+              "vary": {"tau2": {"values": [0.005, 0.1]},
+                       "x1_0": {"low": -0.3, "high": 0.3, "count": 3}}},
+}  # fmt: skip
+
+
+def _toml(raw: dict) -> str:
+    from iblf_jax.config import to_toml
+
+    return to_toml(parse_config(raw))
+
+
+def test_audit_passes_on_the_smoke_sweep_at_its_dt(tmp_path):
+    cfg = load_config("configs/smoke.toml")
+    out = run_sweep(cfg, tmp_path / "smoke", quiet=True)
+    audit = json.loads((out / "meta.json").read_text())["audit"]
+    assert audit["samples"] == cfg.simulation.audit == 32
+    assert audit["dt_ref"] == cfg.simulation.dt / 2 and audit["dtype_ref"] == "float64"
+    assert not audit["flagged"] and audit["status_changed"] == 0.0
+    checked = [m for m in audit["metrics"] if m["checked"]]
+    assert {m["metric"] for m in checked} >= {"margin_rel_min", "margin_x1", "z1_tail_max"}
+    assert max(m["max_rel"] for m in checked) < cfg.simulation.audit_tol
+    summary = (out / "summary.md").read_text()
+    head = summary.split("## Worst value")[0]
+    assert "## Step-size audit" in head and "passed" in head
+
+
+def test_audit_flags_a_dt_too_large_for_a_stiff_sample(tmp_path, capsys):
+    path = tmp_path / "stiff.toml"
+    path.write_text(_toml(STIFF))
+    code = cli.main(["sweep", str(path), "--out", str(tmp_path / "s"), "--quiet"])
+    assert code == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    warning = [line for line in err if "audit" in line]
+    assert len(warning) == 1 and "FLAGGED" in warning[0]
+    audit = json.loads((tmp_path / "s" / "meta.json").read_text())["audit"]
+    rows = pd.read_parquet(tmp_path / "s" / "samples")
+    stiff = set(rows.loc[rows["tau2"] == 0.005, "sample_id"])
+    assert audit["flagged"]
+    assert set(audit["changed_ids"]) == stiff  # exactly the samples RK4 cannot hold at dt
+    assert stiff <= set(audit["flagged_ids"])
+    assert (rows.loc[rows["tau2"] == 0.005, "status"] != "ok").all()
+    assert audit["status_changed"] == pytest.approx(len(stiff) / len(rows))
+    assert "FLAGGED" in (tmp_path / "s" / "summary.md").read_text().split("## Worst value")[0]
+
+
+def test_audit_off(tmp_path):
+    raw = {**STIFF, "simulation": {**STIFF["simulation"], "audit": 0}}
+    out = run_sweep(parse_config(raw), tmp_path / "off", quiet=True)
+    assert "audit" not in json.loads((out / "meta.json").read_text())
+    assert "Step-size audit" not in (out / "summary.md").read_text()
+
+
+def _rows(n: int = 20) -> pd.DataFrame:
+    rng = np.random.default_rng(0)
+    cols = {"sample_id": np.arange(n), "kc1": 0.8, "kc2": 2.5, "uc": 10.0}
+    cols.update({m: rng.uniform(0.1, 1.0, n) for m in mt.metric_names(CASE1)})
+    cols.update(status="ok", fail_var="", t_fail=np.nan)
+    return pd.DataFrame(cols)
+
+
+def test_compare_finds_planted_differences():
+    cfg = parse_config(STIFF)
+    rows = _rows()
+    ref = rows.copy()
+    ref.loc[3, ["status", "fail_var", "t_fail"]] = ["state_violation", "x1", 0.4]  # changed
+    ref.loc[3, ["margin_x1", "margin_rel_min"]] = 0.0  # its metrics end at the failure
+    ref.loc[7, "margin_x1"] += 0.8 * 2e-3  # 2e-3 of its bound kc1 = 0.8: beyond 1e-3
+    ref.loc[9, "margin_u"] += 10.0 * 5e-4  # 5e-4 of uc = 10: within
+    ref.loc[11, "z1_tail_max"] *= 1.01  # 1 %: beyond
+    ref.loc[13, "udot_abs_max"] *= 2.0  # reported, does not flag
+    got = compare(rows, ref, cfg, 1e-3)
+    assert got["flagged_ids"] == (3, 7, 11)
+    assert got["changed_ids"] == (3,) and got["status_changed"] == pytest.approx(1 / 20)
+    by = {m.metric: m for m in got["metrics"]}
+    assert by["margin_x1"].max_rel == pytest.approx(2e-3) and by["margin_x1"].sample_id == 7
+    assert by["margin_x1"].max_abs == pytest.approx(1.6e-3)
+    assert by["margin_u"].max_rel == pytest.approx(5e-4)
+    assert by["z1_tail_max"].max_rel == pytest.approx(0.01 / 1.01)
+    assert by["udot_abs_max"].max_rel == pytest.approx(0.5) and not by["udot_abs_max"].checked
+    assert by["margin_x2"].max_abs == 0.0
+
+
+def test_audit_picks_the_worst_samples_and_a_seeded_rest():
+    rows = _rows(200)
+    rows.loc[17, "status"] = "input_violation"
+    rows.loc[17, ["margin_rel_min", "z1_tail_max"]] = [0.0, 5.0]  # worst, but failed
+    rows.loc[42, "margin_rel_min"] = 0.01  # smallest among ok
+    rows.loc[77, "z1_tail_max"] = 3.0  # largest among ok
+    rows.loc[99, "u_abs_max"] = 9.9
+    ids, worst = audit_ids(rows, 24, seed=0)  # at most 11 worst picks, the rest random
+    assert len(ids) == 24 == len(set(ids))
+    assert {17, 42, 77, 99} <= set(ids)
+    assert worst["margin_rel_min (all)"] == 17 and worst["margin_rel_min"] == 42
+    assert worst["z1_tail_max"] == 77  # not the failed 17
+    again, _ = audit_ids(rows, 24, seed=0)
+    other, _ = audit_ids(rows, 24, seed=1)
+    np.testing.assert_array_equal(ids, again)
+    assert set(other) != set(ids) and {17, 42, 77, 99} <= set(other)
+    assert len(audit_ids(rows.head(5), 10, seed=0)[0]) == 5
+
+
+def test_verdict_lines():
+    cfg = parse_config(STIFF)
+    rows = _rows()
+    numbers = compare(rows, rows.copy(), cfg, 1e-3)
+    audit = {"samples": 20, "dt": 0.02, "dt_ref": 0.01, "dtype": "float64",
+             "dtype_ref": "float64", "tol": 1e-3, "flagged": False, **numbers}  # fmt: skip
+    audit["metrics"] = [m.__dict__ for m in numbers["metrics"]]
+    assert verdict(audit).endswith("passed (tolerance 0.001)")
+
+
+@pytest.mark.parametrize(
+    "sim, key",
+    [({"audit": -1}, "simulation.audit"), ({"audit": 2.5}, "simulation.audit"),
+     ({"audit_tol": 0.0}, "simulation.audit_tol"), ({"audit_tol": "x"}, "simulation.audit_tol")],
+)  # fmt: skip
+def test_audit_settings_are_checked(sim, key):
+    with pytest.raises(ValueError, match=key):
+        parse_config({"name": "a", "plant": "case1", "simulation": sim})
+    with pytest.raises(ValueError, match="static"):
+        parse_config({"name": "a", "plant": "case1", "params": {"audit": 3}})
