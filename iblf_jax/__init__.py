@@ -10,6 +10,30 @@ on GPUs, nor once JAX has already started its backends.
 """
 
 import os
+import signal
+import sys
+
+
+def _early_interrupt(signum, frame) -> None:  # the `iblf` command only, see below
+    os.write(2, b"iblf: interrupted\n")
+    os._exit(130)
+
+
+def _cli_interrupts_exit_quietly() -> None:
+    """While the `iblf` command starts (importing JAX takes seconds), Ctrl-C ends it at
+    once with exit code 130 and one line, not a traceback; `cli.main` then installs the
+    ordinary handler. Library users (`import iblf_jax`) are never affected."""
+    argv = getattr(sys, "orig_argv", sys.argv)
+    if os.path.basename(sys.argv[0]) != "iblf" and "iblf_jax.cli" not in argv:
+        return
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not ignored by a parent
+        try:
+            signal.signal(signal.SIGINT, _early_interrupt)
+        except ValueError:  # not the main thread
+            pass
+
+
+_cli_interrupts_exit_quietly()
 
 
 def _one_cpu_device_per_core() -> None:

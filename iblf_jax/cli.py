@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 
 
@@ -41,6 +42,22 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="no progress bar and no notes on re-run parts (the headline stays)",
     )
+
+    se = sub.add_parser("sensitivity", help="Sobol' indices over the [sweep.vary] box")
+    se.add_argument("config")
+    se.add_argument("--out", help="output folder (default results/NAME/sensitivity)")
+    se.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE")
+    se_mode = se.add_mutually_exclusive_group()
+    se_mode.add_argument("--resume", action="store_true", help="complete an interrupted study")
+    se_mode.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
+    se.add_argument("--quiet", action="store_true", help="no progress bar, no table")
+
+    sr = sub.add_parser("search", help="worst-case search over the [sweep.vary] box")
+    sr.add_argument("config")
+    sr.add_argument("--out", help="output folder (default results/NAME/search)")
+    sr.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE")
+    sr.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
+    sr.add_argument("--quiet", action="store_true", help="no per-trial lines, no table")
 
     sm = sub.add_parser("summarize", help="worst-case tables of a (partial) sweep folder")
     sm.add_argument("dir")
@@ -76,6 +93,35 @@ def _sweep(args) -> None:
     out = run_sweep(cfg, args.out, resume=args.resume, overwrite=args.overwrite,
                     quiet=args.quiet, scheduler=args.scheduler, report=False)  # fmt: skip
     print(summarize(out, figures=True).headline)
+    _audit_warning(out)
+
+
+def _audit_warning(out) -> None:
+    from iblf_jax.sweep.audit import warning
+
+    line = warning(out)
+    if line:
+        print(f"iblf: warning: {line}", file=sys.stderr)
+
+
+def _sensitivity(args) -> None:
+    from iblf_jax.config import load_config
+    from iblf_jax.sensitivity import sensitivity
+
+    cfg = load_config(args.config, args.overrides)
+    result = sensitivity(cfg, args.out, resume=args.resume, overwrite=args.overwrite,
+                         quiet=args.quiet)  # fmt: skip
+    print(f"wrote {result.out}/sensitivity.md, sensitivity.parquet and sensitivity.png")
+    _audit_warning(result.out)
+
+
+def _search(args) -> None:
+    from iblf_jax.config import load_config
+    from iblf_jax.search import search
+
+    cfg = load_config(args.config, args.overrides)
+    result = search(cfg, args.out, overwrite=args.overwrite, quiet=args.quiet)
+    print(f"wrote {result.out}/table.md, history.parquet, worst.md and best_so_far.png")
 
 
 def _summarize(args) -> None:
@@ -91,10 +137,14 @@ def _reproduce(args) -> None:
 
 
 COMMANDS = {"simulate": _simulate, "sweep": _sweep, "summarize": _summarize,
-            "reproduce": _reproduce}  # fmt: skip
+            "reproduce": _reproduce, "sensitivity": _sensitivity, "search": _search}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
+    import iblf_jax
+
+    if signal.getsignal(signal.SIGINT) is iblf_jax._early_interrupt:
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C as usual from here
     try:
         args = _parser().parse_args(argv)
         try:
