@@ -70,8 +70,8 @@ def cli_proc(args, hooks: dict | None, tmp: Path, **kw) -> subprocess.Popen:
     if hooks is not None:
         (tmp / "hooks.json").write_text(json.dumps(hooks))
         env["IBLF_TEST_HOOKS"] = str(tmp / "hooks.json")
-    return subprocess.Popen([sys.executable, "-c", LAUNCH, *args], env=env, cwd=tmp,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)  # fmt: skip
+    pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
+    return subprocess.Popen([sys.executable, "-c", LAUNCH, *args], env=env, cwd=tmp, **pipes, **kw)
 
 
 def wait_for_parts(out: Path, count: int, proc: subprocess.Popen, timeout=120.0) -> None:
@@ -127,7 +127,7 @@ def test_two_resumes_at_once_do_not_both_work(tmp_path, reference):
     run_sweep(config(), out, quiet=True, report=False, max_parts=1)
     procs = [cli_proc(["sweep", str(cfg_path), "--out", str(out), "--resume", "--quiet"],
                       {"delay_s": 0.5}, tmp_path) for _ in range(2)]  # fmt: skip
-    results = [p.communicate(timeout=180) + (p.returncode,) for p in procs]
+    results = [(*p.communicate(timeout=180), p.returncode) for p in procs]
     codes = sorted(r[2] for r in results)
     assert codes == [0, 2], results
     refused = next(r for r in results if r[2] == 2)
@@ -169,7 +169,7 @@ def test_a_damaged_part_is_named_and_rerun(tmp_path, reference, capsys, damage):
         pq.write_table(table.slice(0, 3), part)
     else:  # rewritten by hand, without the proof
         pd.read_parquet(part).to_parquet(part, index=False)
-    with pytest.raises(ValueError, match="part-00001.parquet"):
+    with pytest.raises(ValueError, match=r"part-00001\.parquet"):
         summarize(out, figures=False)
     capsys.readouterr()
     run_sweep(config(), out, resume=True, report=False)
@@ -221,7 +221,7 @@ def test_simulate_refuses_a_non_empty_folder_and_the_summary_hint_works(tmp_path
     hint = summary.markdown.split("```\n")[1].strip()
     args = shlex.split(hint)
     assert args[0] == "iblf"
-    code, printed, err = run_cli(args[1:], capsys)
+    code, _, err = run_cli(args[1:], capsys)
     assert code == 0, err
     worst = summary.worst.set_index("metric").loc["margin_rel_min"]
     rerun = json.loads((Path(args[args.index("--out") + 1]) / "metrics.json").read_text())
@@ -388,7 +388,8 @@ def test_record_dt_rules():
         parse_config({**base, "simulation": {"t_final": 1.0, "settle_time": 0.5,
                                              "record_dt": 2.0}})  # fmt: skip
     # a sweep with dt > 0.01 is fine: record_dt defaults to max(0.01, dt)
-    cfg = parse_config({**base, "simulation": {"t_final": 1.0, "dt": 0.02, "settle_time": 0.5},
-                        "sweep": {"samples": 2, "vary": {"k1": {"low": 0.1, "high": 1.0}}}})  # fmt: skip
+    sweep = {"samples": 2, "vary": {"k1": {"low": 0.1, "high": 1.0}}}
+    sim = {"t_final": 1.0, "dt": 0.02, "settle_time": 0.5}
+    cfg = parse_config({**base, "simulation": sim, "sweep": sweep})
     assert cfg.simulation.record_dt == 0.02 and cfg.record_every == 1
     assert load_config(SMOKE).simulation.record_dt == 0.01
