@@ -11,6 +11,7 @@ through the store. It returns a few numbers, never rows.
 from __future__ import annotations
 
 import functools
+import json
 import os
 import time
 import tomllib
@@ -88,14 +89,25 @@ def batched_rollout(spec: Spec, fast: bool = True) -> Callable:
     return jax.jit(run)
 
 
+# Each device's share of a batch is a multiple of this many samples. XLA:CPU runs a
+# batch in SIMD vectors (up to 16 float32 lanes with AVX-512) plus a scalar remainder
+# loop, whose sin/cos/log1p round differently in the last bit; with no remainder a
+# sample's result does not depend on its slot, on the batch size or on the number of
+# devices, so an in-process sweep, a Dask worker with one device and a resumed sweep give
+# the same rows bit for bit.
+LANES = 16
+
+
 def batch_sharding(size: int, devices=None):
     """Shard a batch of `size` across `devices` (default: every local device).
 
-    Returns `(sharding, padded size)`: the size rounded up to a multiple of the devices.
+    Returns `(sharding, padded size)`: the size rounded up so that every device gets a
+    multiple of `LANES` samples.
     """
     devices = list(devices) if devices is not None else jax.local_devices()
     mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
-    padded = -(-size // len(devices)) * len(devices)
+    block = len(devices) * LANES
+    padded = -(-size // block) * block
     return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")), padded
 
 
@@ -162,20 +174,29 @@ def _config_from_text(text: str) -> Config:
 
 
 def _test_hooks(index: int) -> None:
-    """Fault injection for the test suite only (environment variables, unset otherwise)."""
-    if os.environ.get("IBLF_TEST_RAISE_AT_PART") == str(index):
+    """Fault injection for the test suite only: `IBLF_TEST_HOOKS` names a JSON file.
+
+    Keys: `delay_s` (sleep before each chunk), `raise_at` (parts whose task always
+    raises), `exit_at` (parts whose first worker dies: `os._exit` once, remembered by
+    creating the file `exit_marker`). Unset, nothing happens.
+    """
+    path = os.environ.get("IBLF_TEST_HOOKS")
+    if not path:
+        return
+    try:
+        hooks = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return
+    if index in hooks.get("raise_at", ()):
         raise RuntimeError(f"test hook: part {index} always raises")
-    if os.environ.get("IBLF_TEST_EXIT_AT_PART") == str(index):
-        marker = os.environ.get("IBLF_TEST_EXIT_MARKER", "")
+    if index in hooks.get("exit_at", ()):
         try:  # exit once: the first worker to reach the part dies, its re-run succeeds
-            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except (FileExistsError, FileNotFoundError):
-            return
-        os.close(fd)
-        os._exit(17)
-    delay = os.environ.get("IBLF_TEST_DELAY_S")
-    if delay:
-        time.sleep(float(delay))
+            fd = os.open(hooks["exit_marker"], os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            os.close(fd)
+            os._exit(17)
+        except FileExistsError:
+            pass
+    time.sleep(float(hooks.get("delay_s", 0.0)))
 
 
 def execute(task: ChunkTask, devices=None) -> ChunkResult:

@@ -16,6 +16,7 @@ jitted rollout is built where the task runs, never shipped.
 
 from __future__ import annotations
 
+import logging
 import os
 import queue
 import threading
@@ -130,7 +131,7 @@ class DaskExecutor:
             env = worker_environment(max(1, cores // value))
             self._cluster = distributed.LocalCluster(
                 n_workers=value, threads_per_worker=1, processes=True, env=env,
-                dashboard_address=None, silence_logs="error",
+                dashboard_address=None, silence_logs=logging.ERROR,
             )  # fmt: skip
             self.client = distributed.Client(self._cluster)
         else:
