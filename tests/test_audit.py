@@ -20,6 +20,7 @@ from iblf_jax.config import load_config, parse_config
 from iblf_jax.plants import CASE1
 from iblf_jax.sweep.audit import audit_ids, compare, verdict
 from iblf_jax.sweep.runner import run_sweep
+from iblf_jax.sweep.summary import summarize
 
 STIFF = {
     "name": "stiff",
@@ -39,7 +40,8 @@ def _toml(raw: dict) -> str:
 
 def test_audit_passes_on_the_smoke_sweep_at_its_dt(tmp_path):
     cfg = load_config("configs/smoke.toml")
-    out = run_sweep(cfg, tmp_path / "smoke", quiet=True)
+    out = run_sweep(cfg, tmp_path / "smoke", quiet=True, report=False)
+    summarize(out, figures=False)
     audit = json.loads((out / "meta.json").read_text())["audit"]
     assert audit["samples"] == cfg.simulation.audit == 32
     assert audit["dt_ref"] == cfg.simulation.dt / 2 and audit["dtype_ref"] == "float64"
@@ -73,7 +75,8 @@ def test_audit_flags_a_dt_too_large_for_a_stiff_sample(tmp_path, capsys):
 
 def test_audit_off(tmp_path):
     raw = {**STIFF, "simulation": {**STIFF["simulation"], "audit": 0}}
-    out = run_sweep(parse_config(raw), tmp_path / "off", quiet=True)
+    out = run_sweep(parse_config(raw), tmp_path / "off", quiet=True, report=False)
+    summarize(out, figures=False)
     assert "audit" not in json.loads((out / "meta.json").read_text())
     assert "Step-size audit" not in (out / "summary.md").read_text()
 
@@ -115,9 +118,12 @@ def test_audit_picks_the_worst_samples_and_a_seeded_rest():
     rows.loc[42, "margin_rel_min"] = 0.01  # smallest among ok
     rows.loc[77, "z1_tail_max"] = 3.0  # largest among ok
     rows.loc[99, "u_abs_max"] = 9.9
-    ids, worst = audit_ids(rows, 24, seed=0)  # at most 11 worst picks, the rest random
+    rows["tau1"], rows["tau2"] = 0.05, np.linspace(0.01, 0.2, 200)
+    rows.loc[150, "tau1"] = 0.002  # the stiffest filter of all
+    ids, worst = audit_ids(rows, 24, seed=0)  # at most 11 worst, 6 stiffest, the rest random
     assert len(ids) == 24 == len(set(ids))
     assert {17, 42, 77, 99} <= set(ids)
+    assert {150, 0, 1, 2, 3, 4} <= set(ids)  # smallest min(tau1, tau2) among ok
     assert worst["margin_rel_min (all)"] == 17 and worst["margin_rel_min"] == 42
     assert worst["z1_tail_max"] == 77  # not the failed 17
     again, _ = audit_ids(rows, 24, seed=0)

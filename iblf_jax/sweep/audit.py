@@ -2,12 +2,12 @@
 
 A fixed-step RK4 sweep carries a discretisation error nobody sees. The audit re-runs
 `simulation.audit` samples of a finished sweep (the worst samples of the main metrics,
-then a seeded random draw of the others) with the same rollout at half the step in
-float64, and reports, per metric, the largest absolute and relative difference from the
-sweep's rows, and the fraction of samples whose `status` or `fail_var` changed. The sweep
-is flagged when a margin or the tail tracking error `z1_tail_max` moves by more than
-`simulation.audit_tol` (relative), or when any status changes. Tables in, a small record
-out; no files here.
+the stiffest `ok` samples, then a seeded random draw of the others) with the same rollout
+at half the step in float64, and reports, per metric, the largest absolute and relative
+difference from the sweep's rows, and the fraction of samples whose `status` or
+`fail_var` changed. The sweep is flagged when a margin or the tail tracking error
+`z1_tail_max` moves by more than `simulation.audit_tol` (relative), or when any status
+changes. Tables in, a small record out; no files here.
 
 Relative differences: a margin (`margin_x{i}`, `margin_u`, `margin_alpha{i}d`) is
 measured against its bound (`kc_i`, `uc`, `kc_{i+1}` or `uc` for `alpha_{n,d}`), the
@@ -52,6 +52,7 @@ class Audit:
     sample_ids: tuple[int, ...]
     metrics: tuple[MetricDiff, ...]
     status_changed: float  # fraction of the audited samples
+    outcome_changed: float  # of those, ok <-> failed (not one failure kind for another)
     fail_var_changed: float
     t_fail_max_shift: float | None  # over samples that fail in both runs
     changed_ids: tuple[int, ...]  # status or fail_var changed
@@ -99,10 +100,28 @@ def _worst_ids(rows: pd.DataFrame) -> dict[str, int]:
     return picks
 
 
+def stiffest_ids(rows: pd.DataFrame, k: int) -> list[int]:
+    """The `k` `ok` samples with the smallest filter time constant `min_i tau_i`.
+
+    The step-size error is largest where the dynamics are fastest: in the dt study of the
+    main job (README) the margins that moved most belonged to samples with `tau2` near its
+    low end, not to the samples with the worst margins.
+    """
+    taus = [c for c in rows.columns if c.startswith("tau") and c[3:].isdigit()]
+    ok = rows[rows["status"] == "ok"]
+    if not taus or k < 1 or not len(ok):
+        return []
+    fastest = ok[taus].min(axis=1).nsmallest(k).index
+    return [int(i) for i in ok.loc[fastest, "sample_id"]]
+
+
 def audit_ids(rows: pd.DataFrame, n: int, seed: int) -> tuple[np.ndarray, dict[str, int]]:
-    """`n` sample ids: the worst samples first, then a seeded random draw of the rest."""
+    """`n` sample ids: the worst samples first, then the stiffest `ok` ones (a quarter of
+    `n`), then a seeded random draw of the rest."""
     worst = _worst_ids(rows)
     chosen = list(dict.fromkeys(worst.values()))[:n]
+    stiff = [i for i in stiffest_ids(rows, n // 4 + len(chosen)) if i not in chosen]
+    chosen += stiff[: max(0, min(n // 4, n - len(chosen)))]
     rest = np.setdiff1d(rows["sample_id"].to_numpy(), chosen)
     extra = np.random.default_rng(seed).permutation(rest)[: max(0, n - len(chosen))]
     ids = np.sort(np.concatenate([np.asarray(chosen, dtype=np.int64), extra]))
@@ -138,6 +157,7 @@ def compare(rows: pd.DataFrame, ref: pd.DataFrame, cfg: Config, tol: float) -> d
     n = cfg.plant_model.order
     ids = rows["sample_id"].to_numpy()
     changed = (rows["status"] != ref["status"]).to_numpy()
+    outcome = ((rows["status"] == "ok") != (ref["status"] == "ok")).to_numpy()
     var_changed = (rows["fail_var"] != ref["fail_var"]).to_numpy()
     both_ok = ((rows["status"] == "ok") & (ref["status"] == "ok")).to_numpy()
     both_failed = ((rows["status"] != "ok") & ~changed).to_numpy()
@@ -160,6 +180,7 @@ def compare(rows: pd.DataFrame, ref: pd.DataFrame, cfg: Config, tol: float) -> d
     return {
         "metrics": tuple(diffs),
         "status_changed": float(changed.mean()) if len(ids) else 0.0,
+        "outcome_changed": float(outcome.mean()) if len(ids) else 0.0,
         "fail_var_changed": float(var_changed.mean()) if len(ids) else 0.0,
         "t_fail_max_shift": float(shift.max()) if len(shift) else None,
         "changed_ids": tuple(int(i) for i in ids[changed | var_changed]),
@@ -206,7 +227,8 @@ def verdict(audit: Audit | dict) -> str:
         "no sample stayed ok in both runs")  # fmt: skip
     head = (f"step-size audit ({a['samples']} samples at dt = {a['dt_ref']:g} in "
             f"{a['dtype_ref']} against the sweep's dt = {a['dt']:g}, {a['dtype']}): {biggest}, "
-            f"status changed for {a['status_changed']:.0%}")  # fmt: skip
+            f"status changed for {a['status_changed']:.0%} "
+            f"(ok <-> failed for {a.get('outcome_changed', 0.0):.0%})")  # fmt: skip
     if not a["flagged"]:
         return f"{head}: passed (tolerance {a['tol']:g})"
     ids = a["flagged_ids"]
@@ -220,11 +242,16 @@ def markdown(audit: Audit | dict) -> list[str]:
     a = audit if isinstance(audit, dict) else audit.to_dict()
     lines = ["## Step-size audit", "", verdict(a) + ".", ""]
     lines += [
-        f"Re-run samples (the worst of the main metrics, then drawn at random): "
+        f"Re-run samples (the worst of the main metrics, the stiffest, then drawn at random): "
         f"{', '.join(map(str, a['sample_ids']))}. Differences over the samples `ok` in both "
         "runs; margins relative to their bound, other metrics to their own value; "
-        f"`fail_var` changed for {a['fail_var_changed']:.0%}; largest `t_fail` shift "
-        f"{_g(a['t_fail_max_shift'])} s. Audit time {a['wall_time_s']:.1f} s.",
+        f"`fail_var` changed for {a['fail_var_changed']:.0%}"
+        + (
+            ""
+            if a["t_fail_max_shift"] is None
+            else f"; largest `t_fail` shift (failed in both) {a['t_fail_max_shift']:.3g} s"
+        )
+        + f". Audit time {a['wall_time_s']:.1f} s.",
         "",
         "| metric | max abs diff | max rel diff | sample | decides the flag |",
         "|---|---|---|---|---|",
