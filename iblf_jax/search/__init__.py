@@ -1,0 +1,13 @@
+"""Worst-case search: find where the controller breaks with few simulations (`iblf search`).
+
+`search(cfg, out)` runs the methods of the config's `[search]` table over the box of its
+`[sweep.vary]` ranges (see `iblf_jax/search/run.py`). Kept free of imports so that
+`iblf_jax.config` can read the `[search]` table (`settings.py`) without loading JAX code.
+"""
+
+
+def search(cfg, out=None, *, overwrite: bool = False, quiet: bool = False):
+    """`iblf search`: see `iblf_jax.search.run.search`."""
+    from iblf_jax.search.run import search as run
+
+    return run(cfg, out, overwrite=overwrite, quiet=quiet)

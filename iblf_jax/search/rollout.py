@@ -1,0 +1,173 @@
+"""Batched evaluation of search points: one vmapped, jitted rollout per spec and batch size.
+
+`Evaluator.values` maps unit-cube points to objective values with the sweep's rollout
+(`integrate.simulate`, fast step, the config's dtype). `Evaluator.value_and_grad`
+differentiates the objective through the whole RK4 rollout in float64 (`jax.grad`
+through `lax.scan`, each step under `jax.checkpoint` so memory grows with the carry, not
+with the step's intermediates). With `smooth = beta > 0` the constraint margin is
+replaced by a soft minimum over time and over the bounded quantities,
+`-log(sum_t sum_j exp(-beta m_j(t))) / beta` (below the hard minimum by at most
+`log(N) / beta`), whose gradient mixes every near-minimal time instead of the single
+argmin; `smooth = 0` differentiates the hard minimum (its gradient is that of the margin
+at the time it is attained, defined almost everywhere). The value returned is always the
+hard objective of the same rollout.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from iblf_jax import integrate
+from iblf_jax import metrics as mt
+from iblf_jax.params import Spec, param_names
+from iblf_jax.search import objective as ob
+from iblf_jax.search.box import Box
+
+
+def _rel_margins(y, p, plant):
+    """Relative margins of one state, in the order of `metrics._margins`."""
+    n = plant.order
+    kc = [p[f"kc{i}"] for i in range(1, n + 1)]
+    bounds = jnp.stack([*kc, p["uc"], *kc[1:], p["uc"]])
+    return mt._margins(y, p, plant) / bounds
+
+
+def rollout(p, spec: Spec, smooth: float = 0.0, fast: bool = False, checkpoint: bool = True):
+    """`integrate.simulate` with `jax.checkpoint` on every step and, if `smooth > 0`, the
+    soft minimum of the relative margins over time in `cols["soft_margin"]`."""
+    carry = integrate._initial_carry(p, spec)
+    step_fn = integrate.rk4_step
+    if fast:
+        from iblf_jax.fast import rk4_step_factored as step_fn
+    plant = spec.plant
+    dtype = spec.jnp_dtype
+    beta = jnp.asarray(smooth if smooth > 0 else 1.0, dtype)
+    lse0 = jnp.asarray(-jnp.inf, dtype)
+
+    def fold(car, lse):  # the state at a step end, while the sample is alive
+        if smooth <= 0:
+            return lse
+        terms = jax.scipy.special.logsumexp(-beta * _rel_margins(car.y, p, plant))
+        return jnp.where(car.status.code == mt.OK, jnp.logaddexp(lse, terms), lse)
+
+    def body(c, k):
+        car, lse = c
+        return (integrate._advance(car, k, p, spec, step_fn), fold(car, lse)), None
+
+    if checkpoint:
+        body = jax.checkpoint(body)
+    (carry, lse), _ = jax.lax.scan(body, (carry, lse0), jnp.arange(spec.n_steps))
+    lse = fold(carry, lse)  # and t_final, as the metrics do
+    cols = integrate._finish(carry, p, spec)
+    if smooth > 0:
+        cols["soft_margin"] = -lse / beta
+    return cols
+
+
+class Evaluator:
+    """Objective values (and gradients) of unit-cube points for one config's box."""
+
+    def __init__(self, spec: Spec, base: dict, box: Box, obj: ob.Objective, batch: int,
+                 smooth: float = 0.0, names=None):  # fmt: skip
+        self.spec, self.box, self.obj, self.batch, self.smooth = spec, box, obj, batch, smooth
+        self.names = tuple(names) if names is not None else param_names(spec.plant)
+        self.base = {n: float(base[n]) for n in self.names}
+        self.simulations = 0  # rollouts run (a differentiated one counts once)
+
+    def _params(self, unit, xp, dtype):
+        values = self.box.to_values(unit, xp)
+        m = unit.shape[0]
+        p = {n: xp.full((m,), v, dtype=dtype) for n, v in self.base.items()}
+        for j, name in enumerate(self.box.names):
+            p[name] = values[:, j].astype(dtype)
+        return p
+
+    def params_of(self, unit: np.ndarray) -> list[dict[str, float]]:
+        """Every parameter of each point, as Python floats (what a re-run needs)."""
+        p = self._params(np.atleast_2d(unit), np, np.float64)
+        return [{n: float(p[n][i]) for n in self.names} for i in range(len(p[self.names[0]]))]
+
+    def values(self, unit: np.ndarray) -> tuple[np.ndarray, dict]:
+        """`(objective (m,), decoded metric columns)` of `m` points, padded to the batch."""
+        unit = np.atleast_2d(np.asarray(unit, dtype=np.float64))
+        m = unit.shape[0]
+        size = 1 if m == 1 else max(m, self.batch)
+        fn, padded = _forward(self.spec, size)
+        pad = np.concatenate([np.arange(m), np.full(padded - m, m - 1)])
+        p = self._params(unit[pad], np, np.dtype(self.spec.dtype))
+        cols = {k: np.asarray(v)[:m] for k, v in jax.device_get(fn(p)).items()}
+        self.simulations += m
+        # the objective in float64 numpy, on the same columns and parameters as the rollout
+        given = {k: np.asarray(v[:m], dtype=np.float64) for k, v in p.items()}
+        wide = {k: v if k == "status" else np.asarray(v, dtype=np.float64) for k, v in cols.items()}
+        value = ob.evaluate(self.obj, {**wide, **given})
+        return np.asarray(value, dtype=np.float64), mt.decode(cols, self.spec.plant)
+
+    def value_and_grad(self, unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Hard objective and its gradient in unit coordinates (float64), per point."""
+        unit = np.atleast_2d(np.asarray(unit, dtype=np.float64))
+        spec64 = replace(self.spec, dtype="float64")
+        fn = _gradient(spec64, self.obj, self.box, tuple(self.base.items()), self.smooth)
+        value, grad = jax.device_get(fn(jnp.asarray(unit)))
+        self.simulations += unit.shape[0]
+        return np.asarray(value, dtype=np.float64), np.asarray(grad, dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=32)
+def _forward(spec: Spec, size: int):
+    """The jitted `vmap` of the sweep's rollout for batches of `size` (sharded if > 1)."""
+    batched = jax.vmap(lambda p: integrate.simulate(p, spec, True))
+    if size == 1:
+        return jax.jit(batched), 1
+    sharding, padded = _batch_sharding(size)
+    return jax.jit(batched, in_shardings=(sharding,)), padded
+
+
+def _batch_sharding(size: int):
+    """Shard a batch over every local device; `(sharding, size rounded up)`."""
+    devices = jax.local_devices()
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
+    padded = -(-size // len(devices)) * len(devices)
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")), padded
+
+
+@functools.lru_cache(maxsize=32)
+def _gradient(spec: Spec, obj: ob.Objective, box: Box, base: tuple, smooth: float):
+    """The jitted `vmap` of `value_and_grad` of the objective in unit coordinates."""
+    names = [n for n, _ in base]
+    base = dict(base)
+
+    def loss(u):
+        values = box.to_values(u, jnp)
+        p = {n: jnp.asarray(base[n], jnp.float64) for n in names}
+        for j, name in enumerate(box.names):
+            p[name] = values[j]
+        cols = {**rollout(p, spec, smooth), **p}
+        hard = ob.evaluate(obj, cols)
+        if smooth > 0 and obj.kind != "metric":
+            return ob.evaluate(obj, {**cols, **_soft_margins(cols, obj.order)}), hard
+        return hard, hard
+
+    vg = jax.value_and_grad(loss, has_aux=True)
+
+    def run(u):
+        (_, hard), g = jax.vmap(vg)(u)
+        return hard, g
+
+    return jax.jit(run)
+
+
+def _soft_margins(cols, n: int) -> dict:
+    """Margin columns that make `objective.constraint_margin` return the soft margin:
+    every relative margin set to it (their minimum is then the soft value)."""
+    soft = cols["soft_margin"]
+    out = {f"margin_x{i}": soft * cols[f"kc{i}"] for i in range(1, n + 1)}
+    out["margin_u"] = soft * cols["uc"]
+    out |= {f"margin_alpha{i}d": soft * cols[f"kc{i + 1}"] for i in range(1, n)}
+    out[f"margin_alpha{n}d"] = soft * cols["uc"]
+    return out

@@ -1,0 +1,331 @@
+"""`iblf search`: run every method of `[search]` for its trials, write traces and tables.
+
+Each trial of each method gets the same budget of simulations; a batch of points is one
+vmapped rollout (`rollout.Evaluator`). What is written to `results/NAME/search/`:
+
+- `history.parquet`: per method, trial and simulation (1-based, in the order run) the
+  objective and the best-so-far, also in the quantity's own units (`value`);
+- `table.md`, `table.parquet`: per method, in ARCH-COMP terms, the fraction of trials
+  that reached the threshold within the budget, the mean and median simulations they
+  needed, the best value (median over trials, and overall), the median best-so-far at
+  budgets 256, 1024, 4096, 16384 (those within the budget) and the wall time;
+- `worst.json`, `worst.md`: the worst case found, all its parameters, its metrics when
+  re-run alone, and the `iblf simulate` command that re-runs it;
+- `best_so_far.png`: best-so-far against simulations, median and interquartile band;
+- `config.toml`: the resolved config (a valid `iblf simulate` config).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from iblf_jax.config import Config, to_toml
+from iblf_jax.files import prepare_output, write_atomic, write_text_atomic
+from iblf_jax.search import objective as ob
+from iblf_jax.search.box import Box
+from iblf_jax.search.methods import make_method
+from iblf_jax.search.rollout import Evaluator
+
+OUTPUTS = ("config.toml", "history.parquet", "table.md", "table.parquet", "worst.json",
+           "worst.md", "best_so_far.png")  # fmt: skip
+BUDGET_MARKS = (256, 1024, 4096, 16384)
+
+# A peer: (evaluator, seed, budget, target, stop) -> (objective per simulation, units).
+Peer = Callable[[Evaluator, int, int, float, bool], tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass
+class Trial:
+    method: str
+    trial: int
+    values: np.ndarray  # objective of every simulation, in the order run
+    best_unit: np.ndarray  # the unit-cube point of the best value
+    wall_s: float
+    info: dict = field(default_factory=dict)
+
+    @property
+    def best(self) -> float:
+        return float(np.min(self.values))
+
+    def needed(self, target: float) -> int | None:
+        """Simulations until the best-so-far first reached `target` (None: never)."""
+        hit = np.flatnonzero(self.values <= target)
+        return int(hit[0]) + 1 if hit.size else None
+
+
+def objective_of(cfg: Config) -> ob.Objective:
+    s = cfg.search
+    return ob.Objective(kind=s.objective, t_final=cfg.spec().t_final,
+                        order=cfg.plant_model.order, z1_bound=s.z1_bound, metric=s.metric,
+                        direction=s.direction, require_ok=s.require_ok)  # fmt: skip
+
+
+def _names(cfg: Config) -> tuple[str, ...]:
+    from iblf_jax.params import param_names
+
+    return tuple(getattr(cfg, "param_names", None) or param_names(cfg.plant_model))
+
+
+def evaluator(cfg: Config) -> Evaluator:
+    """The batched evaluator of a config's search box and objective."""
+    if cfg.search is None:
+        raise ValueError("the config has no [search] table: nothing to search")
+    if cfg.sweep is None:
+        raise ValueError("search: the box comes from [sweep.vary]; the config has no [sweep]")
+    box = Box.from_vary(cfg.sweep.vary)
+    return Evaluator(cfg.spec(), dict(cfg.params), box, objective_of(cfg), cfg.search.batch,
+                     smooth=cfg.search.smooth, names=_names(cfg))  # fmt: skip
+
+
+def method_of(cfg: Config, name: str, dim: int):
+    s = cfg.search
+    if name == "gradient":
+        return make_method(name, dim, s.batch, starts=s.starts, sobol=s.sobol_starts,
+                           learning_rate=s.learning_rate)  # fmt: skip
+    return make_method(name, dim, s.batch)
+
+
+def run_trial(method, seed: int, ev: Evaluator, budget: int, target: float, stop: bool) -> Trial:
+    """One trial of an ask/tell method on `budget` simulations."""
+    t0 = time.perf_counter()
+    state = method.init(seed)
+    values: list[np.ndarray] = []
+    used, best, best_unit = 0, math.inf, None
+    while used < budget:
+        points, needs_grad, state = method.ask(state)
+        if needs_grad:
+            v, g = ev.value_and_grad(points)
+        else:
+            v, g = ev.values(points)[0], None
+        take = min(len(v), budget - used)  # a last partial batch: the rest is not counted
+        values.append(v[:take])
+        used += take
+        i = int(np.argmin(v[:take]))
+        if v[i] < best:
+            best, best_unit = float(v[i]), np.asarray(points[i], dtype=np.float64)
+        if stop and best <= target:
+            break
+        if take == len(v):
+            state = method.tell(state, points, v, g)
+    info = {"restarts": int(getattr(state, "restarts", 0))}
+    return Trial("", 0, np.concatenate(values), best_unit, time.perf_counter() - t0, info)
+
+
+def run_methods(cfg: Config, ev: Evaluator, peers: Mapping[str, Peer] | None = None,
+                quiet: bool = False) -> list[Trial]:  # fmt: skip
+    """Every method (then every peer) for every trial, trials seeded `seed + trial`."""
+    s = cfg.search
+    trials = []
+    for name in s.methods:
+        method = method_of(cfg, name, ev.box.dim)
+        for t in range(s.trials):
+            trial = run_trial(method, s.seed + t, ev, s.budget, s.target, s.stop_at_threshold)
+            trial.method, trial.trial = name, t
+            trials.append(_report(trial, s.target, quiet))
+    for name, peer in (peers or {}).items():
+        for t in range(s.trials):
+            t0 = time.perf_counter()
+            values, units = peer(ev, s.seed + t, s.budget, s.target, s.stop_at_threshold)
+            values = np.asarray(values, dtype=np.float64)[: s.budget]
+            best = np.asarray(units)[int(np.argmin(values))]
+            trial = Trial(name, t, values, best, time.perf_counter() - t0)
+            trials.append(_report(trial, s.target, quiet))
+    return trials
+
+
+def _report(trial: Trial, target: float, quiet: bool) -> Trial:
+    if not quiet:
+        n = trial.needed(target)
+        print(f"search {trial.method} trial {trial.trial}: best {trial.best:.6g} after "
+              f"{len(trial.values)} simulations ({trial.wall_s:.1f} s)"
+              + (f", reached {target:g} at {n}" if n else ""), flush=True)  # fmt: skip
+    return trial
+
+
+# ---------------------------------------------------------------- tables
+
+
+def history(trials: list[Trial], obj: ob.Objective) -> pd.DataFrame:
+    frames = []
+    for tr in trials:
+        best = np.minimum.accumulate(tr.values)
+        frames.append(pd.DataFrame({
+            "method": tr.method, "trial": tr.trial,
+            "simulation": np.arange(1, len(tr.values) + 1, dtype=np.int64),
+            "objective": tr.values, "best_so_far": best,
+            "value": obj.natural(tr.values), "best_value": obj.natural(best),
+        }))  # fmt: skip
+    return pd.concat(frames, ignore_index=True)
+
+
+def table(trials: list[Trial], obj: ob.Objective, target: float, budget: int) -> pd.DataFrame:
+    """Per method: ARCH-COMP falsification rate and simulations needed, best values."""
+    rows = []
+    for method in dict.fromkeys(t.method for t in trials):
+        ts = [t for t in trials if t.method == method]
+        needed = [n for t in ts if (n := t.needed(target)) is not None]
+        best = np.array([t.best for t in ts])
+        row = {
+            "method": method, "trials": len(ts), "reached": len(needed) / len(ts),
+            "sims_mean": float(np.mean(needed)) if needed else math.nan,
+            "sims_median": float(np.median(needed)) if needed else math.nan,
+            "best_median": float(np.median(obj.natural(best))),
+            "best": float(obj.natural(best.min())),
+        }  # fmt: skip
+        for mark in BUDGET_MARKS:
+            if mark <= budget:
+                at = [np.min(t.values[:mark]) for t in ts]
+                row[f"best_at_{mark}"] = float(np.median(obj.natural(np.asarray(at))))
+        row["wall_s_mean"] = float(np.mean([t.wall_s for t in ts]))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def table_markdown(tab: pd.DataFrame, cfg: Config, target: float) -> str:
+    s = cfg.search
+    what = s.objective + (f" {s.metric} ({s.direction})" if s.objective == "metric" else "")
+    thr = s.threshold if s.threshold is not None else 0.0
+    lines = [
+        f"# Search: {cfg.name}",
+        "",
+        f"Objective `{what}`"
+        + (", feasible samples only" if s.require_ok else "")
+        + f"; threshold {thr:g} (reached when the {'value >=' if ob.Objective(s.objective, direction=s.direction).sign < 0 else 'value <='} it);"  # noqa: E501
+        f" budget {s.budget} simulations per trial, {s.trials} trials per method.",
+        "",
+        "| " + " | ".join(tab.columns) + " |",
+        "|" + "---|" * len(tab.columns),
+    ]
+    for _, row in tab.iterrows():
+        cells = [f"{v:.4g}" if isinstance(v, float) else str(v) for v in row]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------- worst case
+
+
+def _command(out: Path, params: Mapping[str, float], names) -> str:
+    sets = " ".join(f"--set {n}={params[n]!r}" for n in names)
+    return f"iblf simulate {out / 'config.toml'} --out {out / 'worst'} {sets}"
+
+
+def worst_case(trials: list[Trial], ev: Evaluator, obj: ob.Objective, out: Path) -> dict:
+    """The best point over every trial, re-run alone (one more simulation, not counted)."""
+    top = min(trials, key=lambda t: t.best)
+    params = ev.params_of(top.best_unit)[0]
+    value, rows = ev.values(top.best_unit[None])
+    row = {k: (v[0].item() if hasattr(v[0], "item") else v[0]) for k, v in rows.items()}
+    return {
+        "method": top.method,
+        "trial": top.trial,
+        "objective": top.best,
+        "value": float(obj.natural(top.best)),
+        "rerun_objective": float(value[0]),
+        "params": params,
+        "varied": list(ev.box.names),
+        "metrics": {
+            k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in row.items()
+        },
+        "command": _command(out, params, ev.box.names),
+    }
+
+
+def _worst_md(w: dict) -> str:
+    lines = [
+        "# Worst case found",
+        "",
+        f"By `{w['method']}` (trial {w['trial']}): objective {w['objective']:.6g} "
+        f"(value {w['value']:.6g}); re-run alone: objective {w['rerun_objective']:.6g}, "
+        f"status {w['metrics']['status']}.",
+        "",
+        "Re-run it alone:",
+        "",
+        "```",
+        w["command"],
+        "```",
+        "",
+        "| parameter | value |",
+        "|---|---|",
+    ]
+    lines += [f"| {k}{' (varied)' if k in w['varied'] else ''} | {v!r} |"
+              for k, v in w["params"].items()]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def figure(hist: pd.DataFrame, obj: ob.Objective, path: Path, target: float | None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for method, g in hist.groupby("method", sort=False):
+        wide = g.pivot(index="simulation", columns="trial", values="best_value").ffill()
+        x = wide.index.to_numpy()
+        q = np.nanpercentile(wide.to_numpy(), [25, 50, 75], axis=1)
+        (line,) = ax.plot(x, q[1], label=f"{method} (median)")
+        ax.fill_between(x, q[0], q[2], color=line.get_color(), alpha=0.2, linewidth=0)
+    if target is not None:
+        ax.axhline(obj.natural(target), color="k", linestyle=":", linewidth=1, label="threshold")
+    ax.set_xscale("log")
+    ax.set_xlabel("simulations")
+    ax.set_ylabel(f"best so far ({obj.metric or obj.kind})")
+    ax.set_title("best so far per method: median and interquartile range over trials")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=120))
+    plt.close(fig)
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    out: Path
+    table: pd.DataFrame
+    markdown: str
+    worst: dict
+
+
+def search(
+    cfg: Config,
+    out: str | Path | None = None,
+    *,
+    overwrite: bool = False,
+    quiet: bool = False,
+    peers: Mapping[str, Peer] | None = None,
+) -> SearchResult:
+    """`iblf search`: run `[search]` over the `[sweep.vary]` box; write to `out`.
+
+    `out` defaults to `results/NAME/search`; a non-empty folder is refused unless
+    `overwrite`. `peers` adds other optimisers (name -> `Peer`) on the same evaluator,
+    budget and objective: they appear in the same table (`benchmarks/search_peer.py`).
+    """
+    ev = evaluator(cfg)  # validates before anything is written
+    out = Path(out) if out is not None else Path("results") / cfg.name / "search"
+    prepare_output(out, (*OUTPUTS, "worst/*"), overwrite, "iblf search")
+    write_text_atomic(out / "config.toml", to_toml(cfg))
+    obj, s = ev.obj, cfg.search
+    trials = run_methods(cfg, ev, peers, quiet)
+    hist = history(trials, obj)
+    tab = table(trials, obj, s.target, s.budget)
+    md = table_markdown(tab, cfg, s.target)
+    worst = worst_case(trials, ev, obj, out)
+    write_atomic(out / "history.parquet", lambda f: hist.to_parquet(f, index=False))
+    write_atomic(out / "table.parquet", lambda f: tab.to_parquet(f, index=False))
+    write_text_atomic(out / "table.md", md)
+    write_text_atomic(out / "worst.json", json.dumps(worst, indent=2))
+    write_text_atomic(out / "worst.md", _worst_md(worst))
+    figure(hist, obj, out / "best_so_far.png", s.target if s.threshold is not None else None)
+    if not quiet:
+        print(md)
+        print(f"worst case: {worst['command']}")
+    return SearchResult(out, tab, md, worst)

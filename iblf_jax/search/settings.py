@@ -1,0 +1,134 @@
+"""The `[search]` config table: a frozen dataclass and its validation (no JAX here).
+
+`iblf_jax.config.parse_config` calls `parse_search`; every bad key or value raises a
+`ValueError` naming `search.KEY`, the value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+OBJECTIVES = ("robustness", "tracking", "metric")
+METHODS = ("random", "sobol", "cmaes", "gradient")
+DIRECTIONS = ("min", "max")
+
+
+@dataclass(frozen=True)
+class Search:
+    objective: str = "robustness"
+    methods: tuple[str, ...] = METHODS
+    budget: int = 1024  # simulations per method and trial
+    trials: int = 5  # independent trials (seeds seed, seed + 1, ...) per method
+    threshold: float | None = None  # falsified / reached when the objective <= it
+    seed: int = 0
+    batch: int = 64  # points per vmapped call (random, sobol, the CMA-ES population)
+    stop_at_threshold: bool = False  # end a trial when it reaches the threshold
+    z1_bound: float | None = None  # tracking: |z1| < z1_bound for t >= settle_time
+    metric: str | None = None  # metric: the column
+    direction: str = "min"  # metric: "min" or "max"
+    require_ok: bool = False  # a failed sample is worse than any feasible one
+    starts: int = 8  # gradient: parallel starts
+    sobol_starts: int = 64  # gradient: the Sobol batch the starts are the best of
+    learning_rate: float = 0.02  # gradient: Adam step in unit-cube coordinates
+    smooth: float = 0.0  # gradient: soft-min temperature beta (0: the hard minimum)
+
+    @property
+    def target(self) -> float:
+        """The threshold in objective units (negated for a maximised metric)."""
+        if self.threshold is None:  # robustness and tracking: falsified at 0
+            return -math.inf if self.objective == "metric" else 0.0
+        t = self.threshold
+        return -t if self.objective == "metric" and self.direction == "max" else t
+
+
+def _fail(key: str, value: Any, allowed: str) -> ValueError:
+    return ValueError(f"search.{key} = {value!r}: {allowed}")
+
+
+def _int(table: Mapping, key: str, default: int, minimum: int) -> int:
+    v = table.get(key, default)
+    if not isinstance(v, int) or isinstance(v, bool) or v < minimum:
+        raise _fail(key, v, f"must be an integer >= {minimum}")
+    return v
+
+
+def _float(table: Mapping, key: str, default, *, positive=False, nonneg=False):
+    v = table.get(key, default)
+    if v is None:
+        return None
+    if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
+        raise _fail(key, v, "must be a finite number")
+    if positive and not v > 0:
+        raise _fail(key, v, "must be > 0")
+    if nonneg and not v >= 0:
+        raise _fail(key, v, "must be >= 0")
+    return float(v)
+
+
+def _bool(table: Mapping, key: str, default: bool) -> bool:
+    v = table.get(key, default)
+    if not isinstance(v, bool):
+        raise _fail(key, v, "must be true or false")
+    return v
+
+
+def _one_of(table: Mapping, key: str, default: str, allowed: Sequence[str]) -> str:
+    v = table.get(key, default)
+    if v not in allowed:
+        raise _fail(key, v, f"allowed values are {', '.join(allowed)}")
+    return v
+
+
+def parse_search(table: Mapping, metric_names: Sequence[str]) -> Search:
+    """Validate a raw `[search]` table; `metric_names` are the plant's metric columns."""
+    if not isinstance(table, Mapping):
+        raise ValueError(f"[search] must be a table, got {table!r}")
+    fields = tuple(Search.__dataclass_fields__)
+    unknown = [k for k in table if k not in fields]
+    if unknown:
+        raise ValueError(f"unknown key search.{unknown[0]!r}; allowed: {', '.join(fields)}")
+    d = Search()
+    methods = table.get("methods", list(d.methods))
+    if not isinstance(methods, list | tuple) or not methods:
+        raise _fail("methods", methods, f"must be a non-empty list of {', '.join(METHODS)}")
+    for m in methods:
+        if m not in METHODS:
+            raise _fail("methods", m, f"allowed methods are {', '.join(METHODS)}")
+    if len(set(methods)) < len(methods):
+        raise _fail("methods", methods, "methods must not repeat")
+    objective = _one_of(table, "objective", d.objective, OBJECTIVES)
+    s = Search(
+        objective=objective,
+        methods=tuple(methods),
+        budget=_int(table, "budget", d.budget, 1),
+        trials=_int(table, "trials", d.trials, 1),
+        threshold=_float(table, "threshold", d.threshold),
+        seed=_int(table, "seed", d.seed, 0),
+        batch=_int(table, "batch", d.batch, 2),
+        stop_at_threshold=_bool(table, "stop_at_threshold", d.stop_at_threshold),
+        z1_bound=_float(table, "z1_bound", d.z1_bound, positive=True),
+        metric=table.get("metric", d.metric),
+        direction=_one_of(table, "direction", d.direction, DIRECTIONS),
+        require_ok=_bool(table, "require_ok", d.require_ok),
+        starts=_int(table, "starts", d.starts, 1),
+        sobol_starts=_int(table, "sobol_starts", d.sobol_starts, 1),
+        learning_rate=_float(table, "learning_rate", d.learning_rate, positive=True),
+        smooth=_float(table, "smooth", d.smooth, nonneg=True),
+    )
+    if objective == "tracking" and s.z1_bound is None:
+        raise ValueError("search.z1_bound: missing; objective = 'tracking' needs it, e.g. 0.015")
+    if objective != "tracking" and "z1_bound" in table:
+        raise _fail("z1_bound", s.z1_bound, "only used by objective = 'tracking'")
+    if objective == "metric":
+        if s.metric not in metric_names:
+            raise _fail("metric", s.metric, f"allowed metric columns are {', '.join(metric_names)}")
+    else:
+        for key in ("metric", "direction"):
+            if key in table:
+                raise _fail(key, table[key], "only used by objective = 'metric'")
+    if s.sobol_starts < s.starts:
+        raise _fail("sobol_starts", s.sobol_starts, f"must be >= search.starts = {s.starts}")
+    return s
