@@ -51,25 +51,27 @@ def network_factors(x, plant: Plant) -> tuple[tuple[jnp.ndarray, ...], ...]:
     return tuple(factors(net, x[: net.n_inputs]) for net in plant.networks if net is not None)
 
 
-def closed_loop(t, x, u, alpha_d, fhat_learned, norm_sq, p: Params, plant: Plant, sliding, tol):
+def closed_loop(
+    t, x, u, alpha_d, fhat_learned, norm_sq, p: Params, plant: Plant, sliding, tol, law=ctl
+):
     """Plant and controller at one state, given each network's `fhat_i` and `|theta_i|^2`.
 
     Everything but the weight vectors themselves: both the reference vector field and
-    the fast rollout call this.
+    the fast rollout call this. `law` is the controller variant's module
+    (`iblf_jax.controllers`; the IBLF by default), chosen once from the static spec.
     """
     v = p["b_hat"] * u
     yd, yd_dot = ctl.reference(t, p)
     f_true = plant.drift(x, p)
-    beta = ctl.barrier_gains(x, v, p)
     learned = dict(zip(plant.learned, fhat_learned, strict=True))
     fhat = jnp.stack([learned.get(i, f_true[i - 1]) for i in range(1, plant.order + 1)])
-    steps = ctl.virtual_controls(x, alpha_d, yd, yd_dot, fhat, beta, p)
-    z_last, v_dot = ctl.input_law(v, steps, beta, p)
+    cl = law.control_law(x, v, alpha_d, yd, yd_dot, fhat, p)
+    steps = cl.steps
     weights = tuple(
         ctl.weight_rate(
             fhat[i - 1],
             norm_sq[k],
-            beta[i - 1],
+            cl.gain[i - 1],
             steps.z[i - 1],
             p[f"p{i}"],
             p[f"c_theta{i}"],
@@ -79,19 +81,20 @@ def closed_loop(t, x, u, alpha_d, fhat_learned, norm_sq, p: Params, plant: Plant
         for k, i in enumerate(plant.learned)
     )
     b = plant.input_gain(p)
-    x_next = jnp.concatenate([x[1:], (b * u + ctl.disturbance(t, p))[None]])
+    u_plant = law.plant_input(u, p)
+    x_next = jnp.concatenate([x[1:], (b * u_plant + ctl.disturbance(t, p))[None]])
     rates = Controls(
         x=f_true + x_next,  # eqs. (1), (2) with x_n' = f_n + b u + d(t)
-        u=v_dot / p["b_hat"],  # u' = v' / b_hat (SPEC 1, input gain)
+        u=cl.v_dot / p["b_hat"],  # u' = v' / b_hat (SPEC 1, input gain)
         alpha_d=steps.alpha_d_dot,
         weights=weights,
     )
-    z = jnp.concatenate([steps.z, z_last[None]])
+    z = jnp.concatenate([steps.z, cl.z_last[None]])
     modes = tuple(w.sliding for w in weights)
     return rates, Outputs(yd, z, steps.alpha, f_true, fhat, rates.u, modes, tuple(norm_sq))
 
 
-def vector_field(t, state: State, p: Params, plant: Plant, sliding=None, tol=0.0):
+def vector_field(t, state: State, p: Params, plant: Plant, sliding=None, tol=0.0, law=ctl):
     """The closed-loop right-hand side and the controller's outputs at `(t, state)`.
 
     `sliding` is the projection mode per network: `None` decides it here from this state
@@ -103,7 +106,7 @@ def vector_field(t, state: State, p: Params, plant: Plant, sliding=None, tol=0.0
     fhat = [jnp.dot(th, phi) for th, phi in zip(state.theta, phis, strict=True)]  # eq. (7)
     norm_sq = [jnp.dot(th, th) for th in state.theta]
     rates, out = closed_loop(
-        t, state.x, state.u, state.alpha_d, fhat, norm_sq, p, plant, sliding, tol
+        t, state.x, state.u, state.alpha_d, fhat, norm_sq, p, plant, sliding, tol, law
     )
     theta_dot = tuple(
         w.c * phi - w.s * th  # eqs. (38), (39)
@@ -112,7 +115,7 @@ def vector_field(t, state: State, p: Params, plant: Plant, sliding=None, tol=0.0
     return State(rates.x, rates.u, rates.alpha_d, theta_dot), out
 
 
-def initial_state(p: Params, plant: Plant) -> State:
+def initial_state(p: Params, plant: Plant, law=ctl) -> State:
     """`x(0)`, `u(0)` from the parameters, `theta_i(0) = 0`, filters at their targets."""
     n = plant.order
     dtype = p["uc"].dtype
@@ -121,7 +124,6 @@ def initial_state(p: Params, plant: Plant) -> State:
     theta = tuple(jnp.zeros(net.size, dtype) for net in plant.networks if net is not None)
     yd, yd_dot = ctl.reference(jnp.zeros((), dtype), p)
     f_true = plant.drift(x, p)
-    beta = ctl.barrier_gains(x, p["b_hat"] * u, p)
     fhat = f_true * jnp.asarray([net is None for net in plant.networks], dtype)  # theta = 0
-    steps = ctl.virtual_controls(x, None, yd, yd_dot, fhat, beta, p, init=True)
-    return State(x, u, steps.alpha_d, theta)
+    cl = law.control_law(x, p["b_hat"] * u, None, yd, yd_dot, fhat, p, init=True)
+    return State(x, u, cl.steps.alpha_d, theta)

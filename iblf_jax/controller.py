@@ -2,6 +2,11 @@
 
 Single-sample functions of scalars and small vectors; batching is one `vmap` at the top.
 Notation as in SPEC 1: `beta_i = kc_i^2 / (kc_i^2 - x_i^2)`, `v = b_hat u`.
+
+This module is also the `"iblf"` entry of `iblf_jax.controllers`: every controller
+variant exposes the same interface (`control_law`, `plant_input`, `error_margins`,
+`CHECKED`, `ERROR_BOUNDED`, `extra_param_names`, `extra_defaults`; see
+`iblf_jax/controllers/__init__.py`), and the closed loop picks one from `Spec.controller`.
 """
 
 from __future__ import annotations
@@ -33,6 +38,34 @@ class Steps(NamedTuple):
     alpha: jnp.ndarray  # virtual controls alpha_i, eqs. (15), (26)
     alpha_d: jnp.ndarray  # filter states alpha_{i,d}
     alpha_d_dot: jnp.ndarray  # filter rates, eqs. (16), (27)
+
+
+class Law(NamedTuple):
+    """What a controller variant computes at one state (the shared interface).
+
+    `gain[i]` is `g_i` with `dV_i/dz_i = g_i z_i` for step i's Lyapunov function: the
+    adaptive law (38) is `theta_i' = Proj(p_i Phi_i g_i z_i)` (IBLF: `g_i = beta_i`).
+    """
+
+    steps: Steps
+    gain: jnp.ndarray  # (n,)
+    z_last: jnp.ndarray  # z_{n+1} = v - alpha_{n,d}, units of v
+    v_dot: jnp.ndarray
+
+
+# The bounded quantities whose crossing ends a run (metrics.violations): the IBLF's law is
+# defined while |x_i| < kc_i, |v| < vc and |alpha_{i,d}| < kc_{i+1} (rho's domain, SPEC 3).
+CHECKED = ("x", "u", "alpha_d")
+ERROR_BOUNDED = False  # no bounds on the errors z_i of their own
+
+
+def extra_param_names(n: int) -> tuple[str, ...]:
+    """Flat parameters beyond SPEC 5's that this controller needs: none."""
+    return ()
+
+
+def extra_defaults(values: dict[str, float], n: int) -> dict[str, float]:
+    return {}
 
 
 def reference(t, p):
@@ -92,6 +125,29 @@ def input_law(v, steps: Steps, beta, p):
         - beta[n - 1] * steps.z[n - 1] / beta[n]
     )
     return z_last, v_dot
+
+
+def control_law(x, v, alpha_d, yd, yd_dot, fhat, p, *, init: bool = False) -> Law:
+    """Steps 1..n+1 of the IBLF design at one state (SPEC 1); see `virtual_controls`."""
+    beta = barrier_gains(x, v, p)
+    steps = virtual_controls(x, alpha_d, yd, yd_dot, fhat, beta, p, init=init)
+    z_last, v_dot = input_law(v, steps, beta, p)
+    return Law(steps, beta[:-1], z_last, v_dot)
+
+
+def plant_input(u, p):
+    """The input the plant receives: the state `u` itself (the barrier keeps it inside)."""
+    return u
+
+
+def end_of_step_input(u, p):
+    """The input state after a step: unchanged (only the quadratic design clips it)."""
+    return u
+
+
+def error_margins(t, state, p) -> jnp.ndarray:
+    """Margins of bounds on the errors `z_i`: the IBLF has none (an empty array)."""
+    return jnp.zeros((0,), state.x.dtype)
 
 
 def barrier_gains(x, v, p):

@@ -102,7 +102,7 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
     from iblf_jax.integrate import RK4, _axpy, _first_bad, _start_tol
 
     tableau = tableau or RK4
-    plant, dt = spec.plant, spec.dt
+    plant, dt, law = spec.plant, spec.dt, spec.law
     frozen = spec.projection == "frozen"
     nets = [_Net(th, p[f"c_theta{i}"]) for th, i in zip(y.theta, plant.learned, strict=True)]
 
@@ -113,7 +113,7 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
             f, n2 = net.stage(A, B, fl)
             fhat.append(f)
             norm_sq.append(n2)
-        rates, out = closed_loop(t_s, x, u, a_d, fhat, norm_sq, p, plant, sliding, tol)
+        rates, out = closed_loop(t_s, x, u, a_d, fhat, norm_sq, p, plant, sliding, tol, law)
         for net, w in zip(nets, rates.weights, strict=True):
             net.rates.append(w)
         return rates, out, norm_sq
@@ -122,7 +122,7 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
     r1, out, _ = evaluate(t, y.x, y.u, y.alpha_d, start, None, _start_tol(spec))
     mode = out.sliding if frozen else None
     rates = [r1]
-    flags = mt.no_violations(plant)  # the start state passed as the last step's result
+    flags = mt.no_violations(plant, law)  # the start state passed as the last step's result
     for row, c in zip(tableau.a, tableau.c[1:], strict=True):
         x = _axpy(y.x, dt, row, [r.x for r in rates])
         u = _axpy(y.u, dt, row, [r.u for r in rates])
@@ -130,9 +130,8 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
         coeffs = [net.combine(row, dt) for net in nets]
         r, _, norm_sq = evaluate(t + c * dt, x, u, a_d, coeffs, mode, 0.0)
         stage = State(x, u, a_d, y.theta)
-        flags = _first_bad(
-            flags, mt.violations(stage, p, plant, [jnp.isfinite(n) for n in norm_sq])
-        )
+        finite = [jnp.isfinite(n) for n in norm_sq]
+        flags = _first_bad(flags, mt.violations(stage, p, plant, finite, t=t + c * dt, law=law))
         rates.append(r)
     x = _axpy(y.x, dt, tableau.b, [r.x for r in rates])
     u = _axpy(y.u, dt, tableau.b, [r.u for r in rates])
@@ -146,6 +145,8 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
             A, B, norm_sq = A * scale, [b * scale for b in B], norm_sq * scale * scale
         theta.append(expand(net.theta, A, B, net.factors))
         finite.append(jnp.isfinite(norm_sq))
-    y_next = State(x, u, a_d, tuple(theta))
-    crossed, nonfinite = _first_bad(flags, mt.violations(y_next, p, plant, finite))
+    y_next = State(x, law.end_of_step_input(u, p), a_d, tuple(theta))
+    crossed, nonfinite = _first_bad(
+        flags, mt.violations(y_next, p, plant, finite, t=t + dt, law=law)
+    )
     return y_next, out, crossed, nonfinite

@@ -73,23 +73,24 @@ def rk4_step(t, y: State, p: Params, spec: Spec, tableau: ButcherTableau = RK4):
     projection of each network is decided at the start state and held through the
     stages, and the weights are rescaled onto their balls afterwards (SPEC 1).
     """
-    plant, dt = spec.plant, spec.dt
+    plant, dt, law = spec.plant, spec.dt, spec.law
     frozen = spec.projection == "frozen"
-    k1, out = vector_field(t, y, p, plant, tol=_start_tol(spec))
+    k1, out = vector_field(t, y, p, plant, tol=_start_tol(spec), law=law)
     mode = out.sliding if frozen else None
     ks = [k1]
-    flags = mt.no_violations(plant)  # the start state passed as the last step's result
+    flags = mt.no_violations(plant, law)  # the start state passed as the last step's result
     for row, c in zip(tableau.a, tableau.c[1:], strict=True):
         y_stage = _axpy(y, dt, row, ks)
-        flags = _first_bad(flags, mt.violations(y_stage, p, plant))
-        k, _ = vector_field(t + c * dt, y_stage, p, plant, sliding=mode, tol=0.0)
+        flags = _first_bad(flags, mt.violations(y_stage, p, plant, t=t + c * dt, law=law))
+        k, _ = vector_field(t + c * dt, y_stage, p, plant, sliding=mode, tol=0.0, law=law)
         ks.append(k)
     y_next = _axpy(y, dt, tableau.b, ks)
     if frozen:
         c_theta = [p[f"c_theta{i}"] for i in plant.learned]
         theta = tuple(map(ctl.rescale_to_ball, y_next.theta, c_theta))
         y_next = y_next._replace(theta=theta)
-    crossed, nonfinite = _first_bad(flags, mt.violations(y_next, p, plant))
+    y_next = y_next._replace(u=law.end_of_step_input(y_next.u, p))
+    crossed, nonfinite = _first_bad(flags, mt.violations(y_next, p, plant, t=t + dt, law=law))
     return y_next, out, crossed, nonfinite
 
 
@@ -100,10 +101,11 @@ class Carry(NamedTuple):
 
 
 def _initial_carry(p: Params, spec: Spec) -> Carry:
-    plant = spec.plant
-    y0 = initial_state(p, plant)
-    code, var = mt.classify(*mt.violations(y0, p, plant), plant.order)
+    plant, law = spec.plant, spec.law
     dtype = spec.jnp_dtype
+    y0 = initial_state(p, plant, law)
+    t0 = jnp.zeros((), dtype)
+    code, var = mt.classify(*mt.violations(y0, p, plant, t=t0, law=law), plant.order)
     t_fail = jnp.where(code == mt.OK, jnp.nan, 0.0).astype(dtype)  # fails at t = 0
     return Carry(y0, Status(code, var, t_fail), mt.init_running(plant, dtype))
 
@@ -134,7 +136,7 @@ def _finish(carry: Carry, p: Params, spec: Spec):
     """Fold the final step end `t_final` and turn the carry into metric columns."""
     dtype = spec.jnp_dtype
     t_end = jnp.asarray(spec.t_final, dtype)
-    _, out = vector_field(t_end, carry.y, p, spec.plant, tol=_start_tol(spec))
+    _, out = vector_field(t_end, carry.y, p, spec.plant, tol=_start_tol(spec), law=spec.law)
     alive = carry.status.code == mt.OK
     running = mt.update(carry.running, out, carry.y, p, jnp.asarray(spec.n_steps), alive, spec)
     cols = mt.finalize(running, p, spec)
@@ -172,7 +174,7 @@ class Record(NamedTuple):
 
 
 def _record(carry: Carry, t, p: Params, spec: Spec) -> Record:
-    _, out = vector_field(t, carry.y, p, spec.plant, tol=_start_tol(spec))
+    _, out = vector_field(t, carry.y, p, spec.plant, tol=_start_tol(spec), law=spec.law)
     return Record(t, carry.y, out, carry.status.code == mt.OK)
 
 

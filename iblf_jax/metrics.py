@@ -8,7 +8,9 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
+from iblf_jax import controller as iblf
 from iblf_jax.closed_loop import Outputs, State
 from iblf_jax.params import Params, Spec
 from iblf_jax.plants.base import Plant
@@ -19,12 +21,26 @@ OK, STATE_VIOLATION, INPUT_VIOLATION, INFEASIBLE, NONFINITE = range(len(STATUSES
 NO_VAR = -1
 
 
-def fail_var_names(plant: Plant) -> tuple[str, ...]:
-    """Names that `fail_var` indexes: the bounded quantities, then the weights."""
+def fail_var_names(plant: Plant, controller: str = "iblf") -> tuple[str, ...]:
+    """Names that `fail_var` indexes: the bounded quantities, then the weights, then (for
+    a controller with bounds on its errors, `blf`) `z1..z{n+1}`."""
+    from iblf_jax.controllers import get_controller
+
     n = plant.order
     bounded = [f"x{i}" for i in range(1, n + 1)] + ["u"]
     bounded += [f"alpha{i}d" for i in range(1, n + 1)]
-    return (*bounded, *(f"theta{i}" for i in plant.learned))
+    errors = _error_names(n) if get_controller(controller).ERROR_BOUNDED else ()
+    return (*bounded, *(f"theta{i}" for i in plant.learned), *errors)
+
+
+def _error_names(n: int) -> tuple[str, ...]:
+    return tuple(f"z{i}" for i in range(1, n + 2))
+
+
+def _checked(law, n: int) -> np.ndarray:
+    """Which of `x_1..x_n, u, alpha_{1,d}..alpha_{n,d}` end a run for this controller."""
+    groups = [("x", n), ("u", 1), ("alpha_d", n)]
+    return np.concatenate([np.full(k, g in law.CHECKED) for g, k in groups])
 
 
 def _margins(state: State, p: Params, plant: Plant) -> jnp.ndarray:
@@ -40,14 +56,20 @@ def _margins(state: State, p: Params, plant: Plant) -> jnp.ndarray:
 
 
 def violations(
-    state: State, p: Params, plant: Plant, theta_finite=None
+    state: State, p: Params, plant: Plant, theta_finite=None, *, t=None, law=iblf
 ) -> tuple[jnp.ndarray, jnp.ndarray]:
     """`(crossed, nonfinite)`: per bounded quantity, margin <= 0; per variable, non-finite.
 
     `theta_finite` (one boolean per network) replaces the check of the weight vectors
-    where the caller knows it without reading them (the fast rollout).
+    where the caller knows it without reading them (the fast rollout). `law` is the
+    controller variant (`iblf_jax.controllers`): it decides which bounds count
+    (`law.CHECKED`) and adds its bounds on the errors `z_i` at time `t` after the others.
     """
     crossed = _margins(state, p, plant) <= 0  # NaN compares False: left to `nonfinite`
+    if not np.all(checked := _checked(law, plant.order)):
+        crossed = crossed & jnp.asarray(checked)
+    if law.ERROR_BOUNDED:
+        crossed = jnp.concatenate([crossed, law.error_margins(t, state, p) <= 0])
     if theta_finite is None:
         theta_finite = [jnp.all(jnp.isfinite(th)) for th in state.theta]
     nonfinite = jnp.concatenate(
@@ -61,22 +83,32 @@ def violations(
     return crossed, nonfinite
 
 
-def no_violations(plant: Plant) -> tuple[jnp.ndarray, jnp.ndarray]:
+def no_violations(plant: Plant, law=iblf) -> tuple[jnp.ndarray, jnp.ndarray]:
     """All-clear `(crossed, nonfinite)` flags, shaped as `violations` returns them."""
     n = plant.order
-    return jnp.zeros(2 * n + 1, bool), jnp.zeros(2 * n + 1 + len(plant.learned), bool)
+    errors = n + 1 if law.ERROR_BOUNDED else 0
+    return jnp.zeros(2 * n + 1 + errors, bool), jnp.zeros(2 * n + 1 + len(plant.learned), bool)
 
 
 def classify(crossed: jnp.ndarray, nonfinite: jnp.ndarray, n: int):
-    """Status code and `fail_var` index from the flags, first match wins (SPEC 3)."""
+    """Status code and `fail_var` index from the flags, first match wins (SPEC 3).
+
+    `crossed` beyond its first `2n + 1` entries holds a controller's bounds on the errors
+    (`blf`: `|z_i| >= kb_i`): they count as `infeasible` (the law is undefined there, as
+    it is outside rho's domain for the IBLF), after the filter states, and index the
+    names after the weights (`fail_var_names`).
+    """
     groups = (
         (STATE_VIOLATION, 0, crossed[:n]),
         (INPUT_VIOLATION, n, crossed[n : n + 1]),
-        (INFEASIBLE, n + 1, crossed[n + 1 :]),
+        (INFEASIBLE, n + 1, crossed[n + 1 : 2 * n + 1]),
+        (INFEASIBLE, nonfinite.shape[0], crossed[2 * n + 1 :]),
         (NONFINITE, 0, nonfinite),
     )
     code, var = jnp.asarray(OK), jnp.asarray(NO_VAR)
     for group_code, offset, flags in reversed(groups):
+        if flags.shape[0] == 0:
+            continue
         hit = jnp.any(flags)
         code = jnp.where(hit, group_code, code)
         var = jnp.where(hit, offset + jnp.argmax(flags), var)
@@ -204,11 +236,11 @@ def finalize(run: Running, p: Params, spec: Spec) -> dict[str, jnp.ndarray]:
 def decode(cols: dict, plant: Plant) -> dict:
     """Metric columns as numpy, with `status` and `fail_var` as strings (SPEC 4 rows).
 
-    Works for one sample (scalars) and for a batch (1-d arrays) alike.
+    Works for one sample (scalars) and for a batch (1-d arrays) alike, and for every
+    controller (the error names `z_i` of `blf` follow the IBLF's names).
     """
-    import numpy as np
-
-    names = np.asarray([*fail_var_names(plant), ""], dtype=object)  # index -1 -> ""
+    names = [*fail_var_names(plant), *_error_names(plant.order), ""]  # index -1 -> ""
+    names = np.asarray(names, dtype=object)
     out = {name: np.asarray(cols[name], dtype=np.float64) for name in metric_names(plant)}
     out["status"] = np.asarray(STATUSES, dtype=object)[np.asarray(cols["status"], dtype=int)]
     out["t_fail"] = np.asarray(cols["t_fail"], dtype=np.float64)

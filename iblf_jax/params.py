@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 import numpy as np
 
+from iblf_jax.controllers import NAMES as CONTROLLERS
+from iblf_jax.controllers import get_controller
 from iblf_jax.plants.base import Plant
 
 Params = dict[str, jnp.ndarray]
@@ -29,10 +31,12 @@ _GENERIC = {
 }  # fmt: skip
 
 
-def param_names(plant: Plant) -> tuple[str, ...]:
+def param_names(plant: Plant, controller: str = "iblf") -> tuple[str, ...]:
     """The flat parameter names of a plant, in the canonical column order (SPEC 5).
 
     `p_i` and `c_theta_i` exist only for steps with a network (see `Plant.networks`).
+    A controller variant's own parameters (`blf`: `kb1..kb{n+1}`) follow `uc, b_hat`;
+    the IBLF (the default) has none.
     """
     n = plant.order
     names = [f"k{i}" for i in range(1, n + 2)]
@@ -41,6 +45,7 @@ def param_names(plant: Plant) -> tuple[str, ...]:
     names += [f"c_theta{i}" for i in plant.learned]
     names += [f"kc{i}" for i in range(1, n + 1)]
     names += ["uc", "b_hat"]
+    names += get_controller(controller).extra_param_names(n)
     names += [f"x{i}_0" for i in range(1, n + 1)]
     names += ["u_0", "yd_amp", "yd_freq", "d_amp", "d_freq", "d_phase"]
     names += [name for name, _ in plant.constants]
@@ -56,13 +61,16 @@ def _generic_default(name: str) -> float:
     return _GENERIC[stem]
 
 
-def default_params(plant: Plant) -> dict[str, float]:
+def default_params(plant: Plant, controller: str = "iblf") -> dict[str, float]:
     """The plant's nominal parameter values as Python floats, every name present.
 
-    `b_hat` defaults to the plant's nominal input gain `b` (SPEC 1).
+    `b_hat` defaults to the plant's nominal input gain `b` (SPEC 1). A controller's own
+    parameters default to what its module derives from the nominal values
+    (`blf`: `docs/baselines.md`, rule (B6)).
     """
     given = dict(plant.defaults)
     values = dict(plant.constants)
+    extra = get_controller(controller).extra_param_names(plant.order)
     for name in param_names(plant):
         if name in values:
             continue
@@ -73,7 +81,9 @@ def default_params(plant: Plant) -> dict[str, float]:
     unknown = set(given) - set(param_names(plant))
     if unknown:
         raise ValueError(f"plant {plant.name!r}: defaults for unknown names {sorted(unknown)}")
-    return {name: float(values[name]) for name in param_names(plant)}
+    if extra:
+        values.update(get_controller(controller).extra_defaults(values, plant.order))
+    return {name: float(values[name]) for name in param_names(plant, controller)}
 
 
 @dataclass(frozen=True)
@@ -86,8 +96,11 @@ class Spec:
     settle_steps: int = 15_000  # first step index counted in the tail (t >= settle_time)
     projection: str = "frozen"
     dtype: str = "float64"
+    controller: str = "iblf"  # a variant of iblf_jax.controllers: a different compile
 
     def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller = {self.controller!r}; allowed: {CONTROLLERS}")
         if self.projection not in PROJECTIONS:
             raise ValueError(f"projection = {self.projection!r}; allowed: {PROJECTIONS}")
         if self.dtype not in DTYPES:
@@ -114,10 +127,20 @@ class Spec:
     def jnp_dtype(self):
         return jnp.dtype(self.dtype)
 
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        """The flat parameter names of this rollout: the plant's and the controller's."""
+        return param_names(self.plant, self.controller)
+
+    @property
+    def law(self):
+        """The controller variant's module (`iblf_jax.controllers`)."""
+        return get_controller(self.controller)
+
 
 def as_params(values: Mapping[str, float | np.ndarray], spec: Spec) -> Params:
     """Cast a mapping of flat names to arrays of the spec's dtype; every name required."""
-    names = param_names(spec.plant)
+    names = spec.param_names
     missing = [n for n in names if n not in values]
     extra = [n for n in values if n not in names]
     if missing or extra:
