@@ -52,6 +52,8 @@ def test_audit_passes_on_the_smoke_sweep_at_its_dt(tmp_path):
     summary = (out / "summary.md").read_text()
     head = summary.split("## Worst value")[0]
     assert "## Step-size audit" in head and "passed" in head
+    run_sweep(cfg, out, quiet=True, report=False, resume=True)  # complete: no second audit
+    assert json.loads((out / "meta.json").read_text())["audit"] == audit
 
 
 def test_audit_flags_a_dt_too_large_for_a_stiff_sample(tmp_path, capsys):

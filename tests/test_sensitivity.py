@@ -268,6 +268,9 @@ def test_sensitivity_command_line(tmp_path, capsys):
     assert cli.main(["sensitivity", str(path), "--out", str(out), "--quiet"]) == 2
     assert "--resume" in capsys.readouterr().err
     assert cli.main(["sensitivity", str(path), "--out", str(out), "--resume", "--quiet"]) == 0
+    (out / "sensitivity.md").write_text("stale")
+    assert cli.main(["sensitivity", str(path), "--out", str(out), "--overwrite", "--quiet"]) == 0
+    assert (out / "sensitivity.md").read_text() == again.markdown
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "b"\nplant = "case1"\n[sensitivity]\nbase = 3\n')
     assert cli.main(["sensitivity", str(bad), "--out", str(tmp_path / "b")]) == 2
