@@ -11,7 +11,7 @@ _SERIES_BELOW = 1e-3
 
 
 def barrier_gain(x: jnp.ndarray, bound: jnp.ndarray) -> jnp.ndarray:
-    """`beta = k^2 / (k^2 - x^2)`, the factor the IBLF puts on each error (SPEC 1)."""
+    """`beta = k^2 / (k^2 - x^2)`, the factor the IBLF puts on each error (docs/design.md §1.3)."""
     return 1.0 / ((1.0 - x / bound) * (1.0 + x / bound))
 
 
@@ -32,10 +32,10 @@ def rho(z: jnp.ndarray, a: jnp.ndarray, bound: jnp.ndarray) -> jnp.ndarray:
     on the side `z` moves towards (`G = (k - a - z)(k + a)` for `z > 0`,
     `(k + a + z)(k - a)` for `z < 0`), nothing cancels anywhere in the domain.
 
-    Departure from SPEC 1, which prints the equivalent `(k^2/s) atanh(r)/r`: there
+    Departure (docs/design.md §1.7, §7) from the equivalent `(k^2/s) atanh(r)/r`: there
     `1 - |r|` is itself a product of the two gaps and rounds to 0 when `a` and `a + z`
     approach opposite edges (rho then comes out inf though it is finite); this form keeps
-    full accuracy there and costs one `log1p` instead of `atanh`'s two. Like SPEC's form
+    full accuracy there and costs one `log1p` instead of `atanh`'s two. Like that form
     it never uses the cancelling difference of two `atanh`. `rho(0, a; k) =
     k^2 / (k^2 - a^2)`, eq. (14).
     """

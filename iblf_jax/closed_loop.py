@@ -1,4 +1,4 @@
-"""Plant plus controller as one vector field `f(t, state, params) -> dstate` (SPEC 1)."""
+"""Plant plus controller as one vector field `f(t, state, params) -> dstate` (docs/design.md §1)."""
 
 from __future__ import annotations
 
@@ -85,7 +85,7 @@ def closed_loop(
     x_next = jnp.concatenate([x[1:], (b * u_plant + ctl.disturbance(t, p))[None]])
     rates = Controls(
         x=f_true + x_next,  # eqs. (1), (2) with x_n' = f_n + b u + d(t)
-        u=cl.v_dot / p["b_hat"],  # u' = v' / b_hat (SPEC 1, input gain)
+        u=cl.v_dot / p["b_hat"],  # u' = v' / b_hat (docs/design.md §1.2)
         alpha_d=steps.alpha_d_dot,
         weights=weights,
     )
@@ -100,7 +100,7 @@ def vector_field(t, state: State, p: Params, plant: Plant, sliding=None, tol=0.0
     `sliding` is the projection mode per network: `None` decides it here from this state
     (pointwise (39) with `tol = 0`, or the start of a frozen step with
     `tol = controller.sphere_tol(dtype)`); a tuple of booleans holds a mode decided
-    earlier (SPEC 1, frozen projection).
+    earlier (docs/design.md §1.9, frozen projection).
     """
     phis = [outer(f) for f in network_factors(state.x, plant)]
     fhat = [jnp.dot(th, phi) for th, phi in zip(state.theta, phis, strict=True)]  # eq. (7)

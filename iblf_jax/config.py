@@ -1,4 +1,4 @@
-"""Configs: TOML files parsed into frozen dataclasses, with `--set` overrides (SPEC 5).
+"""Configs: TOML files parsed into frozen dataclasses, with `--set` overrides (docs/design.md §5).
 
 Every rule raises a `ValueError` at load time that names the key, the value and what is
 allowed; nothing is written before a config has passed.
@@ -101,7 +101,7 @@ class Config:
         return max(1, round(self.simulation.record_dt / self.simulation.dt))
 
 
-# ---------------------------------------------------------------- value rules (SPEC 5)
+# ---------------------------------------------------------------- value rules (docs/design.md §5.3)
 
 
 def _is_number(v: Any) -> bool:
@@ -158,7 +158,7 @@ def _check_values(params: Mapping[str, float], vary: Mapping[str, VarySpec], pla
             _check_sign(f"sweep.vary.{name}", name, v, plant)
     for name, bound in _bounded_pairs(plant):
         if bound in vary and name != "yd_amp":
-            continue  # a sample whose initial state is outside fails at t = 0 (SPEC 3)
+            continue  # a sample whose initial state is outside fails at t = 0 (docs/design.md §3.4)
         # yd_amp has no runtime check (rho_1 needs |yd| < kc1): its worst case must hold.
         limit = min(_extremes(vary[bound])) if bound in vary else params[bound]
         values = _extremes(vary[name]) if name in vary else [params[name]]
@@ -404,7 +404,7 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
-    """Read a TOML config file and validate it (SPEC 5)."""
+    """Read a TOML config file and validate it (docs/design.md §5)."""
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"config file {str(path)!r} is a folder, not a TOML file")

@@ -1,7 +1,7 @@
 """The IBLF controller: virtual controls, command filters, input law, adaptive laws.
 
 Single-sample functions of scalars and small vectors; batching is one `vmap` at the top.
-Notation as in SPEC 1: `beta_i = kc_i^2 / (kc_i^2 - x_i^2)`, `v = b_hat u`.
+Notation as in docs/design.md §1.3: `beta_i = kc_i^2 / (kc_i^2 - x_i^2)`, `v = b_hat u`.
 
 This module is also the `"iblf"` entry of `iblf_jax.controllers`: every controller
 variant exposes the same interface (`control_law`, `plant_input`, `error_margins`,
@@ -22,7 +22,7 @@ SPHERE_TOL = 1e-9
 
 
 def sphere_tol(dtype) -> float:
-    """SPEC 1's `1e-9`, widened to `64 eps` where that is larger (float32: 7.6e-6).
+    """The `1e-9` of docs/design.md §1.9, widened to `64 eps` where larger (float32: 7.6e-6).
 
     In float32 `1 - 1e-9 == 1`: a weight vector rescaled onto its ball lands a few ulp
     inside, the next step counts as interior and leaves the ball again, and the mode
@@ -54,13 +54,13 @@ class Law(NamedTuple):
 
 
 # The bounded quantities whose crossing ends a run (metrics.violations): the IBLF's law is
-# defined while |x_i| < kc_i, |v| < vc and |alpha_{i,d}| < kc_{i+1} (rho's domain, SPEC 3).
+# defined while |x_i| < kc_i, |v| < vc and |alpha_{i,d}| < kc_{i+1} (docs/design.md §3.2).
 CHECKED = ("x", "u", "alpha_d")
 ERROR_BOUNDED = False  # no bounds on the errors z_i of their own
 
 
 def extra_param_names(n: int) -> tuple[str, ...]:
-    """Flat parameters beyond SPEC 5's that this controller needs: none."""
+    """Flat parameters beyond docs/design.md §5.1 that this controller needs: none."""
     return ()
 
 
@@ -80,9 +80,9 @@ def disturbance(t, p):
 
 
 def virtual_controls(x, alpha_d, yd, yd_dot, fhat, beta, p, *, init: bool = False) -> Steps:
-    """Steps 1..n, eqs. (15), (26) in SPEC 1's form, and the command filters (16), (27).
+    """Steps 1..n, eqs. (15), (26) as in docs/design.md §1.4, and the command filters (16), (27).
 
-    Eq. (54) prints `alpha_{1d} rho_2`; the derivative `alpha_{1d}'` is meant (SPEC 1).
+    Eq. (54) prints `alpha_{1d} rho_2`; the derivative `alpha_{1d}'` is meant (docs/design.md §2.3).
     With `init=True` each filter starts at its target, `alpha_{i,d}(0) = alpha_i(0)`, so
     `alpha_{i,d}'(0) = 0` (Lemma 3 needs `alpha_tilde_i(0) = 0`); `alpha_d` is ignored.
     """
@@ -111,7 +111,7 @@ def virtual_controls(x, alpha_d, yd, yd_dot, fhat, beta, p, *, init: bool = Fals
 
 
 def input_law(v, steps: Steps, beta, p):
-    """Step n+1, the input as extended state (eqs. 32-35 with `v = b_hat u`, SPEC 1).
+    """Step n+1, the input as extended state (eqs. 32-35 with `v = b_hat u`, docs/design.md §1.5).
 
     Returns `(z_{n+1}, v')`. `beta` holds `beta_1..beta_{n+1}`.
     """
@@ -128,7 +128,7 @@ def input_law(v, steps: Steps, beta, p):
 
 
 def control_law(x, v, alpha_d, yd, yd_dot, fhat, p, *, init: bool = False) -> Law:
-    """Steps 1..n+1 of the IBLF design at one state (SPEC 1); see `virtual_controls`."""
+    """Steps 1..n+1 of the IBLF design at one state (docs/design.md §1); see `virtual_controls`."""
     beta = barrier_gains(x, v, p)
     steps = virtual_controls(x, alpha_d, yd, yd_dot, fhat, beta, p, init=init)
     z_last, v_dot = input_law(v, steps, beta, p)
@@ -187,11 +187,11 @@ def weight_rate(fhat_i, norm_sq, beta_i, z_i, p_i, c_theta, tol: float, sliding=
 
 
 def rescale_factor(norm_sq, c_theta):
-    """After a step, `theta <- theta * factor` puts it back on the ball (SPEC 1, item 3)."""
+    """After a step, `theta <- theta * factor` puts it back on the ball (docs/design.md §1.9)."""
     norm = jnp.sqrt(norm_sq)
     return jnp.where(norm > c_theta, c_theta / jnp.where(norm > 0, norm, 1.0), 1.0)
 
 
 def rescale_to_ball(theta, c_theta):
-    """After a step, put `theta` back on the ball `|theta| <= c_theta` (SPEC 1, item 3)."""
+    """After a step, put `theta` back on the ball `|theta| <= c_theta` (docs/design.md §1.9)."""
     return theta * rescale_factor(jnp.sum(theta * theta, axis=-1), c_theta)

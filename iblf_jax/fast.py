@@ -1,4 +1,4 @@
-"""The sweep's RK4 step, with the weight vectors carried in factored form (SPEC 1, 3).
+"""The sweep's RK4 step, with the weight vectors carried in factored form (docs/design.md §3.5).
 
 Every stage of the adaptive law moves `theta_i` along `Phi_i` and `theta_i` only
 (`theta' = c Phi - s theta`, `controller.WeightRate`), so each RK4 stage state is

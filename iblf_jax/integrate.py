@@ -59,7 +59,7 @@ def _first_bad(flags, new_flags):
     """Keep the flags of the earliest state (stage order) at which anything went wrong.
 
     States after it were reached through a vector field evaluated outside the domain,
-    so what they cross says nothing; SPEC 3's priority applies within one state.
+    so what they cross says nothing; within one state, docs/design.md §3.3 decides.
     """
     found = jnp.any(flags[0]) | jnp.any(flags[1])
     return tuple(jnp.where(found, old, new) for old, new in zip(flags, new_flags, strict=True))
@@ -68,10 +68,10 @@ def _first_bad(flags, new_flags):
 def rk4_step(t, y: State, p: Params, spec: Spec, tableau: ButcherTableau = RK4):
     """One step; returns `(y_next, outputs at the start state, crossed, nonfinite)`.
 
-    The domain is checked on every stage state and on the result (SPEC 3); the flags
+    The domain is checked on every stage state and on the result (docs/design.md §3.2); the flags
     returned are those of the first of these states that left it. In `frozen` mode the
     projection of each network is decided at the start state and held through the
-    stages, and the weights are rescaled onto their balls afterwards (SPEC 1).
+    stages, and the weights are rescaled onto their balls afterwards (docs/design.md §1.9).
     """
     plant, dt, law = spec.plant, spec.dt, spec.law
     frozen = spec.projection == "frozen"
@@ -147,7 +147,7 @@ def _finish(carry: Carry, p: Params, spec: Spec):
 
 
 def simulate(p: Params, spec: Spec, fast: bool = False) -> dict[str, jnp.ndarray]:
-    """One closed-loop run, reduced to the SPEC 4 metrics (a dict of scalars).
+    """One closed-loop run, reduced to the metrics of docs/design.md §4 (a dict of scalars).
 
     Pure and traceable: `jax.vmap(lambda q: simulate(q, spec))` is the batched rollout.
     `fast=False` steps with the plain `rk4_step`; `fast=True` with

@@ -1,4 +1,4 @@
-"""Failure detection, status codes and the online metric reductions (SPEC 3, 4).
+"""Failure detection, status codes and the online metric reductions (docs/design.md §3, §4).
 
 Everything here is reduced in the scan carry: a sweep never stores a trajectory.
 """
@@ -15,7 +15,7 @@ from iblf_jax.closed_loop import Outputs, State
 from iblf_jax.params import Params, Spec
 from iblf_jax.plants.base import Plant
 
-# Status codes, first match wins (SPEC 3).
+# Status codes, first match wins within a state (docs/design.md §3.3).
 STATUSES = ("ok", "state_violation", "input_violation", "infeasible", "nonfinite")
 OK, STATE_VIOLATION, INPUT_VIOLATION, INFEASIBLE, NONFINITE = range(len(STATUSES))
 NO_VAR = -1
@@ -91,7 +91,7 @@ def no_violations(plant: Plant, law=iblf) -> tuple[jnp.ndarray, jnp.ndarray]:
 
 
 def classify(crossed: jnp.ndarray, nonfinite: jnp.ndarray, n: int):
-    """Status code and `fail_var` index from the flags, first match wins (SPEC 3).
+    """Status code and `fail_var` index from the flags, first match wins (docs/design.md §3.3).
 
     `crossed` beyond its first `2n + 1` entries holds a controller's bounds on the errors
     (`blf`: `|z_i| >= kb_i`): they count as `infeasible` (the law is undefined there, as
@@ -116,7 +116,7 @@ def classify(crossed: jnp.ndarray, nonfinite: jnp.ndarray, n: int):
 
 
 class Running(NamedTuple):
-    """The scan carry of the online reductions for one sample (SPEC 4)."""
+    """The scan carry of the online reductions for one sample (docs/design.md §4)."""
 
     margin: jnp.ndarray  # (2n+1,) min over time of the `_margins`
     z1_max: jnp.ndarray
@@ -181,7 +181,7 @@ def update(run: Running, out: Outputs, state: State, p: Params, step, alive, spe
 
 
 def metric_names(plant: Plant) -> tuple[str, ...]:
-    """The numeric metric columns of SPEC 4 for this plant, in table order."""
+    """The numeric metric columns of docs/design.md §4 for this plant, in table order."""
     n = plant.order
     names = [f"margin_x{i}" for i in range(1, n + 1)] + ["margin_u"]
     names += [f"margin_alpha{i}d" for i in range(1, n + 1)]
@@ -234,7 +234,7 @@ def finalize(run: Running, p: Params, spec: Spec) -> dict[str, jnp.ndarray]:
 
 
 def decode(cols: dict, plant: Plant) -> dict:
-    """Metric columns as numpy, with `status` and `fail_var` as strings (SPEC 4 rows).
+    """Metric columns as numpy, with `status` and `fail_var` as strings (docs/design.md §4 rows).
 
     Works for one sample (scalars) and for a batch (1-d arrays) alike, and for every
     controller (the error names `z_i` of `blf` follow the IBLF's names).

@@ -1,7 +1,7 @@
 """Sweepable parameters (a flat pytree of arrays) and the static spec of a rollout.
 
 Every value a sweep may vary is an array leaf of a `dict[str, Array]` keyed by its flat,
-1-based SPEC 5 name; everything that fixes a shape or a loop length lives in `Spec`, a
+1-based name (docs/design.md §5.1); all that fixes a shape or a loop length lives in `Spec`, a
 frozen, hashable dataclass. A new parameter value never recompiles.
 """
 
@@ -32,7 +32,7 @@ _GENERIC = {
 
 
 def param_names(plant: Plant, controller: str = "iblf") -> tuple[str, ...]:
-    """The flat parameter names of a plant, in the canonical column order (SPEC 5).
+    """The flat parameter names of a plant, in the canonical column order (docs/design.md §5.1).
 
     `p_i` and `c_theta_i` exist only for steps with a network (see `Plant.networks`).
     A controller variant's own parameters (`blf`: `kb1..kb{n+1}`) follow `uc, b_hat`;
@@ -64,7 +64,7 @@ def _generic_default(name: str) -> float:
 def default_params(plant: Plant, controller: str = "iblf") -> dict[str, float]:
     """The plant's nominal parameter values as Python floats, every name present.
 
-    `b_hat` defaults to the plant's nominal input gain `b` (SPEC 1). A controller's own
+    `b_hat` defaults to the plant's nominal input gain `b` (docs/design.md §1.2). A controller's own
     parameters default to what its module derives from the nominal values
     (`blf`: `docs/baselines.md`, rule (B6)).
     """

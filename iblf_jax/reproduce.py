@@ -1,4 +1,4 @@
-"""`iblf reproduce`: the paper's four runs, Figs. 1-13 and the claim table (SPEC 2)."""
+"""`iblf reproduce`: the paper's four runs, Figs. 1-13 and the claim table (docs/design.md §2.4)."""
 
 from __future__ import annotations
 
@@ -67,7 +67,7 @@ def _constraints(row: dict) -> tuple[str, bool]:
 
 
 def claims(rows: dict[str, dict]) -> list[Claim]:
-    """Each claim of SPEC 2 beside its measured value. Nothing is tuned towards it."""
+    """Each claim of docs/design.md §2.4 beside its measured value. Nothing is tuned towards it."""
     out = []
     for run, bound_z, bound_f, settle in (("case1", 0.015, 0.01, 15), ("case2", 0.03, 0.12, 2)):
         r = rows[run]
@@ -98,7 +98,7 @@ def claims_markdown(items: list[Claim], timings: dict[str, float]) -> str:
     lines = [
         "# Claims of the paper, as measured by `iblf reproduce`",
         "",
-        "Fixed-step RK4, dt = 1e-3, float64, frozen projection (SPEC 1); 40 s per run.",
+        "Fixed-step RK4, dt = 1e-3, float64, frozen projection (docs/design.md §1.9); 40 s each.",
         "'NN error' is f_i - fhat_i along the trajectory. A claim that does not reproduce",
         "is reported as such.",
         "",

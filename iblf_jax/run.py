@@ -20,7 +20,7 @@ from iblf_jax.params import as_params
 
 
 def trajectory_table(rec: Record, plant) -> pd.DataFrame:
-    """The recorded run as SPEC 6 columns; rows after a failure (frozen state) dropped."""
+    """The recorded run as the columns of docs/design.md §6.2; rows after a failure dropped."""
     n = plant.order
     r = jax.tree.map(np.asarray, rec)
     cols = {"t": r.t}
@@ -64,8 +64,8 @@ def run_single(cfg: Config):
 @dataclass(frozen=True)
 class RunResult:
     out: Path  # the folder written
-    metrics: dict  # the SPEC 4 row
-    trajectory: pd.DataFrame  # the SPEC 6 trajectory table
+    metrics: dict  # the row of docs/design.md §4
+    trajectory: pd.DataFrame  # the trajectory table of docs/design.md §6.2
 
 
 # What `iblf simulate` writes into its folder (and all that `--overwrite` may remove).

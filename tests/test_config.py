@@ -1,4 +1,4 @@
-"""Config parsing and validation (SPEC 5): every error names its key, the good files load.
+"""Config parsing and validation (docs/design.md §5): every error names its key, good files load.
 
 No JAX runs here: everything is `parse_config` / `load_config` on small dicts and files.
 """
@@ -50,7 +50,7 @@ def key(text: str) -> str:
     return re.escape(text)
 
 
-# ---------------------------------------------------------------- errors (SPEC 5)
+# ---------------------------------------------------------------- errors (docs/design.md §5.3)
 
 # (id, raw config, regex the message must match: the key, and the value where sensible)
 ERRORS = [
@@ -192,7 +192,7 @@ ERRORS = [
     ),
 ]
 
-# Parameters that must be > 0 (SPEC 5), per plant.
+# Parameters that must be > 0 (docs/design.md §5.3), per plant.
 POSITIVE = {
     "case1": ["tau1", "tau2", "p1", "p2", "c_theta1", "c_theta2", "kc1", "kc2", "uc", "b_hat"],
     "manipulator": ["tau1", "tau2", "p2", "c_theta2", "kc1", "kc2", "uc", "b_hat", "M"],
@@ -276,7 +276,7 @@ def test_varied_initial_state_reaching_past_a_fixed_bound():
 
 
 def test_initial_state_and_its_bound_both_varied_is_allowed():
-    """Samples with |x1_0| >= kc1 then fail at t = 0 (SPEC 3) instead of the whole config."""
+    """Samples with |x1_0| >= kc1 then fail at t = 0 (docs/design.md §3.4), not the whole config."""
     vary = {"x1_0": {"low": -0.75, "high": 0.75}, "kc1": {"low": 0.55, "high": 1.0}}
     cfg = parse_config(raw(sweep=sobol(vary)))
     assert list(cfg.sweep.vary) == ["x1_0", "kc1"]
@@ -360,7 +360,7 @@ def test_every_shipped_config_loads(path):
 
 
 def test_paper_configs_match_spec_section_2():
-    """The shipped paper configs carry the values SPEC 2 gives (not what the code defaults to)."""
+    """The shipped paper configs carry the values of docs/design.md §2 (not the code's defaults)."""
     c1 = load_config(REPO / "configs" / "case1_paper.toml")
     expected1 = {
         "a1": 1.0,

@@ -1,7 +1,7 @@
 """Raised-cosine RBF features (eqs. 5-6) against a direct per-neuron loop in numpy.
 
-The reference builds each neuron from the SPEC 2 centre lists written out here (not read
-from the package), in the SPEC's order (first input slowest), and evaluates
+The reference builds each neuron from the centre lists of docs/design.md §2, written out here (not
+read from the package), in its order (first input slowest), and evaluates
 `phi_s(x) = prod_j xi(x_j; c_sj, sigma_j)`, `xi = 0.5 (1 + cos(pi (x_j - c_sj) / sigma_j))`
 inside `|x_j - c_sj| <= sigma_j`, else 0, one neuron and one input at a time.
 """
@@ -20,13 +20,13 @@ from hypothesis import strategies as st
 import iblf_jax as ib
 from iblf_jax.rbf import RBFNetwork, features
 
-# SPEC 2, Case 1. NN1: 9 centres -0.8 + 0.2 (s - 1), radius 0.4.
+# docs/design.md §2.1, Case 1. NN1: 9 centres -0.8 + 0.2 (s - 1), radius 0.4.
 NN1_CENTRES = [[-0.8 + 0.2 * (s - 1) for s in range(1, 10)]]
 NN1_RADII = [0.4]
 # NN2: x1 in {-0.8, -0.4, 0, 0.4, 0.8} (radius 0.6) times x2 in {-2.5, ..., 2.5} (0.7).
 NN2_CENTRES = [[-0.8, -0.4, 0.0, 0.4, 0.8], [-2.5 + 0.5 * j for j in range(11)]]
 NN2_RADII = [0.6, 0.7]
-# SPEC 2, Case 2: NN2 5 x 5 over the box, radius 1.0 in each input.
+# docs/design.md §2.2, Case 2: NN2 5 x 5 over the box, radius 1.0 in each input.
 MAN_CENTRES = [[-1.0, -0.5, 0.0, 0.5, 1.0]] * 2
 MAN_RADII = [1.0, 1.0]
 
@@ -68,7 +68,7 @@ def _eval(net, x, dtype="float64"):
 
 @pytest.mark.parametrize("name", sorted(NETWORKS))
 def test_network_matches_spec(name):
-    """The package's grids are the SPEC's (NN1's `0.2 (s-1)`, not the paper's `2 (s-1)`)."""
+    """The grids are those of docs/design.md §2 (NN1's `0.2 (s-1)`, not the paper's `2 (s-1)`)."""
     net, centres, radii = NETWORKS[name]
     assert net.n_inputs == len(centres)
     assert net.size == math.prod(len(c) for c in centres)

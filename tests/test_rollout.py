@@ -2,9 +2,9 @@
 DOP853, RK4's order, the frozen projection's invariance and convergence, the online
 metrics against the recorded trajectory, failure statuses, and float32 runs.
 
-`ReferenceLoop` below is written from SPEC 1-2 alone (numpy, no iblf_jax code): its rho
+`ReferenceLoop` below is written from docs/design.md §1-2 alone (numpy, no iblf_jax code): its rho
 is Gauss-Legendre quadrature of the integral definition (not the closed form), its
-networks are built neuron by neuron from the SPEC's centre lists.
+networks are built neuron by neuron from the centre lists of docs/design.md §2.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import iblf_jax as ib
 from iblf_jax import metrics as mt
 
 # ---------------------------------------------------------------------------------------
-# Independent numpy closed loop (SPEC 1), order n = 2.
+# Independent numpy closed loop (docs/design.md §1), order n = 2.
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(64)
 _GL_S, _GL_W = 0.5 * (_GL_X + 1.0), 0.5 * _GL_W
@@ -76,7 +76,7 @@ def manipulator_drift(x1, x2, P):
 
 @dataclass(frozen=True)
 class ReferenceLoop:
-    """SPEC 1 with n = 2; state `[x1, x2, u, alpha1d, alpha2d, theta_1..., theta_2...]`.
+    """docs/design.md §1 with n = 2; state `[x1, x2, u, alpha1d, alpha2d, theta_1..., theta_2...]`.
 
     No projection: used only where the weights stay inside their balls.
     """
@@ -153,7 +153,8 @@ class ReferenceLoop:
 
     def initial_state(self, P):
         """`theta = 0`, filters at their targets: `alpha_{1,d}(0) = alpha_1(0)`, then
-        `alpha_2(0)` with `alpha_{1,d}'(0) = 0`, `alpha_{2,d}(0) = alpha_2(0)` (SPEC 1)."""
+        `alpha_2(0)` with `alpha_{1,d}'(0) = 0`, `alpha_{2,d}(0) = alpha_2(0)`
+        (docs/design.md §1.10)."""
         thetas = [None if n == 0 else np.zeros(n) for n in self.sizes()]
         x1, x2, u = P["x1_0"], P["x2_0"], P["u_0"]
         c = self._controller(0.0, x1, x2, u, None, None, thetas, P, init=True)
@@ -304,7 +305,7 @@ def test_frozen_projection_keeps_ball_and_converges(simulate_case):
 
 def test_pointwise_projection_overshoots_its_bound(simulate_case):
     """The literal eq. (39) evaluated inside the RK4 stages lets |theta1| creep past
-    c_theta1 (SPEC 1); at dt = 1e-3 it overshoots by ~0.7 % (observed), frozen never."""
+    c_theta1 (docs/design.md §1.9); at dt = 1e-3 it overshoots ~0.7 % (observed), frozen never."""
     kw = dict(t_final=5.0, dt=1e-3, settle_time=2.0, record_every=100)
     pointwise = simulate_case(ib.CASE1, projection="pointwise", **kw)
     frozen = simulate_case(ib.CASE1, **kw)
@@ -324,7 +325,7 @@ def test_pointwise_projection_overshoots_its_bound(simulate_case):
 
 
 def metrics_from_record(rec, values, spec, settle_time):
-    """SPEC 4 from a record of every step end (record_every = 1), in numpy."""
+    """docs/design.md §4 from a record of every step end (record_every = 1), in numpy."""
     plant, n = spec.plant, spec.plant.order
     t = rec.t.astype(np.float64)
     x, u, a_d = rec.state.x, rec.state.u, rec.state.alpha_d

@@ -1,10 +1,10 @@
 """Peer: the Case 1 closed loop through ``diffrax.diffeqsolve``, vmapped over samples.
 
-A pure-``jnp`` single-sample vector field (written from ``SPEC.md``, independent of
+A pure-``jnp`` single-sample vector field (written from ``docs/design.md``, independent of
 ``iblf_jax`` and of the NumPy peer), classic RK4 built on ``diffrax.AbstractERK``,
 ``ConstantStepSize``, and only the final state saved.  The projection is the literal
-pointwise (39), by ``jnp.where``: diffrax's solver has no hook for the SPEC's
-per-step frozen mode and post-step rescale.
+pointwise (39), by ``jnp.where``: diffrax's solver has no hook for the
+per-step frozen mode (docs/design.md §1.9) and post-step rescale.
 
 State order (69 numbers)::
 
@@ -24,10 +24,10 @@ import jax.numpy as jnp
 import numpy as np
 
 N_STATE = 69
-PLANT_B = 1.0  # Case 1: b = 1, not a sweepable name (SPEC sec. 5)
+PLANT_B = 1.0  # Case 1: b = 1, not a sweepable name (docs/design.md §5.1)
 RHO_SERIES_BELOW = 1e-3
 
-_NN1_CENTRES = tuple(-0.8 + 0.2 * s for s in range(9))  # SPEC sec. 2 (paper's 2(s-1): typo)
+_NN1_CENTRES = tuple(-0.8 + 0.2 * s for s in range(9))  # docs/design.md §2.3 (paper's 2(s-1): typo)
 _NN1_RADIUS = 0.4
 _NN2_X1_CENTRES = (-0.8, -0.4, 0.0, 0.4, 0.8)
 _NN2_X1_RADIUS = 0.6
@@ -139,7 +139,7 @@ def vector_field(t, y, p: dict):
 
 
 def initial_state(p: dict):
-    """theta = 0, alpha_1d(0) = alpha_1(0), then alpha_2d(0) = alpha_2(0) (SPEC sec. 1)."""
+    """theta = 0, alpha_1d(0) = alpha_1(0), then alpha_2d(0) = alpha_2(0) (docs/design.md §1.10)."""
     dtype = jnp.result_type(p["x1_0"])
     t0 = jnp.zeros((), dtype)
     y = jnp.zeros(N_STATE, dtype).at[0].set(p["x1_0"]).at[1].set(p["x2_0"]).at[2].set(p["u_0"])

@@ -1,6 +1,6 @@
-"""Peer: a plain, vectorised NumPy implementation of the SPEC's Case 1 closed loop.
+"""Peer: a plain, vectorised NumPy implementation of the Case 1 closed loop (docs/design.md).
 
-Independent of ``iblf_jax`` (written from ``SPEC.md`` sections 1-3 only), so that the
+Independent of ``iblf_jax`` (written from ``docs/design.md`` §1-3 only), so that the
 project's rollout can be checked and timed against it.  One batch of samples is one
 ``(batch, 69)`` array; every parameter is a ``(batch,)`` array.
 
@@ -9,7 +9,7 @@ State order (69 numbers per sample)::
     x1, x2, u, alpha1d, alpha2d, theta1[9], theta2[55]
 
 ``vector_field`` is the closed loop ``f(t, y, params, mode)``; ``rk4_rollout`` is classic
-RK4 with the SPEC's "frozen" projection (mode decided at the start of each step, held
+RK4 with the "frozen" projection (docs/design.md §1.9: mode decided at each step's start, held
 through the four stages, then a rescale onto the ball).  ``mode=None`` in
 ``vector_field`` gives the literal pointwise projection (39), which the scipy peer uses.
 """
@@ -25,7 +25,7 @@ IX1, IX2, IU, IA1D, IA2D = 0, 1, 2, 3, 4
 TH1 = slice(5, 14)
 TH2 = slice(14, 69)
 
-# eqs. (5)-(6); NN1 centres -0.8 + 0.2 (s-1): the paper's 2 (s-1) is a typo (SPEC sec. 2).
+# eqs. (5)-(6); NN1 centres -0.8 + 0.2 (s-1): the paper's 2 (s-1) is a typo (docs/design.md §2.3).
 NN1_CENTRES = -0.8 + 0.2 * np.arange(9)
 NN1_RADIUS = 0.4
 NN2_X1_CENTRES = np.array([-0.8, -0.4, 0.0, 0.4, 0.8])
@@ -33,7 +33,7 @@ NN2_X1_RADIUS = 0.6
 NN2_X2_CENTRES = -2.5 + 0.5 * np.arange(11)
 NN2_X2_RADIUS = 0.7
 
-# Case 1 defaults (SPEC sec. 2): the text's gains k = (0.5, 2.5, 2.5), the undisturbed run.
+# Case 1 defaults (docs/design.md §2.1): the text's gains k = (0.5, 2.5, 2.5), the undisturbed run.
 CASE1_DEFAULTS: dict[str, float] = {
     "k1": 0.5,
     "k2": 2.5,
@@ -62,11 +62,11 @@ CASE1_DEFAULTS: dict[str, float] = {
 }
 PARAM_NAMES = tuple(CASE1_DEFAULTS)
 
-# The plant's input gain b; Case 1 has b = 1 and no sweepable name for it (SPEC sec. 5).
+# The plant's input gain b; Case 1 has b = 1 and no sweepable name for it (docs/design.md §5.1).
 PLANT_B = 1.0
-# Below this |r| use the series of atanh(r)/r (SPEC sec. 1, "rho").
+# Below this |r| use the series of atanh(r)/r (the atanh form, docs/design.md §7).
 RHO_SERIES_BELOW = 1e-3
-# Frozen projection: "on the sphere" means |theta| >= c (1 - 1e-9) (SPEC sec. 1).
+# Frozen projection: "on the sphere" means |theta| >= c (1 - 1e-9) (docs/design.md §1.9).
 SPHERE_REL_TOL = 1e-9
 
 
@@ -167,7 +167,7 @@ def _controller(t, Y: np.ndarray, p: dict[str, np.ndarray]) -> dict[str, np.ndar
     alpha1 = -fhat1 - p["k1"] * z1 - 0.5 * beta1 * z1 + yd_dot * rho1 / beta1
     a1d_dot = (alpha1 - a1d) / p["tau1"]  # eq. (16)
 
-    # Step 2, eq. (26) (eq. (54)'s alpha_1d is alpha_1d', SPEC sec. 1).
+    # Step 2, eq. (26) (eq. (54)'s alpha_1d is alpha_1d', docs/design.md §2.3).
     phi2 = _features2(x1, x2)
     z2 = x2 - a1d
     beta2 = barrier_gain(x2, p["kc2"])
@@ -275,7 +275,7 @@ def _initial_state(p: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def initial_state(params: dict[str, np.ndarray]) -> np.ndarray:
-    """Initial state ``(batch, 69)``: theta = 0, filters at their targets (SPEC sec. 1)."""
+    """Initial state ``(batch, 69)``: theta = 0, filters at their targets (docs/design.md §1.10)."""
     p = {name: np.asarray(value) for name, value in params.items()}
     return np.ascontiguousarray(_initial_state(p).T)
 
@@ -301,7 +301,7 @@ def _rk4_step(t: float, Y: np.ndarray, p: dict[str, np.ndarray], dt: float, proj
         k3 = _field(t + half, Y + half * k2, p, None)
         k4 = _field(t + h, Y + h * k3, p, None)
         return Y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    # Frozen projection, SPEC sec. 1: mode from the start state (stage 1's rates) ...
+    # Frozen projection, docs/design.md §1.9: mode from the start state (stage 1's rates) ...
     ctl = _controller(t, Y, p)
     mode = (
         _on_sphere_outward(Y[TH1], ctl["rate1"], p["c_theta1"], SPHERE_REL_TOL),

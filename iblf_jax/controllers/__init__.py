@@ -11,7 +11,7 @@ Every variant is a module with the same interface (the IBLF's is `iblf_jax.contr
   (empty where it has none), checked like the state bounds;
 - `CHECKED`: which of the groups `"x"`, `"u"`, `"alpha_d"` end a run when crossed;
 - `ERROR_BOUNDED`: whether `error_margins` is non-empty (`fail_var` then names `z_i`);
-- `extra_param_names(n)`, `extra_defaults(values, n)`: flat parameters beyond SPEC 5's.
+- `extra_param_names(n)`, `extra_defaults(values, n)`: flat parameters beyond docs/design.md §5.1.
 
 The closed loop asks for the module once, at trace time; no vector field branches on a
 controller's name. Equations: `docs/baselines.md`.

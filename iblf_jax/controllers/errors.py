@@ -22,7 +22,7 @@ Gain = Callable[[jnp.ndarray, int], jnp.ndarray]
 def error_backstepping(x, v, alpha_d, yd, yd_dot, fhat, p, gain: Gain, *, init=False) -> Law:
     """Steps 1..n+1 with `dV_i/dz_i = g_i z_i`, eqs. (B3)-(B5) of `docs/baselines.md`.
 
-    With `init=True` each filter starts at its target (Lemma 3, SPEC 1); `alpha_d` is
+    With `init=True` each filter starts at its target (Lemma 3, docs/design.md §1.10); `alpha_d` is
     then ignored.
     """
     n = x.shape[0]

@@ -42,7 +42,7 @@ def plant_input(u, p):
 def end_of_step_input(u, p):
     """After each step the command is put back on `[-uc, uc]` (B7): within a step the RK4
     stages may overshoot the clip by `O(dt |u'|)`, which would otherwise persist and
-    delay the release (as the weights are put back on their balls, SPEC 1)."""
+    delay the release (as the weights are put back on their balls, docs/design.md §1.9)."""
     return jnp.clip(u, -p["uc"], p["uc"])
 
 

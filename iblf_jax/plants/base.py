@@ -1,4 +1,4 @@
-"""What a strict-feedback plant provides to the closed loop (SPEC 1)."""
+"""What a strict-feedback plant provides to the closed loop (docs/design.md §1.1)."""
 
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ class Plant:
       (it then uses the true `f_i` as `fhat_i` and has no weights, `p_i` or `c_theta_i`
       for that step, as for `f_1 = 0` in the paper's Case 2).
     - `constants` are the plant's own sweepable constants with their nominal values.
-    - `defaults` are the case's nominal controller and run parameters (SPEC 5 names);
+    - `defaults` are the case's nominal controller and run parameters (docs/design.md §5.1 names);
       anything not given falls back to `iblf_jax.params.GENERIC_DEFAULTS`.
     """
 

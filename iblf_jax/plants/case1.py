@@ -21,7 +21,7 @@ def _input_gain(p):
 
 
 # NN1: 9 centres -0.8 + 0.2 (s - 1), radius 0.4. The paper prints 2 (s - 1): a typo
-# (SPEC 2). NN2: 5 x 11 grid, radii 0.6 and 0.7 (Section 4.1).
+# (docs/design.md §2.3). NN2: 5 x 11 grid, radii 0.6 and 0.7 (Section 4.1).
 NN1 = RBFNetwork.grid([-0.8 + 0.2 * np.arange(9)], [0.4])
 NN2 = RBFNetwork.grid([np.linspace(-0.8, 0.8, 5), np.linspace(-2.5, 2.5, 11)], [0.6, 0.7])
 

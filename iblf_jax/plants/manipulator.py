@@ -19,7 +19,7 @@ def _input_gain(p):
     return 1.0 / p["M"]  # eq. (57) prints 2 x3 = u / M at M = 0.5
 
 
-# The paper gives no NN2 parameters (SPEC 2): a 5 x 5 grid over the constraint box,
+# The paper gives no NN2 parameters (docs/design.md §2.2): a 5 x 5 grid over the constraint box,
 # radius 1.0 in each input, with p2 = 20 and c_theta2 = 15.
 NN2 = RBFNetwork.grid([np.linspace(-1.0, 1.0, 5), np.linspace(-1.0, 1.0, 5)], [1.0, 1.0])
 
@@ -53,6 +53,6 @@ MANIPULATOR = Plant(
     positive_constants=("M",),
     description=(
         "Case 2 of the paper: single-link manipulator, f1 = 0 (known), "
-        "f2 = -(m g l / 2M) sin x1, b = 1/M; NN2 5 x 5 over the box (SPEC 2)"
+        "f2 = -(m g l / 2M) sin x1, b = 1/M; NN2 5 x 5 over the box (docs/design.md §2.2)"
     ),
 )
