@@ -1,4 +1,4 @@
-"""The sweep runner, its files and the command line (SPEC 3-6).
+"""The sweep runner, its files and the command line (docs/design.md §3-6).
 
 Ground truth here is a loop of single runs (`compiled_simulate`) and pandas recomputation,
 never a number the runner printed. Almost every test shares one tiny spec (Case 1,
@@ -37,7 +37,8 @@ from iblf_jax.sweep.summary import summarize
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "configs" / "smoke.toml"
 
-SIM = {"t_final": 0.5, "dt": 2e-3, "settle_time": 0.25, "dtype": "float64", "record_dt": 0.01}
+SIM = {"t_final": 0.5, "dt": 2e-3, "settle_time": 0.25, "dtype": "float64", "record_dt": 0.01,
+       "audit": 0}  # the step-size audit has its own tests (tests/test_audit.py)
 CHUNK = 4
 # Wide enough that some samples stay ok, some fail at t = 0 (kc1 is varied with x1_0, so
 # |x1_0| >= kc1 or an infeasible alpha_1(0) happens) and some fail mid-run (small tau1).
@@ -599,7 +600,7 @@ def test_simulate_through_the_command_line(tmp_path, monkeypatch, capsys):
     p = load_config(REPO / "configs" / "case1_paper.toml").params
     t, x1, x2 = traj["t"], traj["x1"], traj["x2"]
     assert (x1[0], x2[0], traj["u"][0]) == (p["x1_0"], p["x2_0"], p["u_0"])
-    # SPEC 1-2, recomputed here: yd, the errors z_i and the true f_i of Case 1
+    # docs/design.md §1-2, recomputed here: yd, the errors z_i and the true f_i of Case 1
     np.testing.assert_allclose(traj["yd"], 0.5 * np.sin(0.2 * t), rtol=0, atol=1e-14)
     np.testing.assert_allclose(traj["z1"], x1 - traj["yd"], rtol=0, atol=1e-14)
     np.testing.assert_allclose(traj["z2"], x2 - traj["alpha1d"], rtol=0, atol=1e-14)

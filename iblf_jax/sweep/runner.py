@@ -77,9 +77,9 @@ def host_bytes(cfg: Config) -> int:
     columns = len(param_names(cfg.plant_model)) + len(mt.metric_names(cfg.plant_model)) + 4
     parts = -(-n // size)
     sw = cfg.sweep
-    return (
-        design_bytes(dict(sw.vary), sw.method, sw.samples) + 16 * 8 * size * columns + 400 * parts
-    )
+    per_part = 600  # its plan entry, its check on resume, its task description
+    chunk = 16 * 8 * size * columns  # the chunk's tables, device buffers and padding
+    return design_bytes(dict(sw.vary), sw.method, sw.samples) + chunk + per_part * parts
 
 
 def check_size(cfg: Config) -> None:
@@ -262,7 +262,7 @@ def run_sweep(
         todo = [p for p in parts if p[0] not in done]
         if max_parts is not None:
             todo = todo[:max_parts]
-        tasks = [ChunkTask(str(out), fp, i, a, b, size, inv) for i, a, b in todo]
+        tasks = (ChunkTask(str(out), fp, i, a, b, size, inv) for i, a, b in todo)
 
         meta = store.read_meta()
         _settle_killed(store, meta)
@@ -307,10 +307,14 @@ def run_sweep(
         if failed:
             names = ", ".join(f"{o.task.describe()}: {o.error}" for o in failed[:3])
             raise IncompleteSweep(
-                f"{len(failed)} of {len(tasks)} chunks failed on every try ({names}"
+                f"{len(failed)} of {len(todo)} chunks failed on every try ({names}"
                 f"{', ...' if len(failed) > 3 else ''}); the other parts are written and "
                 f"`iblf sweep CONFIG --resume --out {out}` retries the failed ones"
             )
+        if complete:  # the step-size audit (simulation.audit samples at dt / 2, float64)
+            from iblf_jax.sweep.audit import audit_sweep
+
+            audit_sweep(cfg, store)
         if complete and report:
             from iblf_jax.sweep.summary import summarize
 

@@ -1,4 +1,4 @@
-"""Sweep sampling: parse ``[sweep.vary]`` and draw parameter samples (SPEC.md section 5).
+"""Sweep sampling: parse ``[sweep.vary]`` and draw parameter samples (docs/design.md §5.5).
 
 Pure numpy + ``scipy.stats.qmc``; no JAX and no I/O. A config's ``[sweep.vary]`` table maps
 a flat parameter name to a range ``{low, high, scale?, count?}`` or a list ``{values}``.
@@ -40,7 +40,7 @@ __all__ = [
     "parse_vary",
 ]
 
-METHODS: tuple[str, ...] = ("grid", "random", "lhs", "sobol")
+METHODS: tuple[str, ...] = ("grid", "random", "lhs", "sobol", "saltelli")
 SCALES: tuple[str, ...] = ("linear", "log")
 FIELDS: tuple[str, ...] = ("low", "high", "scale", "count", "values")
 _RANGE_FIELDS: tuple[str, ...] = ("low", "high", "scale", "count")
@@ -172,7 +172,7 @@ def parse_vary(
 
     Args:
         table: flat parameter name -> ``{low, high, scale?, count?}`` or ``{values}``.
-        allowed: the sweepable parameter names (SPEC.md section 5).
+        allowed: the sweepable parameter names (docs/design.md §5.1).
         static: names of static settings (``dt``, ``samples``, ...), rejected with a
             message saying they cannot be varied.
 
@@ -311,6 +311,11 @@ def check_design(vary: dict[str, VarySpec], method: str, samples: int | None) ->
     """
     if method not in METHODS:
         raise ValueError(f"sweep.method = {method!r}: must be one of {list(METHODS)}")
+    if method == "saltelli":  # Sobol' indices' design (iblf_jax.sensitivity): N (D + 2) rows
+        from iblf_jax.sensitivity.design import check_saltelli
+
+        _reject_counts(method, vary)
+        return check_saltelli(len(vary), samples)
     if method != "grid":
         _reject_counts(method, vary)
         return _check_samples(method, samples)
@@ -345,6 +350,8 @@ def draw_samples(
     """
     if method not in METHODS:
         raise ValueError(f"sweep.method = {method!r}: must be one of {list(METHODS)}")
+    if method == "saltelli":
+        return draw_chunk(vary, method, samples, seed, 0, check_design(vary, method, samples))
     if method != "grid":
         n = _check_samples(method, samples)
     if not vary:
@@ -413,6 +420,10 @@ def draw_chunk(
         unit = _random_rows(d, seed, start, stop)
     elif method == "sobol":
         unit = _sobol_rows(d, seed, start, stop)
+    elif method == "saltelli":
+        from iblf_jax.sensitivity.design import saltelli_unit
+
+        unit = saltelli_unit(d, seed, start, stop)
     else:
         unit = _lhs_whole(n, d, seed)[start:stop]
     return {
