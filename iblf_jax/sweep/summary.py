@@ -198,14 +198,19 @@ def rerun_command(out: Path, row: pd.Series, varied) -> str:
     """The `iblf simulate` command that re-runs one sample alone, as it works when printed."""
     sets = " ".join(f"--set {p}={float(row[p])!r}" for p in varied)
     sid = int(row["sample_id"])
-    return f"iblf simulate {out / 'config.toml'} --out {out / 'rerun' / f'sample-{sid}'} {sets}"
+    rerun = out.with_name(f"{out.name}-sample{sid}")  # beside the sweep, never inside it
+    return f"iblf simulate {out / 'config.toml'} --out {rerun} {sets}"
 
 
 def markdown(counts: dict, n_rows: int, cfg: Config, worst: pd.DataFrame, bins: pd.DataFrame,
-             out: Path = Path("DIR")) -> str:  # fmt: skip
+             out: Path = Path("DIR"), audit: dict | None = None) -> str:  # fmt: skip
     total = check_design(dict(cfg.sweep.vary), cfg.sweep.method, cfg.sweep.samples)
     ok = int(counts.get("ok", 0))
     lines = [f"# Sweep `{cfg.name}`: worst cases", ""]
+    if audit:  # the step-size audit, from meta.json (iblf_jax.sweep.audit)
+        from iblf_jax.sweep.audit import markdown as audit_markdown
+
+        lines += [*audit_markdown(audit), ""]
     if n_rows < total:
         lines += [f"**Partial sweep: {n_rows} of {total} samples on disk.**", ""]
     lines += [
@@ -325,7 +330,8 @@ def summarize(out: str | Path, figures: bool = True, store: Store | None = None)
             fails.update(part.loc[part["status"] != "ok", "fail_var"].tolist())
         counts["_fail_vars"] = dict(fails)
         worst, bins = worst_acc.table(), bin_acc.table()
-        text_md = markdown(counts, n_rows, cfg, worst, bins, out)
+        audit = store.read_meta().get("audit")  # only a complete sweep has one
+        text_md = markdown(counts, n_rows, cfg, worst, bins, out, audit)
         write_text_atomic(out / "summary.md", text_md)
         write_atomic(out / "summary.parquet", lambda f: worst.to_parquet(f, index=False))
         write_atomic(out / "summary_bins.parquet", lambda f: bins.to_parquet(f, index=False))
