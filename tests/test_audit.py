@@ -155,3 +155,29 @@ def test_audit_settings_are_checked(sim, key):
         parse_config({"name": "a", "plant": "case1", "simulation": sim})
     with pytest.raises(ValueError, match="static"):
         parse_config({"name": "a", "plant": "case1", "params": {"audit": 3}})
+
+
+def test_the_audit_pool_of_a_large_sweep_keeps_its_worst_and_stiffest_picks(tmp_path, monkeypatch):
+    """Beyond `POOL_ROWS`, the audit picks from a part-by-part pool: the worst and the
+    stiffest samples must be exactly those of all rows (ground truth: all rows at once)."""
+    from iblf_jax.sweep import audit as audit_mod
+    from iblf_jax.sweep.store import Store
+
+    raw = {"name": "pool", "plant": "case1",
+           "simulation": {"t_final": 0.5, "dt": 2e-3, "settle_time": 0.25, "audit": 0},
+           "sweep": {"samples": 256, "method": "sobol", "chunk_size": 128,
+                     "vary": {"tau2": {"low": 0.005, "high": 0.2, "scale": "log"},
+                              "x1_0": {"low": -0.7, "high": 0.7},
+                              "k1": {"low": 0.1, "high": 6.0}}}}  # fmt: skip
+    out = run_sweep(parse_config(raw), tmp_path / "p", quiet=True, report=False)
+    store = Store(out)
+    rows = store.read_rows()
+    assert set(rows["status"]) - {"ok"} and "ok" in set(rows["status"])
+    monkeypatch.setattr(audit_mod, "POOL_ROWS", 10)
+    pool = audit_mod.audit_pool(store, 8, seed=0)
+    assert len(pool) < 0.8 * len(rows)
+    assert audit_mod._worst_ids(pool) == audit_mod._worst_ids(rows)
+    for k in (1, 3, 6):
+        assert audit_mod.stiffest_ids(pool, k) == audit_mod.stiffest_ids(rows, k)
+    ids, worst = audit_ids(pool, 8, seed=0)
+    assert len(ids) == 8 and set(worst.values()) <= set(ids)

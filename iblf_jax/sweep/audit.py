@@ -263,6 +263,30 @@ def markdown(audit: Audit | dict) -> list[str]:
     return lines
 
 
+# Above this many rows the audit picks its samples from a pool, not from every row.
+POOL_ROWS = 200_000
+
+
+def audit_pool(store, n: int, seed: int) -> pd.DataFrame:
+    """The rows the audit picks from, in memory bounded whatever the sample count.
+
+    Up to `POOL_ROWS` rows: all of them. Beyond, part by part: each part's worst samples
+    and its stiffest `ok` ones (so the picks of `audit_ids` are exactly those it would
+    make from all rows, ties included: a part's worst or stiffest includes the global
+    one), plus the rows of a seeded random draw of `4 n` sample ids.
+    """
+    total = sum(store.status_counts().values())
+    if total <= POOL_ROWS:
+        return store.read_rows()
+    rng = np.random.default_rng(seed)
+    drawn = set(rng.choice(total, size=min(total, 4 * n), replace=False).tolist())
+    keep = []
+    for part in store.iter_parts():
+        ids = set(_worst_ids(part).values()) | set(stiffest_ids(part, n // 4 + 64)) | drawn
+        keep.append(part[part["sample_id"].isin(ids)])
+    return pd.concat(keep, ignore_index=True).sort_values("sample_id").reset_index(drop=True)
+
+
 def audit_sweep(cfg: Config, store) -> dict | None:
     """Audit a complete sweep once and keep the record in its `meta.json` under "audit".
 
@@ -275,7 +299,7 @@ def audit_sweep(cfg: Config, store) -> dict | None:
     old = meta.get("audit")
     if old and old.get("fingerprint") == meta.get("fingerprint"):
         return old
-    record = run_audit(cfg, store.read_rows()).to_dict()
+    record = run_audit(cfg, audit_pool(store, cfg.simulation.audit, cfg.sweep.seed)).to_dict()
     record["fingerprint"] = meta.get("fingerprint")
     meta["audit"] = record
     store.write_meta(meta)
