@@ -197,10 +197,12 @@ def simulate_recorded(p: Params, spec: Spec, every: int):
 
     carry = _initial_carry(p, spec)
     carry, recs = jax.lax.scan(block, carry, jnp.arange(blocks))
-    if rest:
+    tail = []
+    if rest:  # the end of the last whole block, then the remaining steps
+        tail.append(_record(carry, jnp.asarray(blocks * every, dtype) * spec.dt, p, spec))
         carry = run(carry, blocks * every, rest)
-    last = _record(carry, jnp.asarray(spec.t_final, dtype), p, spec)
-    recs = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), recs, last)
+    tail.append(_record(carry, jnp.asarray(spec.t_final, dtype), p, spec))
+    recs = jax.tree.map(lambda a, *b: jnp.concatenate([a, *(x[None] for x in b)]), recs, *tail)
     return _finish(carry, p, spec), recs
 
 

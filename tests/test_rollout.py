@@ -540,3 +540,21 @@ def test_float32_frozen_projection_tracks_float64(simulate_case):
     dz = np.max(np.abs(r32.rec.out.z[:, 0].astype(np.float64) - r64.rec.out.z[:, 0]))
     print(f"float32 vs float64, frozen projection: max |dz1| = {dz:.2e}")
     assert dz < 1e-5
+
+
+def test_recorded_trajectory_has_every_record_time_when_t_final_is_not_a_multiple():
+    """t_final = 0.05 s with record_dt = 0.02 s: rows at 0, 0.02, 0.04 and 0.05, and the
+    row at 0.04 is the end state of a run that stops there (ground truth: that run)."""
+    from iblf_jax.config import parse_config
+    from iblf_jax.run import run_single
+
+    def run(t_final):
+        sim = {"t_final": t_final, "dt": 1e-3, "settle_time": 0.0, "record_dt": 0.02}
+        return run_single(parse_config({"name": "r", "plant": "case1", "simulation": sim}))[1]
+
+    traj = run(0.05)
+    np.testing.assert_allclose(traj["t"], [0.0, 0.02, 0.04, 0.05], rtol=0, atol=1e-12)
+    short = run(0.04)
+    cols = ["x1", "x2", "u"]
+    np.testing.assert_allclose(traj.iloc[2][cols].to_numpy(float),
+                               short.iloc[-1][cols].to_numpy(float), rtol=1e-12)  # fmt: skip
