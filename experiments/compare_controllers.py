@@ -53,6 +53,7 @@ VARIANTS = (
 )
 PLANTS = {"case1": "case1_robustness.toml", "manipulator": "case2_robustness.toml"}
 LABEL = {"case1": "Case 1", "manipulator": "Case 2 (manipulator)"}
+SHORT = {"case1": "Case 1", "manipulator": "Case 2"}
 GRID_FRACTION = (0.975, 0.96)  # of kc_1, kc_2: the box of configs/case1_initial_states.toml
 STATUS_COLOURS = {
     "ok": "#4daf4a", "state_violation": "#e41a1c", "input_violation": "#ff7f00",
@@ -123,12 +124,17 @@ def _runner_names(cfg: Config):
         yield
 
 
+REPORT_ONLY = False  # --report-only: rebuild the tables from the sweep folders on disk
+
+
 def run(cfg: Config, out: Path) -> pd.DataFrame:
     t0 = time.perf_counter()
-    with _runner_names(cfg):
-        runner.run_sweep(cfg, out, quiet=True, overwrite=True, report=False)
+    if not REPORT_ONLY:
+        with _runner_names(cfg):
+            runner.run_sweep(cfg, out, quiet=True, overwrite=True, report=False)
     rows = pd.read_parquet(out / "samples").sort_values("sample_id").reset_index(drop=True)
-    print(f"  {out.name}: {len(rows)} samples in {time.perf_counter() - t0:.0f} s", flush=True)
+    if not REPORT_ONLY:
+        print(f"  {out.name}: {len(rows)} samples in {time.perf_counter() - t0:.0f} s", flush=True)
     return rows
 
 
@@ -154,19 +160,22 @@ def _failures(rows: pd.DataFrame) -> str:
 def robustness_table(results: dict[str, pd.DataFrame]) -> str:
     """One row per controller: feasibility, how they fail, margins, tracking, effort."""
     head = (
-        "| controller | feasible | state / input / infeasible | first to cross (most often) "
+        "| controller | feasible | started inside the domain: feasible "
+        "| state / input / infeasible | first to cross (most often) "
         "| worst `margin_rel_min` | median `margin_rel_min` (ok) | worst `z1_tail_max` (ok) "
         "| median `z1_tail_rms` (ok) | max `u_abs_max` (ok) | median `u_rms` (ok) |"
     )
-    lines = [head, "|" + "---|" * 10]
+    lines = [head, "|" + "---|" * 11]
     for c, rows in results.items():
         ok = rows[rows.status == "ok"]
         counts = rows.status.value_counts()
         by = " / ".join(
             str(int(counts.get(s, 0))) for s in ("state_violation", "input_violation", "infeasible")
         )
+        started = int((rows.t_fail != 0).sum())  # NaN (ok) counts as started
         lines.append(
-            f"| `{c}` | {len(ok) / len(rows):.1%} ({len(ok)}/{len(rows)}) | {by} "
+            f"| `{c}` | {len(ok) / len(rows):.1%} ({len(ok)}/{len(rows)}) "
+            f"| {len(ok) / max(started, 1):.1%} ({len(ok)}/{started}) | {by} "
             f"| {_failures(rows)} | {_fmt(rows.margin_rel_min.min())} "
             f"| {_fmt(ok.margin_rel_min.median())} | {_fmt(ok.z1_tail_max.max())} "
             f"| {_fmt(ok.z1_tail_rms.median())} | {_fmt(ok.u_abs_max.max())} "
@@ -226,7 +235,7 @@ def maps_figure(maps: dict, path: Path) -> None:
                       vmax=len(statuses) - 0.5, aspect="auto", interpolation="nearest",
                       extent=(x1[0] - dx1, x1[-1] + dx1, x2[0] - dx2, x2[-1] + dx2))  # fmt: skip
             frac, area = grid_area(rows, cfg)
-            ax.set_title(f"{LABEL[plant]}, {label}: {frac:.0%} ok (area {area:.2f})",
+            ax.set_title(f"{SHORT[plant]}, {label}: {frac:.0%} ok (area {area:.2f})",
                          fontsize=9)  # fmt: skip
             ax.set_xlabel("x1(0)", fontsize=8)
             ax.set_ylabel("x2(0)", fontsize=8)
@@ -245,9 +254,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "compare")
     ap.add_argument("--figure", type=Path, default=ROOT / "docs" / "compare_maps.png")
     ap.add_argument("--t-final", type=float, default=None, help="shorter runs (smoke test)")
+    ap.add_argument("--report-only", action="store_true", help="tables from the folders on disk")
     args = ap.parse_args(argv)
-    global T_FINAL
-    T_FINAL = args.t_final
+    global T_FINAL, REPORT_ONLY
+    T_FINAL, REPORT_ONLY = args.t_final, args.report_only
     args.out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     md = [
@@ -283,7 +293,8 @@ def main(argv=None) -> int:
     maps_figure(maps, args.out / "maps.png")
     args.figure.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(args.out / "maps.png", args.figure)
-    md += ["", f"Wall time {time.perf_counter() - start:.0f} s.", ""]
+    if not REPORT_ONLY:
+        md += ["", f"Wall time {time.perf_counter() - start:.0f} s.", ""]
     text = "\n".join(md)
     (args.out / "summary.md").write_text(text)
     print(text)
