@@ -91,6 +91,7 @@ def simulate_config(
     meta = {"name": cfg.name, "plant": cfg.plant, "dtype": cfg.simulation.dtype,
             "dt": cfg.simulation.dt, "t_final": cfg.simulation.t_final,
             "settle_time": cfg.simulation.settle_time, "projection": cfg.simulation.projection,
+            "controller": cfg.simulation.controller,
             "wall_time_s": wall, "metrics": _jsonable(row), "params": dict(cfg.params)}  # fmt: skip
     write_text_atomic(out / "metrics.json", json.dumps(meta, indent=2))
     if figures:

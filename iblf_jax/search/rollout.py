@@ -24,7 +24,7 @@ import numpy as np
 
 from iblf_jax import integrate
 from iblf_jax import metrics as mt
-from iblf_jax.params import Spec, param_names
+from iblf_jax.params import Spec
 from iblf_jax.search import objective as ob
 from iblf_jax.search.box import Box
 
@@ -75,7 +75,7 @@ class Evaluator:
     def __init__(self, spec: Spec, base: dict, box: Box, obj: ob.Objective, batch: int,
                  smooth: float = 0.0, names=None):  # fmt: skip
         self.spec, self.box, self.obj, self.batch, self.smooth = spec, box, obj, batch, smooth
-        self.names = tuple(names) if names is not None else param_names(spec.plant)
+        self.names = tuple(names) if names is not None else spec.param_names
         self.base = {n: float(base[n]) for n in self.names}
         self.simulations = 0  # rollouts run (a differentiated one counts once)
 

@@ -132,7 +132,8 @@ def reference_spec(cfg: Config) -> Spec:
     """The sweep's rollout at half its step, in float64."""
     s = cfg.simulation
     return Spec.from_times(cfg.plant_model, s.t_final, s.dt / 2, s.settle_time,
-                           projection=s.projection, dtype="float64")  # fmt: skip
+                           projection=s.projection, dtype="float64",
+                           controller=s.controller)  # fmt: skip
 
 
 def _scale(metric: str, rows: pd.DataFrame, ref: pd.DataFrame, n: int) -> np.ndarray:

@@ -26,7 +26,7 @@ import pandas as pd
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config, parse_config
 from iblf_jax.integrate import simulate
-from iblf_jax.params import Spec, param_names
+from iblf_jax.params import Spec
 from iblf_jax.sweep.sampling import check_design, draw_chunk
 from iblf_jax.sweep.store import PartProof, Store, fingerprint, now_iso
 
@@ -63,7 +63,7 @@ def chunk_table(cfg: Config, start: int, stop: int) -> pd.DataFrame:
     drawn = draw_chunk(dict(sw.vary), sw.method, sw.samples, sw.seed, start, stop)
     m = stop - start
     cols = {"sample_id": np.arange(start, stop, dtype=np.int64)}
-    for name in param_names(cfg.plant_model):
+    for name in cfg.param_names:
         cols[name] = drawn[name] if name in drawn else np.full(m, cfg.params[name], np.float64)
     return pd.DataFrame(cols)
 
@@ -117,7 +117,7 @@ def run_chunk(spec: Spec, chunk: pd.DataFrame, size: int, devices=None) -> pd.Da
     The padding repeats the last sample (so it fails or not like a real one) and is
     dropped before anything is returned.
     """
-    names = param_names(spec.plant)
+    names = spec.param_names
     m = len(chunk)
     if m > size:
         raise ValueError(f"chunk of {m} rows exceeds chunk_size {size}")

@@ -23,7 +23,6 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config, to_toml
-from iblf_jax.params import param_names
 from iblf_jax.sweep.chunks import (
     ChunkTask,
     batch_sharding,
@@ -74,7 +73,7 @@ def host_bytes(cfg: Config) -> int:
     """Host memory a sweep needs beyond the interpreter: the design a method must hold
     whole (LHS only), one chunk's tables and buffers, and the per-part bookkeeping."""
     n, size = sample_count(cfg), chunk_size(cfg)
-    columns = len(param_names(cfg.plant_model)) + len(mt.metric_names(cfg.plant_model)) + 4
+    columns = len(cfg.param_names) + len(mt.metric_names(cfg.plant_model)) + 4
     parts = -(-n // size)
     sw = cfg.sweep
     per_part = 600  # its plan entry, its check on resume, its task description
@@ -200,7 +199,8 @@ def _meta(cfg: Config, store: Store, meta: dict, n: int, complete: bool, failed)
         "name": cfg.name, "plant": cfg.plant, "versions": _versions(),
         "devices": [str(d) for d in jax.devices()], "backend": jax.default_backend(),
         "dtype": spec.dtype, "dt": spec.dt, "t_final": spec.t_final, "n_steps": spec.n_steps,
-        "projection": spec.projection, "samples": n, "chunk_size": cfg.sweep.chunk_size,
+        "projection": spec.projection, "controller": spec.controller, "samples": n,
+        "chunk_size": cfg.sweep.chunk_size,
         "fingerprint": fingerprint(to_toml(cfg)), "complete": complete,
         "start_time": invs[0]["start_time"] if invs else now_iso(), "end_time": now_iso(),
         "wall_time_s": wall, "invocations": invs, "samples_run": ran,
