@@ -20,8 +20,9 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -34,8 +35,8 @@ from iblf_jax.search.box import Box
 from iblf_jax.search.methods import make_method
 from iblf_jax.search.rollout import Evaluator
 
-OUTPUTS = ("config.toml", "history.parquet", "table.md", "table.parquet", "worst.json",
-           "worst.md", "best_so_far.png")  # fmt: skip
+OUTPUTS = ("config.toml", "search.json", "history.parquet", "table.md", "table.parquet",
+           "worst.json", "worst.md", "best_so_far.png")  # fmt: skip
 BUDGET_MARKS = (256, 1024, 4096, 16384)
 
 # A peer: (evaluator, seed, budget, target, stop) -> (objective per simulation, units).
@@ -269,15 +270,21 @@ def figure(hist: pd.DataFrame, obj: ob.Objective, path: Path, target: float | No
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
+    # a best-so-far that is still a failed sample under require_ok is not drawn
+    hist = hist.assign(best_value=hist.best_value.where(hist.best_so_far < ob.FAIL_VALUE))
     for method, g in hist.groupby("method", sort=False):
         wide = g.pivot(index="simulation", columns="trial", values="best_value").ffill()
         x = wide.index.to_numpy()
-        q = np.nanpercentile(wide.to_numpy(), [25, 50, 75], axis=1)
+        with warnings.catch_warnings():  # all-NaN columns before the first feasible sample
+            warnings.simplefilter("ignore", RuntimeWarning)
+            q = np.nanpercentile(wide.to_numpy(), [25, 50, 75], axis=1)
         (line,) = ax.plot(x, q[1], label=f"{method} (median)")
         ax.fill_between(x, q[0], q[2], color=line.get_color(), alpha=0.2, linewidth=0)
     if target is not None:
         ax.axhline(obj.natural(target), color="k", linestyle=":", linewidth=1, label="threshold")
     ax.set_xscale("log")
+    if obj.kind == "metric" and (hist.best_value.dropna() > 0).all():
+        ax.set_yscale("log")
     ax.set_xlabel("simulations")
     ax.set_ylabel(f"best so far ({obj.metric or obj.kind})")
     ax.set_title("best so far per method: median and interquartile range over trials")
@@ -313,6 +320,7 @@ def search(
     out = Path(out) if out is not None else Path("results") / cfg.name / "search"
     prepare_output(out, (*OUTPUTS, "worst/*"), overwrite, "iblf search")
     write_text_atomic(out / "config.toml", to_toml(cfg))
+    write_text_atomic(out / "search.json", json.dumps(asdict(cfg.search), indent=2))
     obj, s = ev.obj, cfg.search
     trials = run_methods(cfg, ev, peers, quiet)
     hist = history(trials, obj)
