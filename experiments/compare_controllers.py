@@ -24,18 +24,14 @@ design and controller, `summary.md`, `maps.png`) and copies the maps to
 from __future__ import annotations
 
 import argparse
-import contextlib
 import shutil
-import sys
 import time
 import tomllib
 from pathlib import Path
-from unittest import mock
 
 import numpy as np
 import pandas as pd
 
-from iblf_jax import params as params_mod
 from iblf_jax.config import Config, parse_config
 from iblf_jax.params import default_params
 from iblf_jax.plants import get_plant
@@ -106,32 +102,13 @@ def grid_config(plant: str, variant: tuple, count: int) -> Config:
     return parse_config(raw)
 
 
-@contextlib.contextmanager
-def _runner_names(cfg: Config):
-    """Bridge while `iblf_jax.sweep` builds its columns from `param_names(plant)` (the IBLF's
-    names): hand it this config's names, `kb_i` included for `blf`. A no-op once the
-    sweep calls `Config.param_names` / `Spec.param_names` instead."""
-    modules = [sys.modules.get(m) for m in ("iblf_jax.sweep.runner", "iblf_jax.sweep.chunks")]
-    names = cfg.param_names
-
-    def patched(plant, controller=None):
-        return names if controller is None else params_mod.param_names(plant, controller)
-
-    with contextlib.ExitStack() as stack:
-        for module in modules:
-            if module is not None and getattr(module, "param_names", None) is not None:
-                stack.enter_context(mock.patch.object(module, "param_names", patched))
-        yield
-
-
 REPORT_ONLY = False  # --report-only: rebuild the tables from the sweep folders on disk
 
 
 def run(cfg: Config, out: Path) -> pd.DataFrame:
     t0 = time.perf_counter()
     if not REPORT_ONLY:
-        with _runner_names(cfg):
-            runner.run_sweep(cfg, out, quiet=True, overwrite=True, report=False)
+        runner.run_sweep(cfg, out, quiet=True, overwrite=True, report=False)
     rows = pd.read_parquet(out / "samples").sort_values("sample_id").reset_index(drop=True)
     if not REPORT_ONLY:
         print(f"  {out.name}: {len(rows)} samples in {time.perf_counter() - t0:.0f} s", flush=True)
