@@ -23,6 +23,7 @@ from iblf_jax import metrics as mt
 from iblf_jax.closed_loop import State, closed_loop, network_factors
 from iblf_jax.params import Params, Spec
 from iblf_jax.rbf import outer
+from iblf_jax.rk4 import RK4, axpy, first_bad, start_tol
 
 
 def contract(theta: jnp.ndarray, factor_list: tuple[jnp.ndarray, ...]) -> jnp.ndarray:
@@ -99,8 +100,6 @@ class _Net:
 
 def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
     """`integrate.rk4_step` with the weights in factored form; same returns and checks."""
-    from iblf_jax.integrate import RK4, _axpy, _first_bad, _start_tol
-
     tableau = tableau or RK4
     plant, dt, law = spec.plant, spec.dt, spec.law
     frozen = spec.projection == "frozen"
@@ -119,23 +118,23 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
         return rates, out, norm_sq
 
     start = [(1.0, [])] * len(nets)
-    r1, out, _ = evaluate(t, y.x, y.u, y.alpha_d, start, None, _start_tol(spec))
+    r1, out, _ = evaluate(t, y.x, y.u, y.alpha_d, start, None, start_tol(spec))
     mode = out.sliding if frozen else None
     rates = [r1]
     flags = mt.no_violations(plant, law)  # the start state passed as the last step's result
     for row, c in zip(tableau.a, tableau.c[1:], strict=True):
-        x = _axpy(y.x, dt, row, [r.x for r in rates])
-        u = _axpy(y.u, dt, row, [r.u for r in rates])
-        a_d = _axpy(y.alpha_d, dt, row, [r.alpha_d for r in rates])
+        x = axpy(y.x, dt, row, [r.x for r in rates])
+        u = axpy(y.u, dt, row, [r.u for r in rates])
+        a_d = axpy(y.alpha_d, dt, row, [r.alpha_d for r in rates])
         coeffs = [net.combine(row, dt) for net in nets]
         r, _, norm_sq = evaluate(t + c * dt, x, u, a_d, coeffs, mode, 0.0)
         stage = State(x, u, a_d, y.theta)
         finite = [jnp.isfinite(n) for n in norm_sq]
-        flags = _first_bad(flags, mt.violations(stage, p, plant, finite, t=t + c * dt, law=law))
+        flags = first_bad(flags, mt.violations(stage, p, plant, finite, t=t + c * dt, law=law))
         rates.append(r)
-    x = _axpy(y.x, dt, tableau.b, [r.x for r in rates])
-    u = _axpy(y.u, dt, tableau.b, [r.u for r in rates])
-    a_d = _axpy(y.alpha_d, dt, tableau.b, [r.alpha_d for r in rates])
+    x = axpy(y.x, dt, tableau.b, [r.x for r in rates])
+    u = axpy(y.u, dt, tableau.b, [r.u for r in rates])
+    a_d = axpy(y.alpha_d, dt, tableau.b, [r.alpha_d for r in rates])
     theta, finite = [], []
     for net in nets:
         A, B = net.combine(tableau.b, dt)
@@ -146,7 +145,7 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
         theta.append(expand(net.theta, A, B, net.factors))
         finite.append(jnp.isfinite(norm_sq))
     y_next = State(x, law.end_of_step_input(u, p), a_d, tuple(theta))
-    crossed, nonfinite = _first_bad(
+    crossed, nonfinite = first_bad(
         flags, mt.violations(y_next, p, plant, finite, t=t + dt, law=law)
     )
     return y_next, out, crossed, nonfinite

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import jax
@@ -12,57 +11,15 @@ import jax.numpy as jnp
 from iblf_jax import controller as ctl
 from iblf_jax import metrics as mt
 from iblf_jax.closed_loop import Outputs, State, initial_state, vector_field
+from iblf_jax.fast import rk4_step_factored
 from iblf_jax.params import Params, Spec
-
-
-@dataclass(frozen=True)
-class ButcherTableau:
-    """An explicit Runge-Kutta method; static (not a pytree)."""
-
-    a: tuple[tuple[float, ...], ...]  # lower-triangular rows for stages 2..s
-    b: tuple[float, ...]
-    c: tuple[float, ...]
-
-
-RK4 = ButcherTableau(
-    a=((0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)),
-    b=(1 / 6, 1 / 3, 1 / 3, 1 / 6),
-    c=(0.0, 0.5, 0.5, 1.0),
-)
-
-
-def _axpy(y, dt, coeffs, ks):
-    """`y + dt * sum_j coeffs[j] k_j` over a pytree, skipping zero coefficients."""
-    terms = [(c, k) for c, k in zip(coeffs, ks, strict=False) if c != 0.0]
-
-    def combine(y_leaf, *k_leaves):
-        acc = y_leaf
-        for (c, _), k_leaf in zip(terms, k_leaves, strict=True):
-            acc = acc + (dt * c) * k_leaf
-        return acc
-
-    return jax.tree.map(combine, y, *(k for _, k in terms))
-
-
-def _start_tol(spec: Spec) -> float:
-    """The sphere tolerance of the mode decided at a step's start state."""
-    return ctl.sphere_tol(spec.jnp_dtype) if spec.projection == "frozen" else 0.0
+from iblf_jax.rk4 import RK4, ButcherTableau, axpy, first_bad, start_tol
 
 
 class Status(NamedTuple):
     code: jnp.ndarray  # index into metrics.STATUSES
     var: jnp.ndarray  # index into metrics.fail_var_names, or -1
     t_fail: jnp.ndarray  # NaN while ok
-
-
-def _first_bad(flags, new_flags):
-    """Keep the flags of the earliest state (stage order) at which anything went wrong.
-
-    States after it were reached through a vector field evaluated outside the domain,
-    so what they cross says nothing; within one state, docs/design.md §3.3 decides.
-    """
-    found = jnp.any(flags[0]) | jnp.any(flags[1])
-    return tuple(jnp.where(found, old, new) for old, new in zip(flags, new_flags, strict=True))
 
 
 def rk4_step(t, y: State, p: Params, spec: Spec, tableau: ButcherTableau = RK4):
@@ -75,22 +32,22 @@ def rk4_step(t, y: State, p: Params, spec: Spec, tableau: ButcherTableau = RK4):
     """
     plant, dt, law = spec.plant, spec.dt, spec.law
     frozen = spec.projection == "frozen"
-    k1, out = vector_field(t, y, p, plant, tol=_start_tol(spec), law=law)
+    k1, out = vector_field(t, y, p, plant, tol=start_tol(spec), law=law)
     mode = out.sliding if frozen else None
     ks = [k1]
     flags = mt.no_violations(plant, law)  # the start state passed as the last step's result
     for row, c in zip(tableau.a, tableau.c[1:], strict=True):
-        y_stage = _axpy(y, dt, row, ks)
-        flags = _first_bad(flags, mt.violations(y_stage, p, plant, t=t + c * dt, law=law))
+        y_stage = axpy(y, dt, row, ks)
+        flags = first_bad(flags, mt.violations(y_stage, p, plant, t=t + c * dt, law=law))
         k, _ = vector_field(t + c * dt, y_stage, p, plant, sliding=mode, tol=0.0, law=law)
         ks.append(k)
-    y_next = _axpy(y, dt, tableau.b, ks)
+    y_next = axpy(y, dt, tableau.b, ks)
     if frozen:
         c_theta = [p[f"c_theta{i}"] for i in plant.learned]
         theta = tuple(map(ctl.rescale_to_ball, y_next.theta, c_theta))
         y_next = y_next._replace(theta=theta)
     y_next = y_next._replace(u=law.end_of_step_input(y_next.u, p))
-    crossed, nonfinite = _first_bad(flags, mt.violations(y_next, p, plant, t=t + dt, law=law))
+    crossed, nonfinite = first_bad(flags, mt.violations(y_next, p, plant, t=t + dt, law=law))
     return y_next, out, crossed, nonfinite
 
 
@@ -136,7 +93,7 @@ def _finish(carry: Carry, p: Params, spec: Spec):
     """Fold the final step end `t_final` and turn the carry into metric columns."""
     dtype = spec.jnp_dtype
     t_end = jnp.asarray(spec.t_final, dtype)
-    _, out = vector_field(t_end, carry.y, p, spec.plant, tol=_start_tol(spec), law=spec.law)
+    _, out = vector_field(t_end, carry.y, p, spec.plant, tol=start_tol(spec), law=spec.law)
     alive = carry.status.code == mt.OK
     running = mt.update(carry.running, out, carry.y, p, jnp.asarray(spec.n_steps), alive, spec)
     cols = mt.finalize(running, p, spec)
@@ -155,9 +112,7 @@ def simulate(p: Params, spec: Spec, fast: bool = False) -> dict[str, jnp.ndarray
     sweep runs).
     """
     carry = _initial_carry(p, spec)
-    step_fn = rk4_step
-    if fast:
-        from iblf_jax.fast import rk4_step_factored as step_fn
+    step_fn = rk4_step_factored if fast else rk4_step
     steps = jnp.arange(spec.n_steps)
     body = lambda c, k: (_advance(c, k, p, spec, step_fn), None)  # noqa: E731
     carry, _ = jax.lax.scan(body, carry, steps)
@@ -174,7 +129,7 @@ class Record(NamedTuple):
 
 
 def _record(carry: Carry, t, p: Params, spec: Spec) -> Record:
-    _, out = vector_field(t, carry.y, p, spec.plant, tol=_start_tol(spec), law=spec.law)
+    _, out = vector_field(t, carry.y, p, spec.plant, tol=start_tol(spec), law=spec.law)
     return Record(t, carry.y, out, carry.status.code == mt.OK)
 
 

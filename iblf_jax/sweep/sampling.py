@@ -28,6 +28,8 @@ from typing import Any
 import numpy as np
 from scipy.stats import qmc
 
+from iblf_jax.sweep.saltelli import check_saltelli, saltelli_unit
+
 __all__ = [
     "METHODS",
     "Choice",
@@ -312,8 +314,6 @@ def check_design(vary: dict[str, VarySpec], method: str, samples: int | None) ->
     if method not in METHODS:
         raise ValueError(f"sweep.method = {method!r}: must be one of {list(METHODS)}")
     if method == "saltelli":  # Sobol' indices' design (iblf_jax.sensitivity): N (D + 2) rows
-        from iblf_jax.sensitivity.design import check_saltelli
-
         _reject_counts(method, vary)
         return check_saltelli(len(vary), samples)
     if method != "grid":
@@ -421,8 +421,6 @@ def draw_chunk(
     elif method == "sobol":
         unit = _sobol_rows(d, seed, start, stop)
     elif method == "saltelli":
-        from iblf_jax.sensitivity.design import saltelli_unit
-
         unit = saltelli_unit(d, seed, start, stop)
     else:
         unit = _lhs_whole(n, d, seed)[start:stop]

@@ -21,6 +21,7 @@ import pandas as pd
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config, parse_config
 from iblf_jax.files import write_atomic, write_text_atomic
+from iblf_jax.sweep.chunks import plan
 from iblf_jax.sweep.sampling import Choice, Range, check_design
 from iblf_jax.sweep.store import Store, fingerprint
 
@@ -272,8 +273,6 @@ def headline(counts: dict, n_rows: int, worst: pd.DataFrame, out: Path) -> str:
 
 def _verified(store: Store, cfg: Config, text: str) -> int:
     """Refuse a folder whose parts do not prove their contents; returns the rows on disk."""
-    from iblf_jax.sweep.chunks import plan
-
     checks = store.check_parts(list(plan(cfg)), fingerprint(text))
     bad = [c for c in checks if c.problem]
     if bad:
