@@ -12,7 +12,8 @@ vmapped rollout (`rollout.Evaluator`). What is written to `results/NAME/search/`
 - `worst.json`, `worst.md`: the worst case found, all its parameters, its metrics when
   re-run alone, and the `iblf simulate` command that re-runs it;
 - `best_so_far.png`: best-so-far against simulations, median and interquartile band;
-- `config.toml`: the resolved config (a valid `iblf simulate` config).
+- `config.toml`: the resolved config with its `[search]` table (a valid `iblf simulate`
+  config: simulate ignores the table).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +36,7 @@ from iblf_jax.search.box import Box
 from iblf_jax.search.methods import make_method
 from iblf_jax.search.rollout import Evaluator
 
-OUTPUTS = ("config.toml", "search.json", "history.parquet", "table.md", "table.parquet",
+OUTPUTS = ("config.toml", "history.parquet", "table.md", "table.parquet",
            "worst.json", "worst.md", "best_so_far.png")  # fmt: skip
 BUDGET_MARKS = (256, 1024, 4096, 16384)
 
@@ -320,7 +321,6 @@ def search(
     out = Path(out) if out is not None else Path("results") / cfg.name / "search"
     prepare_output(out, (*OUTPUTS, "worst/*"), overwrite, "iblf search")
     write_text_atomic(out / "config.toml", to_toml(cfg))
-    write_text_atomic(out / "search.json", json.dumps(asdict(cfg.search), indent=2))
     obj, s = ev.obj, cfg.search
     trials = run_methods(cfg, ev, peers, quiet)
     hist = history(trials, obj)

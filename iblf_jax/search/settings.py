@@ -132,3 +132,15 @@ def parse_search(table: Mapping, metric_names: Sequence[str]) -> Search:
     if s.sobol_starts < s.starts:
         raise _fail("sobol_starts", s.sobol_starts, f"must be >= search.starts = {s.starts}")
     return s
+
+
+def search_items(s: Search) -> list[tuple[str, Any]]:
+    """The `[search]` keys to write back (`config.to_toml`): those `parse_search` accepts
+    for this objective, unset ones (None) left out, so the table loads back equal."""
+    items = []
+    for key in Search.__dataclass_fields__:
+        value = getattr(s, key)
+        if value is None or (key == "direction" and s.objective != "metric"):
+            continue
+        items.append((key, list(value) if isinstance(value, tuple) else value))
+    return items
