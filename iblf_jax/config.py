@@ -16,7 +16,7 @@ from typing import Any
 
 from iblf_jax.params import CONTROLLERS, DTYPES, PROJECTIONS, Spec, default_params, param_names
 from iblf_jax.plants import Plant, get_plant
-from iblf_jax.search.settings import Search, parse_search
+from iblf_jax.search.settings import Search, parse_search, search_items
 from iblf_jax.sweep.sampling import METHODS, Choice, Range, VarySpec, check_design, parse_vary
 
 _NAME = re.compile(r"[A-Za-z0-9_\-][A-Za-z0-9_.\-]*")
@@ -481,4 +481,6 @@ def to_toml(cfg: Config) -> str:
         lines += ["", "[sensitivity]"]
         lines += [f"{k} = {_toml_value(getattr(cfg.sensitivity, k))}"
                   for k in Sensitivity.__dataclass_fields__]  # fmt: skip
+    if cfg.search is not None:
+        lines += ["", "[search]"] + [f"{k} = {_toml_value(v)}" for k, v in search_items(cfg.search)]
     return "\n".join(lines) + "\n"
