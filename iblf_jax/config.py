@@ -310,7 +310,7 @@ def _parse_execution(table: Mapping) -> Execution:
     scheduler = table.get("scheduler")
     if scheduler is not None and (not isinstance(scheduler, str) or not scheduler):
         raise ValueError(
-            f"execution.scheduler = {scheduler!r}: must be \"local:N\" or a scheduler address"
+            f'execution.scheduler = {scheduler!r}: must be "local:N" or a scheduler address'
         )
     retries = _integer("execution.retries", table.get("retries", 2), minimum=0)
     return Execution(scheduler=scheduler, retries=retries)
@@ -386,7 +386,8 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
             raise ValueError(
                 f"params.{key} is not a parameter of plant {plant.name!r}"
                 + (f" with controller {controller!r}" if controller != "iblf" else "")
-                + "; allowed: " + ", ".join(allowed)
+                + "; allowed: "
+                + ", ".join(allowed)
             )
         params[key] = _number(f"params.{key}", value)
     simulation = _parse_simulation(_table(raw, "simulation"))

@@ -37,8 +37,14 @@ from iblf_jax.sweep.summary import summarize
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "configs" / "smoke.toml"
 
-SIM = {"t_final": 0.5, "dt": 2e-3, "settle_time": 0.25, "dtype": "float64", "record_dt": 0.01,
-       "audit": 0}  # the step-size audit has its own tests (tests/test_audit.py)
+SIM = {
+    "t_final": 0.5,
+    "dt": 2e-3,
+    "settle_time": 0.25,
+    "dtype": "float64",
+    "record_dt": 0.01,
+    "audit": 0,
+}  # the step-size audit has its own tests (tests/test_audit.py)
 CHUNK = 4
 # Wide enough that some samples stay ok, some fail at t = 0 (kc1 is varied with x1_0, so
 # |x1_0| >= kc1 or an infeasible alpha_1(0) happens) and some fail mid-run (small tau1).

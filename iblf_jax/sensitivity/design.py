@@ -1,16 +1,8 @@
 """Saltelli's design for Sobol' indices over a `[sweep.vary]` box, one chunk at a time.
 
-The design is SALib's (`SALib.sample.sobol.sample` without second order): a scrambled
-Sobol' sequence in `2 D` dimensions gives, for base point `i`, two points `A_i` (the first
-`D` coordinates) and `B_i` (the last `D`); its `D + 2` rows are, in this order,
-
-    A_i,  AB_i^(1), ..., AB_i^(D),  B_i          (AB^(j): A with column j taken from B)
-
-so row `r` belongs to base point `r // (D + 2)`, and rows `start:stop` need only the base
-points `start // (D + 2)` to `(stop - 1) // (D + 2)`: `qmc.Sobol.fast_forward` skips the
-ones before. A chunk of a sweep is generated without the rest of the design.
-
-Unit coordinates are mapped onto the box like every other sweep method: uniform in the
+The unit-cube rows (SALib's order, row `r` in base point `r // (D + 2)`) come from
+`iblf_jax.sweep.saltelli`, a sweep design method like the others; this module maps them
+onto the box. Unit coordinates are mapped like every other sweep method: uniform in the
 range, or uniform in `log` for a `scale = "log"` range, or one of the listed values.
 """
 
