@@ -140,15 +140,27 @@ COMMANDS = {"simulate": _simulate, "sweep": _sweep, "summarize": _summarize,
             "reproduce": _reproduce, "sensitivity": _sensitivity, "search": _search}  # fmt: skip
 
 
+_INTERRUPTED = []  # set by `_interrupt`: a KeyboardInterrupt that some library swallowed
+
+
+def _interrupt(signum, frame):
+    """Ctrl-C as usual (KeyboardInterrupt), remembered: Python drops an exception raised
+    inside a `__del__` or a weakref callback, and the command must still end with 130."""
+    _INTERRUPTED.append(signum)
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     import iblf_jax
 
     if signal.getsignal(signal.SIGINT) is iblf_jax._early_interrupt:
-        signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C as usual from here
+        signal.signal(signal.SIGINT, _interrupt)  # Ctrl-C as usual from here
     try:
         args = _parser().parse_args(argv)
         try:
             COMMANDS[args.command](args)
+            if _INTERRUPTED:  # the interrupt was swallowed on its way up: still an interrupt
+                raise KeyboardInterrupt
         except ValueError as err:
             print(f"iblf {args.command}: error: {err}", file=sys.stderr)
             return 2
