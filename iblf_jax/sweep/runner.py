@@ -10,6 +10,7 @@ generated where it runs (`chunks.py`).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import socket
@@ -212,6 +213,25 @@ def _meta(cfg: Config, store: Store, meta: dict, n: int, complete: bool, failed)
     return meta
 
 
+class _Tally:
+    """What the executor reported so far: samples run, failed chunks, how the run ended."""
+
+    def __init__(self):
+        self.ran, self.failed, self.state = 0, [], "interrupted"
+
+    def drain(self, outcomes, bar, quiet: bool) -> None:
+        for outcome in outcomes:
+            if outcome.result is None:
+                self.failed.append(outcome)
+                if not quiet:
+                    print(f"{outcome.task.describe()} failed: {outcome.error}", file=sys.stderr)
+                continue
+            self.ran += 0 if outcome.result.reused else outcome.result.rows
+            if bar is not None:
+                bar.update(outcome.result.rows)
+        self.state = "incomplete" if self.failed else "finished"
+
+
 def run_sweep(
     cfg: Config,
     out: str | Path | None = None,
@@ -264,46 +284,36 @@ def run_sweep(
             todo = todo[:max_parts]
         tasks = (ChunkTask(str(out), fp, i, a, b, size, inv) for i, a, b in todo)
 
-        meta = store.read_meta()
-        _settle_killed(store, meta)
-        record = {"id": inv, "pid": os.getpid(), "host": socket.gethostname(),
-                  "executor": "local" if scheduler is None and executor is None else
-                  (scheduler or getattr(executor, "name", "custom")),
-                  "start_time": now_iso(), "state": "running", "samples_run": 0,
-                  "wall_time_s": 0.0}  # fmt: skip
-        meta.setdefault("invocations", []).append(record)
-        store.write_meta(_meta(cfg, store, meta, n, False, []))
-
-        t0 = time.perf_counter()
-        already = sum(b - a for i, a, b in parts if i in done)
-        bar = _progress(n, already, quiet)
-        failed, ran, state = [], 0, "interrupted"
-        own = executor is None
-        try:
-            executor = executor or make_executor(scheduler, cfg.execution.retries)
-            for outcome in executor.run(tasks):
-                if outcome.result is None:
-                    failed.append(outcome)
-                    if not quiet:
-                        print(f"{outcome.task.describe()} failed: {outcome.error}", file=sys.stderr)
-                    continue
-                ran += 0 if outcome.result.reused else outcome.result.rows
-                if bar is not None:
-                    bar.update(outcome.result.rows)
-            state = "incomplete" if failed else "finished"
-        finally:
+        own = executor is None  # connect (or start a LocalCluster) before recording a run
+        executor = executor or make_executor(scheduler, cfg.execution.retries)
+        with contextlib.ExitStack() as stack:
+            if own:
+                stack.callback(executor.close)
+            meta = store.read_meta()
+            _settle_killed(store, meta)
+            record = {"id": inv, "pid": os.getpid(), "host": socket.gethostname(),
+                      "executor": scheduler or getattr(executor, "name", "custom"),
+                      "start_time": now_iso(), "state": "running", "samples_run": 0,
+                      "wall_time_s": 0.0}  # fmt: skip
+            meta.setdefault("invocations", []).append(record)
+            store.write_meta(_meta(cfg, store, meta, n, False, []))
+            t0 = time.perf_counter()
+            bar = _progress(n, sum(b - a for i, a, b in parts if i in done), quiet)
             if bar is not None:
-                bar.close()
-            if own and executor is not None:
-                executor.close()
-            record.update(state=state, end_time=now_iso(), samples_run=ran,
-                          wall_time_s=time.perf_counter() - t0)  # fmt: skip
-            valid = {c.index for c in store.check_parts(parts, fp) if c.problem is None}
-            complete = len(valid) == len(parts)
-            store.write_meta(_meta(cfg, store, meta, n, complete, failed))
-            if state == "interrupted":
-                print(f"interrupted: {out} is resumable with "
-                      f"`iblf sweep CONFIG --resume --out {out}`", file=sys.stderr)  # fmt: skip
+                stack.callback(bar.close)
+            tally = _Tally()
+            try:
+                tally.drain(executor.run(tasks), bar, quiet)
+            finally:
+                record.update(state=tally.state, end_time=now_iso(), samples_run=tally.ran,
+                              wall_time_s=time.perf_counter() - t0)  # fmt: skip
+                valid = {c.index for c in store.check_parts(parts, fp) if c.problem is None}
+                complete = len(valid) == len(parts)
+                store.write_meta(_meta(cfg, store, meta, n, complete, tally.failed))
+                if tally.state == "interrupted":
+                    print(f"interrupted: {out} is resumable with "
+                          f"`iblf sweep CONFIG --resume --out {out}`", file=sys.stderr)  # fmt: skip
+        failed = tally.failed
         if failed:
             names = ", ".join(f"{o.task.describe()}: {o.error}" for o in failed[:3])
             raise IncompleteSweep(
