@@ -158,7 +158,7 @@ def test_chunk_tables_equal_the_whole_table(method, size):
 def test_a_bad_scheduler_is_one_line_before_anything_is_written(tmp_path, capsys):
     cfg_path = tmp_path / "c.toml"
     cfg_path.write_text(to_toml(config()))
-    for value in ("local:0", "nonsense"):
+    for value in ("local:0", "nonsense", "tcp://127.0.0.1:1"):  # the last: nobody listens
         code = cli.main(
             ["sweep", str(cfg_path), "--out", str(tmp_path / "o"), "--scheduler", value]
         )

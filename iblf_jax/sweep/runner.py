@@ -267,7 +267,12 @@ def run_sweep(
     fp = fingerprint(text)
     store = Store(out)
     _precheck(store, resume, overwrite)
-    with store.lock("run a sweep"):
+    own = executor is None  # connect (or start a LocalCluster) before writing anything
+    executor = executor or make_executor(scheduler, cfg.execution.retries)
+    with contextlib.ExitStack() as outer:
+        if own:
+            outer.callback(executor.close)
+        outer.enter_context(store.lock("run a sweep"))
         _prepare(store, text, resume, overwrite)
         parts = list(plan(cfg))
         done = set()
@@ -284,11 +289,7 @@ def run_sweep(
             todo = todo[:max_parts]
         tasks = (ChunkTask(str(out), fp, i, a, b, size, inv) for i, a, b in todo)
 
-        own = executor is None  # connect (or start a LocalCluster) before recording a run
-        executor = executor or make_executor(scheduler, cfg.execution.retries)
         with contextlib.ExitStack() as stack:
-            if own:
-                stack.callback(executor.close)
             meta = store.read_meta()
             _settle_killed(store, meta)
             record = {"id": inv, "pid": os.getpid(), "host": socket.gethostname(),
