@@ -51,13 +51,21 @@ def rk4_step(t, y: State, p: Params, spec: Spec, tableau: ButcherTableau = RK4):
     return y_next, out, crossed, nonfinite
 
 
+# The rollout's pieces: `simulate` is `finish(scan(advance, initial_carry(p, spec)))`.
+# They are public so that other rollouts built on the same step (the differentiated one
+# of `search/rollout.py`, with `jax.checkpoint` and a soft minimum) stay the same code.
+
+
 class Carry(NamedTuple):
+    """The scan carry: the state, the failure status and the running metrics."""
+
     y: State
     status: Status
     running: mt.Running
 
 
-def _initial_carry(p: Params, spec: Spec) -> Carry:
+def initial_carry(p: Params, spec: Spec) -> Carry:
+    """The carry at `t = 0`; a sample whose initial state is outside fails at `t = 0`."""
     plant, law = spec.plant, spec.law
     dtype = spec.jnp_dtype
     y0 = initial_state(p, plant, law)
@@ -67,7 +75,7 @@ def _initial_carry(p: Params, spec: Spec) -> Carry:
     return Carry(y0, Status(code, var, t_fail), mt.init_running(plant, dtype))
 
 
-def _advance(carry: Carry, step, p: Params, spec: Spec, step_fn=rk4_step) -> Carry:
+def advance(carry: Carry, step, p: Params, spec: Spec, step_fn=rk4_step) -> Carry:
     """One step of the scan: integrate, fold metrics, freeze a sample that fails."""
     dtype = spec.jnp_dtype
     t = step.astype(dtype) * jnp.asarray(spec.dt, dtype)
@@ -89,7 +97,7 @@ def _advance(carry: Carry, step, p: Params, spec: Spec, step_fn=rk4_step) -> Car
     return Carry(y, status, running)
 
 
-def _finish(carry: Carry, p: Params, spec: Spec):
+def finish(carry: Carry, p: Params, spec: Spec):
     """Fold the final step end `t_final` and turn the carry into metric columns."""
     dtype = spec.jnp_dtype
     t_end = jnp.asarray(spec.t_final, dtype)
@@ -111,12 +119,12 @@ def simulate(p: Params, spec: Spec, fast: bool = False) -> dict[str, jnp.ndarray
     `fast.rk4_step_factored`, the same step with the weights in factored form (what a
     sweep runs).
     """
-    carry = _initial_carry(p, spec)
+    carry = initial_carry(p, spec)
     step_fn = rk4_step_factored if fast else rk4_step
     steps = jnp.arange(spec.n_steps)
-    body = lambda c, k: (_advance(c, k, p, spec, step_fn), None)  # noqa: E731
+    body = lambda c, k: (advance(c, k, p, spec, step_fn), None)  # noqa: E731
     carry, _ = jax.lax.scan(body, carry, steps)
-    return _finish(carry, p, spec)
+    return finish(carry, p, spec)
 
 
 class Record(NamedTuple):
@@ -142,7 +150,7 @@ def simulate_recorded(p: Params, spec: Spec, every: int):
 
     def run(carry, start, length):
         steps = start + jnp.arange(length)
-        carry, _ = jax.lax.scan(lambda c, k: (_advance(c, k, p, spec), None), carry, steps)
+        carry, _ = jax.lax.scan(lambda c, k: (advance(c, k, p, spec), None), carry, steps)
         return carry
 
     def block(carry, b):
@@ -150,7 +158,7 @@ def simulate_recorded(p: Params, spec: Spec, every: int):
         rec = _record(carry, start.astype(dtype) * spec.dt, p, spec)
         return run(carry, start, every), rec
 
-    carry = _initial_carry(p, spec)
+    carry = initial_carry(p, spec)
     carry, recs = jax.lax.scan(block, carry, jnp.arange(blocks))
     tail = []
     if rest:  # the end of the last whole block, then the remaining steps
@@ -158,7 +166,7 @@ def simulate_recorded(p: Params, spec: Spec, every: int):
         carry = run(carry, blocks * every, rest)
     tail.append(_record(carry, jnp.asarray(spec.t_final, dtype), p, spec))
     recs = jax.tree.map(lambda a, *b: jnp.concatenate([a, *(x[None] for x in b)]), recs, *tail)
-    return _finish(carry, p, spec), recs
+    return finish(carry, p, spec), recs
 
 
 @functools.lru_cache(maxsize=64)

@@ -43,7 +43,7 @@ def _checked(law, n: int) -> np.ndarray:
     return np.concatenate([np.full(k, g in law.CHECKED) for g, k in groups])
 
 
-def _margins(state: State, p: Params, plant: Plant) -> jnp.ndarray:
+def margins(state: State, p: Params, plant: Plant) -> jnp.ndarray:
     """`bound - |q|` for `x_1..x_n`, `u`, `alpha_{1,d}..alpha_{n,d}` (units of u for n)."""
     n = plant.order
     kc = jnp.stack([p[f"kc{i}"] for i in range(1, n + 1)])
@@ -53,6 +53,16 @@ def _margins(state: State, p: Params, plant: Plant) -> jnp.ndarray:
     return jnp.concatenate(
         [kc - jnp.abs(state.x), (p["uc"] - jnp.abs(state.u))[None], alpha_margin]
     )
+
+
+def relative_margins(state: State, p: Params, plant: Plant) -> jnp.ndarray:
+    """`margins` over their bounds: `kc_i` for `x_i`, `uc` for `u`, `kc_{i+1}` for
+    `alpha_{i,d}` and `uc` for `alpha_{n,d}` (its margin is in units of `u`); 1 at the
+    centre, 0 on the bound (the objective of a worst-case search, `search/objective.py`)."""
+    n = plant.order
+    kc = [p[f"kc{i}"] for i in range(1, n + 1)]
+    bounds = jnp.stack([*kc, p["uc"], *kc[1:], p["uc"]])
+    return margins(state, p, plant) / bounds
 
 
 def violations(
@@ -65,7 +75,7 @@ def violations(
     controller variant (`iblf_jax.controllers`): it decides which bounds count
     (`law.CHECKED`) and adds its bounds on the errors `z_i` at time `t` after the others.
     """
-    crossed = _margins(state, p, plant) <= 0  # NaN compares False: left to `nonfinite`
+    crossed = margins(state, p, plant) <= 0  # NaN compares False: left to `nonfinite`
     if not np.all(checked := _checked(law, plant.order)):
         crossed = crossed & jnp.asarray(checked)
     if law.ERROR_BOUNDED:
@@ -118,7 +128,7 @@ def classify(crossed: jnp.ndarray, nonfinite: jnp.ndarray, n: int):
 class Running(NamedTuple):
     """The scan carry of the online reductions for one sample (docs/design.md §4)."""
 
-    margin: jnp.ndarray  # (2n+1,) min over time of the `_margins`
+    margin: jnp.ndarray  # (2n+1,) min over time of `margins`
     z1_max: jnp.ndarray
     z1_tail_max: jnp.ndarray
     z1_tail_sumsq: jnp.ndarray
@@ -162,7 +172,7 @@ def update(run: Running, out: Outputs, state: State, p: Params, step, alive, spe
     ) if learned else run.theta_ratio_max  # fmt: skip
     first = run.count == 0
     new = Running(
-        margin=jnp.minimum(run.margin, _margins(state, p, plant)),
+        margin=jnp.minimum(run.margin, margins(state, p, plant)),
         z1_max=jnp.maximum(run.z1_max, z1),
         z1_tail_max=jnp.where(tail, jnp.maximum(run.z1_tail_max, z1), run.z1_tail_max),
         z1_tail_sumsq=run.z1_tail_sumsq + jnp.where(tail, z1 * z1, 0.0),

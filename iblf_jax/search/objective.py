@@ -94,7 +94,7 @@ def constraint_margin(cols: Mapping, order: int):
     rel = [cols[f"margin_x{i}"] / bounds[i - 1] for i in range(1, n + 1)]
     rel.append(cols["margin_u"] / cols["uc"])
     rel += [cols[f"margin_alpha{i}d"] / bounds[i] for i in range(1, n)]
-    rel.append(cols[f"margin_alpha{n}d"] / cols["uc"])  # in units of u (metrics._margins)
+    rel.append(cols[f"margin_alpha{n}d"] / cols["uc"])  # in units of u (metrics.margins)
     return xp.min(xp.stack(rel), axis=0)
 
 

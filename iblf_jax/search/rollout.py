@@ -29,18 +29,10 @@ from iblf_jax.search import objective as ob
 from iblf_jax.search.box import Box
 
 
-def _rel_margins(y, p, plant):
-    """Relative margins of one state, in the order of `metrics._margins`."""
-    n = plant.order
-    kc = [p[f"kc{i}"] for i in range(1, n + 1)]
-    bounds = jnp.stack([*kc, p["uc"], *kc[1:], p["uc"]])
-    return mt._margins(y, p, plant) / bounds
-
-
 def rollout(p, spec: Spec, smooth: float = 0.0, fast: bool = False, checkpoint: bool = True):
     """`integrate.simulate` with `jax.checkpoint` on every step and, if `smooth > 0`, the
     soft minimum of the relative margins over time in `cols["soft_margin"]`."""
-    carry = integrate._initial_carry(p, spec)
+    carry = integrate.initial_carry(p, spec)
     step_fn = integrate.rk4_step
     if fast:
         from iblf_jax.fast import rk4_step_factored as step_fn
@@ -52,18 +44,18 @@ def rollout(p, spec: Spec, smooth: float = 0.0, fast: bool = False, checkpoint: 
     def fold(car, lse):  # the state at a step end, while the sample is alive
         if smooth <= 0:
             return lse
-        terms = jax.scipy.special.logsumexp(-beta * _rel_margins(car.y, p, plant))
+        terms = jax.scipy.special.logsumexp(-beta * mt.relative_margins(car.y, p, plant))
         return jnp.where(car.status.code == mt.OK, jnp.logaddexp(lse, terms), lse)
 
     def body(c, k):
         car, lse = c
-        return (integrate._advance(car, k, p, spec, step_fn), fold(car, lse)), None
+        return (integrate.advance(car, k, p, spec, step_fn), fold(car, lse)), None
 
     if checkpoint:
         body = jax.checkpoint(body)
     (carry, lse), _ = jax.lax.scan(body, (carry, lse0), jnp.arange(spec.n_steps))
     lse = fold(carry, lse)  # and t_final, as the metrics do
-    cols = integrate._finish(carry, p, spec)
+    cols = integrate.finish(carry, p, spec)
     if smooth > 0:
         cols["soft_margin"] = -lse / beta
     return cols
