@@ -16,6 +16,7 @@ random search of budget `n` finds, without running one.
 from __future__ import annotations
 
 import argparse
+import sys
 import warnings
 from pathlib import Path
 
@@ -151,4 +152,13 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (ValueError, OSError, KeyError) as err:  # a missing folder or file: one line, 2
+        text = str(err)
+        if isinstance(err, OSError) and err.filename is not None:
+            text = f"{err.filename}: {err.strerror}"
+        elif isinstance(err, FileNotFoundError):
+            text = f"no such file: {err}"
+        print(f"search_study: error: {text}", file=sys.stderr)
+        sys.exit(2)
