@@ -11,14 +11,14 @@ where `ask` asked for them.
 from __future__ import annotations
 
 import functools
-import warnings
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.stats import qmc
+
+from iblf_jax.sweep.sampling import sobol_rows
 
 METHODS = ("random", "sobol", "cmaes", "gradient")
 
@@ -30,13 +30,9 @@ def _finite(values) -> np.ndarray:
 
 
 def sobol_points(dim: int, seed: int, start: int, count: int) -> np.ndarray:
-    """Points `start .. start + count - 1` of the scrambled Sobol' sequence of `seed`."""
-    engine = qmc.Sobol(dim, scramble=True, seed=seed)
-    if start:
-        engine.fast_forward(start)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*balance properties.*", category=UserWarning)
-        return engine.random(count)
+    """Points `start .. start + count - 1` of the scrambled Sobol' sequence of `seed`
+    (the sweep's own chunk-wise Sobol' rows)."""
+    return sobol_rows(dim, seed, start, start + count)
 
 
 # ---------------------------------------------------------------- baselines

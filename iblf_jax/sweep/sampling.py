@@ -377,7 +377,7 @@ def _random_rows(d: int, seed: int, start: int, stop: int) -> np.ndarray:
     return np.random.Generator(bits).random((stop - start, d))
 
 
-def _sobol_rows(d: int, seed: int, start: int, stop: int) -> np.ndarray:
+def sobol_rows(d: int, seed: int, start: int, stop: int) -> np.ndarray:
     """Rows `start:stop` of `_unit_sobol(n, d, seed)`: the sequence fast-forwarded."""
     engine = qmc.Sobol(d, scramble=True, seed=seed)
     if start:
@@ -419,7 +419,7 @@ def draw_chunk(
     if method == "random":
         unit = _random_rows(d, seed, start, stop)
     elif method == "sobol":
-        unit = _sobol_rows(d, seed, start, stop)
+        unit = sobol_rows(d, seed, start, stop)
     elif method == "saltelli":
         unit = saltelli_unit(d, seed, start, stop)
     else:
