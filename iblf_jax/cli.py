@@ -56,7 +56,9 @@ def _parser() -> argparse.ArgumentParser:
     sr.add_argument("config")
     sr.add_argument("--out", help="output folder (default results/NAME/search)")
     sr.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE")
-    sr.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
+    sr_mode = sr.add_mutually_exclusive_group()
+    sr_mode.add_argument("--resume", action="store_true", help="complete an interrupted search")
+    sr_mode.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
     sr.add_argument("--quiet", action="store_true", help="no per-trial lines, no table")
 
     sm = sub.add_parser("summarize", help="worst-case tables of a (partial) sweep folder")
@@ -120,7 +122,7 @@ def _search(args) -> None:
     from iblf_jax.search import search
 
     cfg = load_config(args.config, args.overrides)
-    result = search(cfg, args.out, overwrite=args.overwrite, quiet=args.quiet)
+    result = search(cfg, args.out, overwrite=args.overwrite, resume=args.resume, quiet=args.quiet)
     print(f"wrote {result.out}/table.md, history.parquet, worst.md and best_so_far.png")
 
 
@@ -141,13 +143,49 @@ COMMANDS = {"simulate": _simulate, "sweep": _sweep, "summarize": _summarize,
 
 
 _INTERRUPTED = []  # set by `_interrupt`: a KeyboardInterrupt that some library swallowed
+_REDELIVER_S = 0.05  # a deferred Ctrl-C is sent again this long after
+
+
+def _in_finalizer(frame) -> bool:
+    """Is `frame`, or a frame below it, a `__del__`, a `gc.callbacks` entry (JAX's
+    `_xla_gc_callback`) or `_unraisable`? Python cannot raise out of those: it prints
+    "Exception ignored in ..." with a traceback and drops the exception."""
+    import gc
+
+    codes = {getattr(cb, "__code__", None) for cb in gc.callbacks} | {_unraisable.__code__}
+    while frame is not None:
+        if frame.f_code in codes or frame.f_code.co_name == "__del__":
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _redeliver(signum: int) -> None:
+    """Send the signal again shortly, from another thread, once the finalizer has returned."""
+    import threading
+
+    timer = threading.Timer(_REDELIVER_S, os.kill, (os.getpid(), signum))
+    timer.daemon = True
+    timer.start()
 
 
 def _interrupt(signum, frame):
-    """Ctrl-C as usual (KeyboardInterrupt), remembered: Python drops an exception raised
-    inside a `__del__` or a weakref callback, and the command must still end with 130."""
+    """Ctrl-C as usual (KeyboardInterrupt), remembered; inside a finalizer it is deferred
+    (re-sent once the finalizer returns), so the user never sees an ignored traceback."""
     _INTERRUPTED.append(signum)
+    if _in_finalizer(frame):
+        _redeliver(signum)
+        return
     raise KeyboardInterrupt
+
+
+def _unraisable(hook) -> None:
+    """`sys.unraisablehook`: a KeyboardInterrupt dropped by a finalizer `_in_finalizer`
+    does not recognise (a weakref callback) is re-sent quietly; the rest as Python does."""
+    if issubclass(hook.exc_type, KeyboardInterrupt):
+        _redeliver(signal.SIGINT)
+        return
+    sys.__unraisablehook__(hook)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -155,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if signal.getsignal(signal.SIGINT) is iblf_jax._early_interrupt:
         signal.signal(signal.SIGINT, _interrupt)  # Ctrl-C as usual from here
+        sys.unraisablehook = _unraisable
     try:
         args = _parser().parse_args(argv)
         try:
@@ -168,8 +207,8 @@ def main(argv: list[str] | None = None) -> int:
             where = f" ({err.filename})" if err.filename else ""
             print(f"iblf {args.command}: error: {err.strerror or err}{where}", file=sys.stderr)
             return 2
-    except KeyboardInterrupt:
-        print("iblf: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as err:  # a command may say what it kept (`; ...`)
+        print("iblf: interrupted" + (f"; {err}" if str(err) else ""), file=sys.stderr)
         if argv is None:  # the console script: end now, before XLA's threads are torn down
             sys.stdout.flush()
             sys.stderr.flush()

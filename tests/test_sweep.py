@@ -322,11 +322,14 @@ def test_same_config_twice_gives_identical_tables(tmp_path, reference):
 def test_resume_refuses_a_different_config(tmp_path):
     out = tmp_path / "s"
     sweep(config(), out, max_parts=1)
-    before = {p: (out / p).read_bytes() for p in listing(out)}
+    # A refused resume takes the lock before it compares the configs, and the lock file
+    # records when (to the second): every file but `.lock` must be untouched, byte for byte.
+    before = {p: (out / p).read_bytes() for p in listing(out) if p != ".lock"}
     for changed in (config(seed=1), config(params={"k2": 3.0}), config(samples=16)):
         with pytest.raises(ValueError, match=r"config differs"):
             sweep(changed, out, resume=True)
-    assert {p: (out / p).read_bytes() for p in listing(out)} == before
+    assert {p: (out / p).read_bytes() for p in listing(out) if p != ".lock"} == before
+    assert ".lock" in listing(out)
 
 
 def test_non_empty_dir_needs_resume_or_overwrite(tmp_path):
