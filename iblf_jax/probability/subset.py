@@ -1,0 +1,184 @@
+"""Subset simulation (Au and Beck 2001) of a small failure probability `P[g(x) <= c]`.
+
+The input `x` is uniform on the unit cube `[0, 1]^d`; the method works in standard
+normal space, `x = Phi(u)` componentwise with `u ~ N(0, I)`, so every point it ever
+proposes lies in the closed cube (`Phi` maps the real line into `[0, 1]`). The failure
+event `F = {g <= c}` is reached through intermediate events `F_1 ⊃ F_2 ⊃ ... ⊃ F`,
+`F_j = {g <= b_j}`, each threshold `b_j` the `p0`-quantile of the previous level's
+samples, so that `P(F) = p0^(m-1) P(F | F_{m-1})` (Au-Beck eq. 1-2).
+
+- Level 0 is plain Monte Carlo: `N` i.i.d. samples.
+- Level `j >= 1`: the `N_c = p0 N` samples below `b_j` seed `N_c` Markov chains of
+  `N_s = N / N_c` states each (the seed is the first state), whose stationary law is
+  the standard normal conditioned on `F_j`. One step of every chain is one batched call
+  `g(points)`: the chains of a level advance together.
+- The chain move is the componentwise (modified) Metropolis of Au-Beck sec. 3: each
+  coordinate proposes `u_k + s eps`, `eps ~ N(0, 1)`, and keeps it with probability
+  `min(1, phi(xi_k) / phi(u_k))`; the candidate is then kept only if `g <= b_j`
+  (otherwise the chain repeats its state). Candidates that moved no coordinate are not
+  simulated.
+- The c.o.v. of level `j` is `delta_j^2 = (1 - p_j) / (N p_j) (1 + gamma_j)` (Au-Beck
+  eq. 28), `gamma_j = 2 sum_k (1 - k / N_s) rho_j(k)` from the chains' correlation of the
+  indicator `1{g <= b_{j+1}}` (eq. 25-29; `gamma_0 = 0`), and the estimate's c.o.v. is
+  `sqrt(sum_j delta_j^2)` (levels taken as uncorrelated, as Au-Beck do; the true value
+  is somewhat larger when the levels are correlated).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import special
+
+LimitState = Callable[[np.ndarray], np.ndarray]  # (m, d) unit points -> (m,) values
+
+
+def to_unit(u: np.ndarray) -> np.ndarray:
+    """Standard normal -> unit cube, `Phi` componentwise; always in `[0, 1]`."""
+    return special.ndtr(u)
+
+
+@dataclass(frozen=True)
+class Level:
+    threshold: float  # b_j (the last level: the failure threshold c)
+    probability: float  # p_j = P(F_j | F_{j-1}), the fraction of this level's samples below
+    samples: int  # samples of this level (N)
+    simulations: int  # new evaluations of g this level cost
+    acceptance: float  # fraction of chain steps that moved (nan at level 0)
+    gamma: float  # the chains' correlation factor (0 at level 0)
+    cov: float  # delta_j
+
+
+@dataclass(frozen=True)
+class SubsetResult:
+    estimate: float
+    cov: float  # Au-Beck's c.o.v. of the estimate
+    levels: tuple[Level, ...]
+    simulations: int
+    failures: np.ndarray  # (k, d) distinct unit points of the last level with g <= c
+    failure_values: np.ndarray  # (k,) their values
+    converged: bool  # False: max_levels was reached before b_j <= c
+    settings: dict = field(default_factory=dict)
+
+
+def correlation_factor(indicator: np.ndarray, p: float) -> float:
+    """Au-Beck's `gamma` (eq. 27-29) of `indicator` `(N_s, N_c)`: chains in columns."""
+    ns, nc = indicator.shape
+    var = p * (1.0 - p)
+    if ns < 2 or var <= 0:
+        return 0.0
+    x = indicator.astype(np.float64)
+    gamma = 0.0
+    for k in range(1, ns):
+        r = np.sum(x[:-k] * x[k:]) / ((ns - k) * nc) - p * p  # R_j(k)
+        gamma += 2.0 * (1.0 - k / ns) * r / var
+    return float(gamma)
+
+
+def level_cov(p: float, n: int, gamma: float) -> float:
+    """`delta_j = sqrt((1 - p) / (n p) (1 + gamma))` (Au-Beck eq. 28)."""
+    if p <= 0:
+        return float("inf")
+    return float(np.sqrt((1.0 - p) / (n * p) * (1.0 + gamma)))
+
+
+def metropolis_proposal(u: np.ndarray, std: float, rng: np.random.Generator) -> np.ndarray:
+    """Componentwise Metropolis in standard normal space (Au-Beck sec. 3, step 1)."""
+    xi = u + std * rng.standard_normal(u.shape)
+    log_ratio = 0.5 * (u * u - xi * xi)  # log phi(xi) - log phi(u)
+    keep = np.log(rng.uniform(size=u.shape)) < log_ratio
+    return np.where(keep, xi, u)
+
+
+def _check(n: int, p0: float, std: float, max_levels: int) -> tuple[int, int]:
+    if not 0 < p0 < 1:
+        raise ValueError(f"p0 = {p0!r}: must be in (0, 1), e.g. 0.1")
+    nc = round(p0 * n)
+    if nc < 1 or nc * round(1 / p0) != n or not np.isclose(nc, p0 * n):
+        raise ValueError(f"n = {n!r}: must be a multiple of 1 / p0 = {1 / p0:g} (p0 n chains)")
+    if not std > 0:
+        raise ValueError(f"proposal_std = {std!r}: must be > 0")
+    if max_levels < 1:
+        raise ValueError(f"max_levels = {max_levels!r}: must be >= 1")
+    return nc, n // nc
+
+
+def subset_simulation(
+    g: LimitState,
+    dim: int,
+    *,
+    threshold: float = 0.0,
+    n: int = 1000,
+    p0: float = 0.1,
+    seed: int = 0,
+    proposal_std: float = 1.0,
+    max_levels: int = 16,
+    progress: Callable[[Level], None] | None = None,
+) -> SubsetResult:
+    """Estimate `P[g(x) <= threshold]`, `x` uniform in `[0, 1]^dim` (see the module doc).
+
+    `g` takes a batch `(m, dim)` of unit points and returns `(m,)` values (non-finite
+    values count as +inf, never a failure). `progress` is called with each level.
+    """
+    nc, ns = _check(n, p0, proposal_std, max_levels)
+    rng = np.random.default_rng(seed)
+
+    def evaluate(u):
+        v = np.asarray(g(to_unit(u)), dtype=np.float64).reshape(len(u))
+        return np.where(np.isnan(v), np.inf, v)
+
+    u = rng.standard_normal((n, dim))
+    y = evaluate(u)
+    sims, levels, product = n, [], 1.0
+    chains = None  # (ns, nc) layout of the current level's samples (None: i.i.d.)
+    acceptance, level_sims = float("nan"), n
+    converged = False
+    for j in range(max_levels):
+        order = np.argsort(y, kind="stable")
+        b = 0.5 * (y[order[nc - 1]] + y[order[nc]]) if nc < n else y[order[-1]]
+        last = b <= threshold or j == max_levels - 1
+        b = threshold if b <= threshold else b
+        below = y <= (threshold if last else b)
+        p = float(below.mean())
+        gamma = 0.0 if chains is None else correlation_factor(below.reshape(ns, nc), p)
+        level = Level(float(b if not last else threshold), p, n, level_sims, acceptance, gamma,
+                      level_cov(p, n, gamma))  # fmt: skip
+        levels.append(level)
+        if progress is not None:
+            progress(level)
+        product *= p
+        if last:
+            converged = b <= threshold
+            break
+        # seeds: the nc samples below b, each the first state of its chain
+        seeds = order[:nc]
+        states_u = np.empty((ns, nc, dim))
+        states_y = np.empty((ns, nc))
+        states_u[0], states_y[0] = u[seeds], y[seeds]
+        moved_count, level_sims = 0, 0
+        for t in range(1, ns):
+            cur_u, cur_y = states_u[t - 1], states_y[t - 1]
+            cand = metropolis_proposal(cur_u, proposal_std, rng)
+            moved = np.any(cand != cur_u, axis=1)
+            new_u, new_y = cur_u.copy(), cur_y.copy()
+            if moved.any():
+                cy = evaluate(cand[moved])
+                level_sims += int(moved.sum())
+                ok = cy <= b
+                idx = np.flatnonzero(moved)[ok]
+                new_u[idx], new_y[idx] = cand[idx], cy[ok]
+                moved_count += int(ok.sum())
+            states_u[t], states_y[t] = new_u, new_y
+        sims += level_sims
+        acceptance = moved_count / (nc * (ns - 1)) if ns > 1 else float("nan")
+        u, y = states_u.reshape(n, dim), states_y.reshape(n)
+        chains = True
+    fail = y <= threshold
+    pts, first = np.unique(to_unit(u[fail]), axis=0, return_index=True)
+    cov = float(np.sqrt(sum(lv.cov**2 for lv in levels)))
+    settings = {"n": n, "p0": p0, "seed": seed, "proposal_std": proposal_std,
+                "max_levels": max_levels, "threshold": threshold}  # fmt: skip
+    return SubsetResult(product, cov, tuple(levels), sims, pts, y[fail][first], converged,
+                        settings)  # fmt: skip

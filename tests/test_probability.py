@@ -1,0 +1,181 @@
+"""Failure-probability estimators against closed forms (no rollout), and `iblf probability`.
+
+Ground truths: `P = Phi(-beta)` for a limit state linear in standard normal space,
+`2 Phi(-beta)` for a two-region one, scipy's own binomial intervals, and the binomial
+law for the intervals' coverage.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import special, stats
+
+from iblf_jax.probability import intervals as iv
+from iblf_jax.probability import subset as ss
+from iblf_jax.probability.montecarlo import montecarlo
+
+
+def linear(beta: float, dim: int):
+    """`g(x) = beta - sum_k Phi^-1(x_k) / sqrt(d)`: `P[g <= 0] = Phi(-beta)`."""
+    return lambda x: beta - special.ndtri(x).sum(axis=1) / np.sqrt(dim)
+
+
+def two_region(beta: float):
+    """`g(x) = beta - |u1 + u2| / sqrt(2)`: two half-planes, `P = 2 Phi(-beta)`."""
+    return lambda x: beta - np.abs(special.ndtri(x[:, 0]) + special.ndtri(x[:, 1])) / np.sqrt(2)
+
+
+# ---------------------------------------------------------------- intervals
+
+
+@pytest.mark.parametrize("k,n", [(0, 50), (1, 50), (7, 400), (400, 400), (13, 4096)])
+def test_intervals_match_scipy(k, n):
+    for method, name in (("exact", "clopper-pearson"), ("wilson", "wilson")):
+        ref = stats.binomtest(k, n).proportion_ci(0.95, method=method)
+        got = iv.interval(k, n, 0.95, name)
+        assert got.low == pytest.approx(ref.low, abs=1e-12)
+        assert got.high == pytest.approx(ref.high, abs=1e-12)
+    # k = 0: the exact upper bound in closed form, 1 - (alpha / 2)^(1 / n)
+    assert iv.clopper_pearson(0, 4096).high == pytest.approx(1 - 0.025 ** (1 / 4096), rel=1e-12)
+    assert "0 of 4096: below 0.0009 at 95 %" in iv.describe(iv.clopper_pearson(0, 4096), 0, 4096)
+
+
+def _coverage(method: str, n: int, p: float) -> float:
+    """The exact coverage at `p`: the binomial probability of the `k` whose interval holds p."""
+    k = np.arange(n + 1)
+    held = np.array([(lambda i: i.low <= p <= i.high)(iv.interval(int(j), n, 0.95, method))
+                     for j in k])  # fmt: skip
+    return float(stats.binom.pmf(k, n, p)[held].sum())
+
+
+def test_interval_coverage():
+    """Clopper-Pearson covers every p at >= 95 % (exact, so conservative); Wilson's
+    coverage averaged over p is close to 95 % (it dips below at some p)."""
+    n = 200
+    ps = np.geomspace(1e-3, 0.5, 40)
+    cp = np.array([_coverage("clopper-pearson", n, p) for p in ps])
+    wi = np.array([_coverage("wilson", n, p) for p in ps])
+    assert cp.min() >= 0.95 - 1e-9
+    assert 0.93 <= wi.mean() <= 0.97
+
+
+def test_montecarlo_covers_truth_at_nominal_rate():
+    beta, dim = 2.0, 3
+    truth = special.ndtr(-beta)
+    hits = [montecarlo(linear(beta, dim), dim, 1000, seed=s).interval for s in range(300)]
+    rate = np.mean([h.low <= truth <= h.high for h in hits])
+    assert rate >= 0.93
+    est = np.mean([h.estimate for h in hits])
+    assert abs(est - truth) < 3 * np.sqrt(truth * (1 - truth) / (1000 * 300))
+
+
+def test_montecarlo_same_points_whatever_the_batch():
+    g = linear(1.0, 2)
+    a = montecarlo(g, 2, 999, seed=3, batch=100)
+    b = montecarlo(g, 2, 999, seed=3, batch=999)
+    assert a.failed == b.failed and np.array_equal(a.failures, b.failures)
+
+
+# ---------------------------------------------------------------- subset simulation
+
+
+def test_correlation_factor_closed_forms():
+    # chains that never move: rho(k) = 1 for every lag, gamma = 2 sum (1 - k/Ns) = Ns - 1
+    ns, nc = 10, 50
+    frozen = np.repeat((np.arange(nc) < 5)[None, :], ns, axis=0)
+    assert ss.correlation_factor(frozen, 0.1) == pytest.approx(ns - 1)
+    # independent states: gamma is 0 up to sampling noise
+    iid = np.random.default_rng(0).uniform(size=(ns, 20000)) < 0.1
+    assert abs(ss.correlation_factor(iid, float(iid.mean()))) < 0.1
+
+
+@pytest.mark.parametrize("beta,n,runs", [(2.0, 500, 60), (3.0, 500, 60), (4.5, 1000, 60)])
+def test_subset_linear_limit_state(beta, n, runs):
+    """Mean of independent runs within its stated c.o.v. of Phi(-beta); the stated c.o.v.
+    within a factor 2 of the spread over runs (Au-Beck's formula neglects the correlation
+    between levels, so it is somewhat low)."""
+    dim = 7
+    truth = special.ndtr(-beta)
+    res = [ss.subset_simulation(linear(beta, dim), dim, n=n, seed=s) for s in range(runs)]
+    est = np.array([r.estimate for r in res])
+    stated = float(np.mean([r.cov for r in res]))
+    assert all(r.converged for r in res)
+    assert abs(est.mean() / truth - 1) < 3 * stated / np.sqrt(runs)
+    assert abs(est.mean() / truth - 1) < stated  # a single run's stated c.o.v.
+    spread = est.std(ddof=1) / truth
+    assert 0.5 * stated < spread < 2.0 * stated
+    assert len(res[0].levels) >= np.floor(-np.log10(truth))  # levels of p0 = 0.1
+
+
+def test_subset_two_regions():
+    beta = 3.0
+    truth = 2 * special.ndtr(-beta)
+    res = [ss.subset_simulation(two_region(beta), 4, n=500, seed=s) for s in range(60)]
+    est = np.array([r.estimate for r in res])
+    stated = float(np.mean([r.cov for r in res]))
+    assert abs(est.mean() / truth - 1) < 3 * stated / np.sqrt(len(res))
+    # the failure samples of a run cover both regions (u1 + u2 of both signs)
+    s = special.ndtri(res[0].failures[:, :2]).sum(axis=1)
+    assert (s > 0).any() and (s < 0).any()
+
+
+def test_subset_same_seed_same_estimate():
+    g = linear(3.0, 5)
+    a, b = (ss.subset_simulation(g, 5, n=300, seed=11) for _ in range(2))
+    c = ss.subset_simulation(g, 5, n=300, seed=12)
+    assert a.estimate == b.estimate and a.simulations == b.simulations
+    assert np.array_equal(a.failures, b.failures)
+    assert c.estimate != a.estimate
+
+
+def test_chain_moves_never_leave_the_box():
+    """Every point the method asks for lies in the closed unit cube, also when the failure
+    region sits in a corner and the chains are pushed far out in normal space."""
+    seen = []
+
+    def g(x):
+        seen.append(x.copy())
+        return 9.0 - special.ndtri(np.clip(x, 1e-300, 1.0)).min(axis=1)  # all u_k >= 9
+
+    ss.subset_simulation(g, 3, n=200, seed=0, proposal_std=5.0, max_levels=12)
+    pts = np.concatenate(seen)
+    assert pts.min() >= 0.0 and pts.max() <= 1.0
+    big = np.array([[-1e6, -40.0, 0.0, 40.0, 1e6]])
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        big = ss.metropolis_proposal(big, 50.0, rng)
+        x = ss.to_unit(big)
+        assert x.min() >= 0.0 and x.max() <= 1.0
+
+
+def test_subset_failures_are_failures():
+    g = linear(3.0, 4)
+    r = ss.subset_simulation(g, 4, n=500, seed=0)
+    assert len(r.failures) > 0
+    np.testing.assert_allclose(g(r.failures), r.failure_values, rtol=0, atol=1e-9)
+    assert (r.failure_values <= 0).all()
+    assert r.simulations == 500 + (len(r.levels) - 1) * 450 - sum(
+        450 - lv.simulations for lv in r.levels[1:]
+    )
+
+
+def test_subset_bad_settings():
+    with pytest.raises(ValueError, match="multiple of 1 / p0"):
+        ss.subset_simulation(linear(2, 2), 2, n=105, p0=0.1)
+    with pytest.raises(ValueError, match="p0"):
+        ss.subset_simulation(linear(2, 2), 2, n=100, p0=1.5)
+
+
+def test_failure_is_at_or_below_the_threshold():
+    """`g <= c` is a failure (as `iblf search` reaches a threshold at `<=`): a limit state
+    that sits exactly on it fails everywhere."""
+
+    def on_threshold(x):
+        return np.where(x[:, 0] < 0.25, 0.5, 0.0)  # 3/4 of the box exactly at c = 0.5
+
+    r = montecarlo(on_threshold, 2, 400, threshold=0.5, seed=0)
+    assert r.failed == 400
+    s = ss.subset_simulation(on_threshold, 2, n=100, threshold=0.0, seed=0)
+    truth = 0.75
+    assert abs(s.estimate - truth) < 4 * np.sqrt(truth * (1 - truth) / 100)
