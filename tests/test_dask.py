@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import logging
 import signal
-import time
 from pathlib import Path
 
 import jax
@@ -114,15 +113,18 @@ def test_a_killed_client_resumes_locally(tmp_path, reference, capsys):
     cfg_path = tmp_path / "c.toml"
     cfg_path.write_text(to_toml(config()))
     out = tmp_path / "d"
-    proc = cli_proc(["sweep", str(cfg_path), "--out", str(out), "--quiet", "--scheduler",
-                     "local:2"], {"delay_s": 0.5}, tmp_path)  # fmt: skip
+    hold = tmp_path / "hold"  # parts 2..5 wait while it exists: the client cannot finish
+    hold.touch()
+    args = ["sweep", str(cfg_path), "--out", str(out), "--quiet", "--scheduler", "local:2"]
+    proc = cli_proc(args, {"hold_at": [2, 3, 4, 5], "hold": str(hold)}, tmp_path)
     wait_for_parts(out, 1, proc, timeout=240)
     # the Dask client owns the folder like any sweep
     assert cli.main(["sweep", str(cfg_path), "--out", str(out), "--resume", "--quiet"]) == 2
     assert f"pid {proc.pid}" in capsys.readouterr().err
     proc.send_signal(signal.SIGKILL)
+    hold.unlink()  # a worker that outlived its client may finish a chunk: parts are atomic
     proc.communicate()
-    time.sleep(1.0)  # its orphaned workers may finish a chunk: parts are written atomically
+    assert len(Store(out).part_files()) < 6
     run_sweep(config(), out, quiet=True, report=False, resume=True)
     assert_frame_equal(read_rows(out), reference, check_exact=True)
 

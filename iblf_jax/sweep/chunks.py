@@ -178,7 +178,8 @@ def _test_hooks(index: int) -> None:
 
     Keys: `delay_s` (sleep before each chunk), `raise_at` (parts whose task always
     raises), `exit_at` (parts whose first worker dies: `os._exit` once, remembered by
-    creating the file `exit_marker`). Unset, nothing happens.
+    creating the file `exit_marker`), `hold_at` (parts that wait while the file `hold`
+    exists). Unset, nothing happens.
     """
     path = os.environ.get("IBLF_TEST_HOOKS")
     if not path:
@@ -196,6 +197,9 @@ def _test_hooks(index: int) -> None:
             os._exit(17)
         except FileExistsError:
             pass
+    if index in hooks.get("hold_at", ()):
+        while os.path.exists(hooks["hold"]):
+            time.sleep(0.05)
     time.sleep(float(hooks.get("delay_s", 0.0)))
 
 
