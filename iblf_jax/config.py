@@ -399,7 +399,7 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
     if "search" in raw:
         from iblf_jax.metrics import metric_names
 
-        search = parse_search(raw["search"], metric_names(plant))
+        search = parse_search(raw["search"], metric_names(plant, controller))
     return Config(name=name, plant=plant.name, params=params, simulation=simulation, sweep=sweep,
                   sensitivity=sens, execution=execution, search=search)  # fmt: skip
 

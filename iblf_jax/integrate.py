@@ -72,7 +72,7 @@ def initial_carry(p: Params, spec: Spec) -> Carry:
     t0 = jnp.zeros((), dtype)
     code, var = mt.classify(*mt.violations(y0, p, plant, t=t0, law=law), plant.order)
     t_fail = jnp.where(code == mt.OK, jnp.nan, 0.0).astype(dtype)  # fails at t = 0
-    return Carry(y0, Status(code, var, t_fail), mt.init_running(plant, dtype))
+    return Carry(y0, Status(code, var, t_fail), mt.init_running(plant, dtype, law))
 
 
 def advance(carry: Carry, step, p: Params, spec: Spec, step_fn=rk4_step) -> Carry:

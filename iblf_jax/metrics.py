@@ -37,7 +37,7 @@ def _error_names(n: int) -> tuple[str, ...]:
     return tuple(f"z{i}" for i in range(1, n + 2))
 
 
-def _checked(law, n: int) -> np.ndarray:
+def checked_mask(law, n: int) -> np.ndarray:
     """Which of `x_1..x_n, u, alpha_{1,d}..alpha_{n,d}` end a run for this controller."""
     groups = [("x", n), ("u", 1), ("alpha_d", n)]
     return np.concatenate([np.full(k, g in law.CHECKED) for g, k in groups])
@@ -76,7 +76,7 @@ def violations(
     (`law.CHECKED`) and adds its bounds on the errors `z_i` at time `t` after the others.
     """
     crossed = margins(state, p, plant) <= 0  # NaN compares False: left to `nonfinite`
-    if not np.all(checked := _checked(law, plant.order)):
+    if not np.all(checked := checked_mask(law, plant.order)):
         crossed = crossed & jnp.asarray(checked)
     if law.ERROR_BOUNDED:
         crossed = jnp.concatenate([crossed, law.error_margins(t, state, p) <= 0])
@@ -129,6 +129,7 @@ class Running(NamedTuple):
     """The scan carry of the online reductions for one sample (docs/design.md §4)."""
 
     margin: jnp.ndarray  # (2n+1,) min over time of `margins`
+    error_margin: jnp.ndarray  # (n+1,) min over time of `law.error_margins` (blf), else (0,)
     z1_max: jnp.ndarray
     z1_tail_max: jnp.ndarray
     z1_tail_sumsq: jnp.ndarray
@@ -144,11 +145,12 @@ class Running(NamedTuple):
     count: jnp.ndarray
 
 
-def init_running(plant: Plant, dtype) -> Running:
+def init_running(plant: Plant, dtype, law) -> Running:
     n, m = plant.order, len(plant.learned)
     zero, big = jnp.zeros((), dtype), jnp.full((), jnp.inf, dtype)
     return Running(
         margin=jnp.full(2 * n + 1, jnp.inf, dtype),
+        error_margin=jnp.full(n + 1 if law.ERROR_BOUNDED else 0, jnp.inf, dtype),
         z1_max=zero, z1_tail_max=zero, z1_tail_sumsq=zero, tail_count=zero,
         z1_iae=zero, z1_prev=big,
         f_err_tail_max=jnp.zeros(m, dtype), theta_ratio_max=jnp.zeros(m, dtype),
@@ -171,8 +173,14 @@ def update(run: Running, out: Outputs, state: State, p: Params, step, alive, spe
         [jnp.sqrt(n2) / c for n2, c in zip(out.theta_norm_sq, c_theta, strict=True)]
     ) if learned else run.theta_ratio_max  # fmt: skip
     first = run.count == 0
+    if spec.law.ERROR_BOUNDED:  # at the step end's time, as `violations` checks them
+        error_margin = spec.law.error_margins(step.astype(dt.dtype) * dt, state, p)
+        error_margin = jnp.minimum(run.error_margin, error_margin)
+    else:
+        error_margin = run.error_margin
     new = Running(
         margin=jnp.minimum(run.margin, margins(state, p, plant)),
+        error_margin=error_margin,
         z1_max=jnp.maximum(run.z1_max, z1),
         z1_tail_max=jnp.where(tail, jnp.maximum(run.z1_tail_max, z1), run.z1_tail_max),
         z1_tail_sumsq=run.z1_tail_sumsq + jnp.where(tail, z1 * z1, 0.0),
@@ -190,11 +198,17 @@ def update(run: Running, out: Outputs, state: State, p: Params, step, alive, spe
     return Running(*(jnp.where(alive, a, b) for a, b in zip(new, run, strict=True)))
 
 
-def metric_names(plant: Plant) -> tuple[str, ...]:
-    """The numeric metric columns of docs/design.md §4 for this plant, in table order."""
+def metric_names(plant: Plant, controller: str = "iblf") -> tuple[str, ...]:
+    """The numeric metric columns of docs/design.md §4 for this plant and controller, in
+    table order (a controller with bounds on its errors, `blf`, adds `margin_z1` ..
+    `margin_z{n+1}`: `kb_i - |z_i|`, the last in units of u)."""
+    from iblf_jax.controllers import get_controller
+
     n = plant.order
     names = [f"margin_x{i}" for i in range(1, n + 1)] + ["margin_u"]
     names += [f"margin_alpha{i}d" for i in range(1, n + 1)]
+    if get_controller(controller).ERROR_BOUNDED:
+        names += [f"margin_z{i}" for i in range(1, n + 2)]
     names += ["margin_rel_min", "z1_max", "z1_tail_max", "z1_tail_rms", "z1_iae"]
     names += [f"f_err{i}_tail_max" for i in plant.learned]
     names += [f"theta{i}_ratio_max" for i in plant.learned]
@@ -223,6 +237,8 @@ def finalize(run: Running, p: Params, spec: Spec) -> dict[str, jnp.ndarray]:
     cols["margin_u"] = defined(run.margin[n])
     for i in range(n):
         cols[f"margin_alpha{i + 1}d"] = defined(run.margin[n + 1 + i])
+    for i in range(run.error_margin.shape[0]):
+        cols[f"margin_z{i + 1}"] = defined(run.error_margin[i])
     cols["margin_rel_min"] = defined(jnp.min(rel))
     cols["z1_max"] = defined(run.z1_max)
     cols["z1_tail_max"] = defined(run.z1_tail_max, has_tail)
@@ -239,7 +255,7 @@ def finalize(run: Running, p: Params, spec: Spec) -> dict[str, jnp.ndarray]:
     cols["u_abs_max"] = defined(run.u_abs_max)
     cols["udot_abs_max"] = defined(run.udot_abs_max)
     cols["u_rms"] = defined(jnp.sqrt(run.u_sumsq / jnp.maximum(run.count, 1)))
-    assert tuple(cols) == metric_names(plant)
+    assert tuple(cols) == metric_names(plant, spec.controller)
     return cols
 
 
@@ -252,6 +268,7 @@ def decode(cols: dict, plant: Plant) -> dict:
     names = [*fail_var_names(plant), *_error_names(plant.order), ""]  # index -1 -> ""
     names = np.asarray(names, dtype=object)
     out = {name: np.asarray(cols[name], dtype=np.float64) for name in metric_names(plant)}
+    out |= {k: np.asarray(v, dtype=np.float64) for k, v in cols.items() if k.startswith("margin_z")}
     out["status"] = np.asarray(STATUSES, dtype=object)[np.asarray(cols["status"], dtype=int)]
     out["t_fail"] = np.asarray(cols["t_fail"], dtype=np.float64)
     out["fail_var"] = names[np.asarray(cols["fail_var"], dtype=int)]

@@ -151,7 +151,9 @@ def test_a_copied_part_is_named_refused_by_summarize_and_rerun_by_resume(tmp_pat
     summarize(out, figures=False)
 
 
-@pytest.mark.parametrize("damage", ["truncate", "foreign_config", "drop_rows", "no_proof"])
+@pytest.mark.parametrize(
+    "damage", ["truncate", "foreign_config", "drop_rows", "no_proof", "edit_value"]
+)
 def test_a_damaged_part_is_named_and_rerun(tmp_path, reference, capsys, damage):
     out = tmp_path / "D"
     run_sweep(config(), out, quiet=True, report=False)
@@ -167,6 +169,17 @@ def test_a_damaged_part_is_named_and_rerun(tmp_path, reference, capsys, damage):
 
         table = pq.read_table(part)
         pq.write_table(table.slice(0, 3), part)
+    elif damage == "edit_value":  # one metric changed, every id and the proof kept
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        table = pq.read_table(part)
+        i = table.column_names.index("margin_rel_min")
+        values = table.column(i).to_numpy().copy()
+        values[2] = -5.0
+        edited = table.set_column(i, "margin_rel_min", pa.array(values))
+        pq.write_table(edited.replace_schema_metadata(table.schema.metadata), part)
+        assert pq.read_schema(part).metadata == table.schema.metadata
     else:  # rewritten by hand, without the proof
         pd.read_parquet(part).to_parquet(part, index=False)
     with pytest.raises(ValueError, match=r"part-00001\.parquet"):

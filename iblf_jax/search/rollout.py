@@ -36,25 +36,25 @@ def rollout(p, spec: Spec, smooth: float = 0.0, fast: bool = False, checkpoint: 
     step_fn = integrate.rk4_step
     if fast:
         from iblf_jax.fast import rk4_step_factored as step_fn
-    plant = spec.plant
     dtype = spec.jnp_dtype
     beta = jnp.asarray(smooth if smooth > 0 else 1.0, dtype)
     lse0 = jnp.asarray(-jnp.inf, dtype)
 
-    def fold(car, lse):  # the state at a step end, while the sample is alive
+    def fold(car, lse, step):  # the state at a step end, while the sample is alive
         if smooth <= 0:
             return lse
-        terms = jax.scipy.special.logsumexp(-beta * mt.relative_margins(car.y, p, plant))
+        t = step.astype(dtype) * jnp.asarray(spec.dt, dtype)
+        terms = jax.scipy.special.logsumexp(-beta * checked_relative_margins(t, car.y, p, spec))
         return jnp.where(car.status.code == mt.OK, jnp.logaddexp(lse, terms), lse)
 
     def body(c, k):
         car, lse = c
-        return (integrate.advance(car, k, p, spec, step_fn), fold(car, lse)), None
+        return (integrate.advance(car, k, p, spec, step_fn), fold(car, lse, k)), None
 
     if checkpoint:
         body = jax.checkpoint(body)
     (carry, lse), _ = jax.lax.scan(body, (carry, lse0), jnp.arange(spec.n_steps))
-    lse = fold(carry, lse)  # and t_final, as the metrics do
+    lse = fold(carry, lse, jnp.asarray(spec.n_steps))  # and t_final, as the metrics do
     cols = integrate.finish(carry, p, spec)
     if smooth > 0:
         cols["soft_margin"] = -lse / beta
@@ -142,7 +142,7 @@ def _gradient(spec: Spec, obj: ob.Objective, box: Box, base: tuple, smooth: floa
         cols = {**rollout(p, spec, smooth), **p}
         hard = ob.evaluate(obj, cols)
         if smooth > 0 and obj.kind != "metric":
-            return ob.evaluate(obj, {**cols, **_soft_margins(cols, obj.order)}), hard
+            return ob.evaluate(obj, {**cols, **_soft_margins(cols, obj)}), hard
         return hard, hard
 
     vg = jax.value_and_grad(loss, has_aux=True)
@@ -154,12 +154,22 @@ def _gradient(spec: Spec, obj: ob.Objective, box: Box, base: tuple, smooth: floa
     return jax.jit(run)
 
 
-def _soft_margins(cols, n: int) -> dict:
+def checked_relative_margins(t, state, p, spec: Spec):
+    """The relative margins of the quantities the spec's controller bounds, at `(t,
+    state)`, in the order of `objective.bounded` (their minimum over time is what
+    `objective.constraint_margin` reads from the metric columns)."""
+    plant, law = spec.plant, spec.law
+    n = plant.order
+    rel = mt.relative_margins(state, p, plant)[np.flatnonzero(mt.checked_mask(law, n))]
+    if law.ERROR_BOUNDED:
+        kb = jnp.stack([p[f"kb{i}"] for i in range(1, n + 2)])
+        rel = jnp.concatenate([rel, law.error_margins(t, state, p) / kb])
+    return rel
+
+
+def _soft_margins(cols, obj: ob.Objective) -> dict:
     """Margin columns that make `objective.constraint_margin` return the soft margin:
-    every relative margin set to it (their minimum is then the soft value)."""
+    every relative margin the controller bounds set to it (their minimum is then the
+    soft value)."""
     soft = cols["soft_margin"]
-    out = {f"margin_x{i}": soft * cols[f"kc{i}"] for i in range(1, n + 1)}
-    out["margin_u"] = soft * cols["uc"]
-    out |= {f"margin_alpha{i}d": soft * cols[f"kc{i + 1}"] for i in range(1, n)}
-    out[f"margin_alpha{n}d"] = soft * cols["uc"]
-    return out
+    return {m: soft * cols[b] for m, b in ob.bounded(obj.controller, obj.order)}

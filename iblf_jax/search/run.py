@@ -67,7 +67,8 @@ def objective_of(cfg: Config) -> ob.Objective:
     s = cfg.search
     return ob.Objective(kind=s.objective, t_final=cfg.spec().t_final,
                         order=cfg.plant_model.order, z1_bound=s.z1_bound, metric=s.metric,
-                        direction=s.direction, require_ok=s.require_ok)  # fmt: skip
+                        direction=s.direction, require_ok=s.require_ok,
+                        controller=cfg.spec().controller)  # fmt: skip
 
 
 def _names(cfg: Config) -> tuple[str, ...]:

@@ -164,7 +164,7 @@ def compare(rows: pd.DataFrame, ref: pd.DataFrame, cfg: Config, tol: float) -> d
     both_failed = ((rows["status"] != "ok") & ~changed).to_numpy()
     flagged = set(ids[changed].tolist())
     diffs = []
-    for metric in mt.metric_names(cfg.plant_model):
+    for metric in mt.metric_names(cfg.plant_model, cfg.spec().controller):
         a, b = rows[metric].to_numpy(float), ref[metric].to_numpy(float)
         err = np.abs(a - b)
         rel = err / _scale(metric, rows, ref, n)

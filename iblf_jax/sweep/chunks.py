@@ -129,7 +129,7 @@ def run_chunk(spec: Spec, chunk: pd.DataFrame, size: int, devices=None) -> pd.Da
     cols = jax.device_get(batched_rollout(spec)(params))
     decoded = mt.decode({k: np.asarray(v)[:m] for k, v in cols.items()}, spec.plant)
     rows = chunk.reset_index(drop=True).copy()
-    for key in ("status", "t_fail", "fail_var", *mt.metric_names(spec.plant)):
+    for key in ("status", "t_fail", "fail_var", *mt.metric_names(spec.plant, spec.controller)):
         rows[key] = decoded[key]
     return rows
 

@@ -74,7 +74,7 @@ def host_bytes(cfg: Config) -> int:
     """Host memory a sweep needs beyond the interpreter: the design a method must hold
     whole (LHS only), one chunk's tables and buffers, and the per-part bookkeeping."""
     n, size = sample_count(cfg), chunk_size(cfg)
-    columns = len(cfg.param_names) + len(mt.metric_names(cfg.plant_model)) + 4
+    columns = len(cfg.param_names) + len(mt.metric_names(cfg.plant_model, cfg.spec().controller)) + 4
     parts = -(-n // size)
     sw = cfg.sweep
     per_part = 600  # its plan entry, its check on resume, its task description

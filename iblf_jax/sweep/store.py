@@ -16,10 +16,12 @@ Guarantees (the README's "What the tool guarantees about result folders"):
   (SIGKILL included), so a dead owner never blocks: a stale `.lock` file whose lock is
   free is simply taken over.
 - **Every part proves what it holds.** A part's parquet metadata records its index, its
-  `sample_id` range, its row count and the fingerprint of the config that wrote it.
+  `sample_id` range, its row count, the fingerprint of the config that wrote it and the
+  SHA-256 of its data (`data_checksum`: every column's name, type, values and nulls).
   `verify_part` checks all of these and the `sample_id` column itself; a part that is
-  unreadable, truncated, copied under another name or written by another config is
-  invalid, is named, and is re-run by `--resume`.
+  unreadable, truncated, copied under another name, written by another config or edited
+  after it was written (one value changed, the metadata kept) is invalid, is named, and
+  is re-run by `--resume`.
 - **Nothing deleted that a sweep did not write**: `clear` removes only the files and
   part names listed here, and refuses (before deleting anything) a folder holding
   anything else.
@@ -29,6 +31,7 @@ Guarantees (the README's "What the tool guarantees about result folders"):
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import hashlib
 import json
@@ -53,7 +56,7 @@ PART = "part-{:05d}.parquet"
 PART_RE = re.compile(r"part-(\d{5,})\.parquet")
 LOCK = ".lock"
 META_KEY = b"iblf"  # parquet schema metadata key of a part's proof
-FORMAT = 1
+FORMAT = 2  # 2: the proof holds the data checksum (format-1 parts are re-run)
 TOP_FILES = ("config.toml", "meta.json", "summary.md", "summary.parquet", "summary_bins.parquet")
 TMP_RE = re.compile(r"\..+\.[A-Za-z0-9_]+\.tmp")  # `write_atomic`'s temporary names
 
@@ -78,6 +81,7 @@ class PartProof:
     invocation: str = ""  # which run wrote it (meta.json's invocations)
     compute_s: float = 0.0  # seconds its chunk took to run
     written: str = ""  # ISO time of the write
+    checksum: str = ""  # `data_checksum` of the rows, filled in by `Store.write_part`
 
     @property
     def rows(self) -> int:
@@ -85,18 +89,21 @@ class PartProof:
 
     def to_json(self) -> bytes:
         d = {"format": FORMAT, "part": self.index, "start": self.start, "stop": self.stop,
-             "rows": self.rows, "fingerprint": self.fingerprint, "invocation": self.invocation,
+             "rows": self.rows, "fingerprint": self.fingerprint, "checksum": self.checksum,
+             "invocation": self.invocation,
              "compute_s": self.compute_s, "written": self.written}  # fmt: skip
         return json.dumps(d).encode()
 
     @classmethod
     def from_json(cls, raw: bytes) -> PartProof:
         d = json.loads(raw)
-        if d.get("format") != FORMAT or d["rows"] != d["stop"] - d["start"]:
-            raise ValueError("unknown part format")
+        if d.get("format") != FORMAT:
+            raise ValueError(f"part format {d.get('format')!r}, this version writes {FORMAT}")
+        if d["rows"] != d["stop"] - d["start"] or not d.get("checksum"):
+            raise ValueError("inconsistent part proof")
         return cls(int(d["part"]), int(d["start"]), int(d["stop"]), str(d["fingerprint"]),
                    str(d.get("invocation", "")), float(d.get("compute_s", 0.0)),
-                   str(d.get("written", "")))  # fmt: skip
+                   str(d.get("written", "")), str(d["checksum"]))  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -249,6 +256,7 @@ class Store:
         ):
             raise RuntimeError(f"part {proof.index}: rows do not match {proof.start}..{proof.stop}")
         table = pa.Table.from_pandas(rows, preserve_index=False)
+        proof = dataclasses.replace(proof, checksum=data_checksum(table))
         table = table.replace_schema_metadata({**(table.schema.metadata or {}),
                                                META_KEY: proof.to_json()})  # fmt: skip
         return write_atomic(self.part_path(proof.index), lambda f: pq.write_table(table, f))
@@ -284,9 +292,13 @@ class Store:
             if pf.metadata.num_rows != stop - start:
                 return PartCheck(index, path, f"{pf.metadata.num_rows} rows, expected "
                                  f"{stop - start}", proof)  # fmt: skip
-            ids = pf.read(columns=["sample_id"]).column(0).to_numpy()
+            table = pf.read()
+            ids = table.column("sample_id").to_numpy()
             if not np.array_equal(ids, np.arange(start, stop)):
                 return PartCheck(index, path, f"its sample_ids are not {start}..{stop - 1}", proof)
+            if data_checksum(table) != proof.checksum:
+                return PartCheck(index, path, "its data differ from what was written (the "
+                                 "checksum in its proof does not match)", proof)  # fmt: skip
         except (OSError, ValueError, KeyError, TypeError) as err:  # pyarrow's errors included
             first = str(err).splitlines()[0] if str(err) else type(err).__name__
             return PartCheck(index, path, f"unreadable ({first[:120]})")
@@ -372,6 +384,21 @@ class Store:
             rec["compute_s"] += proof.compute_s
             rec["last"] = max(rec["last"], proof.written)
         return out
+
+
+def data_checksum(table) -> str:
+    """SHA-256 over every column of a pyarrow table, in order: its name, its type, its
+    values and its nulls (the same before writing and after reading back)."""
+    h = hashlib.sha256()
+    for name, column in zip(table.column_names, table.columns, strict=True):
+        h.update(f"{name}\0{column.type}\0".encode())
+        values = column.to_numpy(zero_copy_only=False)
+        if values.dtype == object:
+            h.update("\0".join("\1" if v is None else str(v) for v in values).encode())
+        else:
+            h.update(np.ascontiguousarray(values).tobytes())
+        h.update(np.asarray(column.is_null()).tobytes())
+    return h.hexdigest()
 
 
 def now_iso() -> str:

@@ -169,7 +169,7 @@ class BinStats:
 
 def worst_table(rows: pd.DataFrame, cfg: Config) -> pd.DataFrame:
     """For every metric: the worst value, the sample that produced it and its parameters."""
-    metrics = tuple(mt.metric_names(cfg.plant_model))
+    metrics = tuple(mt.metric_names(cfg.plant_model, cfg.spec().controller))
     return WorstCases(metrics, tuple(cfg.sweep.vary)).add(rows).table()
 
 
@@ -316,7 +316,7 @@ def summarize(out: str | Path, figures: bool = True, store: Store | None = None)
         n_rows = _verified(store, cfg, text)
         if n_rows == 0:
             raise ValueError(f"{out}: no result parts under {store.samples}")
-        metrics = tuple(mt.metric_names(cfg.plant_model))
+        metrics = tuple(mt.metric_names(cfg.plant_model, cfg.spec().controller))
         worst_acc = WorstCases(metrics, tuple(cfg.sweep.vary))
         bin_acc = BinStats(dict(cfg.sweep.vary))
         counts: dict = {}
