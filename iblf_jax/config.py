@@ -308,10 +308,10 @@ def _parse_sensitivity(table: Mapping) -> Sensitivity:
 def _parse_execution(table: Mapping) -> Execution:
     _known(table, tuple(Execution.__dataclass_fields__), "execution.")
     scheduler = table.get("scheduler")
-    if scheduler is not None and (not isinstance(scheduler, str) or not scheduler):
-        raise ValueError(
-            f'execution.scheduler = {scheduler!r}: must be "local:N" or a scheduler address'
-        )
+    if scheduler is not None:
+        from iblf_jax.sweep.executors import parse_scheduler
+
+        parse_scheduler(scheduler, "execution.scheduler")
     retries = _integer("execution.retries", table.get("retries", 2), minimum=0)
     return Execution(scheduler=scheduler, retries=retries)
 

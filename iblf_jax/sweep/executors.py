@@ -88,17 +88,24 @@ class LocalExecutor:
         self._stop.set()
 
 
-def parse_scheduler(value: str) -> tuple[str, int | str]:
-    """`"local:N"` -> `("local", N)`; an address -> `("address", value)`."""
+def parse_scheduler(value: str, where: str = "--scheduler") -> tuple[str, int | str]:
+    """`"local:N"` -> `("local", N)`; an address -> `("address", value)`.
+
+    `where` names the setting in messages: `--scheduler` or `execution.scheduler`.
+    """
+    said = f"{where} {value!r}" if where.startswith("--") else f"{where} = {value!r}"
+    if not isinstance(value, str) or not value.strip():
+        raise ValueError(
+            f"{said}: expected local:N or a scheduler address like tcp://HOST:8786 "
+            "(leave it out to run in this process)"
+        )
     if value.startswith("local:"):
         n = value.split(":", 1)[1]
         if not n.isdigit() or int(n) < 1:
-            raise ValueError(f"--scheduler {value!r}: local:N needs a worker count N >= 1")
+            raise ValueError(f"{said}: local:N needs a worker count N >= 1")
         return "local", int(n)
     if "://" not in value and ":" not in value:
-        raise ValueError(
-            f"--scheduler {value!r}: expected local:N or a scheduler address like tcp://HOST:8786"
-        )
+        raise ValueError(f"{said}: expected local:N or a scheduler address like tcp://HOST:8786")
     return "address", value
 
 
@@ -116,14 +123,15 @@ class DaskExecutor:
 
     name = "dask"
 
-    def __init__(self, scheduler: str, *, retries: int = 2, window: int | None = None):
+    def __init__(self, scheduler: str, *, retries: int = 2, window: int | None = None,
+                 where: str = "--scheduler"):  # fmt: skip
         try:
             import distributed
         except ImportError:
             raise ValueError(
                 "--scheduler needs Dask distributed: pip install 'iblf-jax[dask]'"
             ) from None
-        kind, value = parse_scheduler(scheduler)
+        kind, value = parse_scheduler(scheduler, where)
         self.retries = retries
         self._cluster = None
         if kind == "local":
@@ -138,7 +146,7 @@ class DaskExecutor:
             try:
                 self.client = distributed.Client(value, timeout="20s")
             except (OSError, TimeoutError) as err:
-                raise ValueError(f"--scheduler {value}: cannot connect ({err})") from None
+                raise ValueError(f"{where} {value}: cannot connect ({err})") from None
         self.window = window
         self.address = self.client.scheduler.address
 
@@ -180,6 +188,10 @@ class DaskExecutor:
             yield out
 
     def close(self) -> None:
+        """Close the client and a cluster of our own (idempotent)."""
+        if getattr(self, "_closed", False):
+            return
+        self._closed = True
         try:
             self.client.close()
         finally:
@@ -187,6 +199,9 @@ class DaskExecutor:
                 self._cluster.close()
 
 
-def make_executor(scheduler: str | None, retries: int = 2):
-    """`None` -> in-process; otherwise a Dask executor for the address or `local:N`."""
-    return LocalExecutor() if scheduler is None else DaskExecutor(scheduler, retries=retries)
+def make_executor(scheduler: str | None, retries: int = 2, where: str = "--scheduler"):
+    """`None` -> in-process; otherwise a Dask executor for the address or `local:N`
+    (`where` names the setting it came from in messages)."""
+    if scheduler is None:
+        return LocalExecutor()
+    return DaskExecutor(scheduler, retries=retries, where=where)

@@ -74,7 +74,9 @@ def host_bytes(cfg: Config) -> int:
     """Host memory a sweep needs beyond the interpreter: the design a method must hold
     whole (LHS only), one chunk's tables and buffers, and the per-part bookkeeping."""
     n, size = sample_count(cfg), chunk_size(cfg)
-    columns = len(cfg.param_names) + len(mt.metric_names(cfg.plant_model, cfg.spec().controller)) + 4
+    columns = (
+        len(cfg.param_names) + len(mt.metric_names(cfg.plant_model, cfg.spec().controller)) + 4
+    )
     parts = -(-n // size)
     sw = cfg.sweep
     per_part = 600  # its plan entry, its check on resume, its task description
@@ -99,6 +101,7 @@ def _precheck(store: Store, resume: bool, overwrite: bool) -> None:
     refused sweep leaves nothing behind (`_prepare` repeats them under the lock)."""
     if store.out.exists() and not store.out.is_dir():
         raise ValueError(f"output folder {str(store.out)!r} is a file, not a folder")
+    store.check_shape()
     if resume and not store.exists() and not (store.out / ".lock").exists():
         raise ValueError(f"--resume: {store.out} holds no sweep (no config.toml); run without it")
     if not resume and not overwrite and not store.is_empty():
@@ -111,6 +114,7 @@ def _precheck(store: Store, resume: bool, overwrite: bool) -> None:
 
 def _prepare(store: Store, text: str, resume: bool, overwrite: bool) -> None:
     """Refuse to mix sweeps: a non-empty DIR needs `--resume` (same config) or `--overwrite`."""
+    store.check_shape()
     if resume:
         if not store.exists():
             raise ValueError(
@@ -191,8 +195,21 @@ def _settle_killed(store: Store, meta: dict) -> None:
             inv["wall_time_s"] = 0.0
 
 
+def _reconcile(store: Store, meta: dict) -> None:
+    """Every finished invocation's samples and compute time as its parts credit them (a
+    Dask worker may write a part that its client never heard of: an interrupted client,
+    a worker that finished after the client left)."""
+    records = store.invocation_records()
+    for inv in meta.get("invocations", []):
+        if inv.get("state") == "running":
+            continue
+        rec = records.get(inv["id"], {"samples": 0, "compute_s": 0.0})
+        inv.update(samples_run=rec["samples"], compute_s=rec["compute_s"])
+
+
 def _meta(cfg: Config, store: Store, meta: dict, n: int, complete: bool, failed) -> dict:
     spec = cfg.spec()
+    _reconcile(store, meta)
     invs = meta.get("invocations", [])
     wall = sum(i.get("wall_time_s", 0.0) for i in invs)
     ran = sum(i.get("samples_run", 0) for i in invs)
@@ -260,15 +277,17 @@ def run_sweep(
     out = Path(out) if out is not None else Path("results") / cfg.name
     n, size = sample_count(cfg), chunk_size(cfg)
     check_size(cfg)
-    scheduler = scheduler or cfg.execution.scheduler
+    where = "--scheduler" if scheduler is not None else "execution.scheduler"
     if scheduler is not None:
-        parse_scheduler(scheduler)  # a bad address fails before anything is written
+        parse_scheduler(scheduler, where)  # fails before anything is written
+    else:
+        scheduler = cfg.execution.scheduler  # validated when the config was loaded
     text = to_toml(cfg)
     fp = fingerprint(text)
     store = Store(out)
     _precheck(store, resume, overwrite)
     own = executor is None  # connect (or start a LocalCluster) before writing anything
-    executor = executor or make_executor(scheduler, cfg.execution.retries)
+    executor = executor or make_executor(scheduler, cfg.execution.retries, where)
     with contextlib.ExitStack() as outer:
         if own:
             outer.callback(executor.close)
@@ -306,7 +325,9 @@ def run_sweep(
             try:
                 tally.drain(executor.run(tasks), bar, quiet)
             finally:
-                record.update(state=tally.state, end_time=now_iso(), samples_run=tally.ran,
+                if own:  # no worker of ours writes a part after this
+                    executor.close()
+                record.update(state=tally.state, end_time=now_iso(),
                               wall_time_s=time.perf_counter() - t0)  # fmt: skip
                 valid = {c.index for c in store.check_parts(parts, fp) if c.problem is None}
                 complete = len(valid) == len(parts)

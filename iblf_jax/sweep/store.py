@@ -150,6 +150,16 @@ class Store:
     def is_empty(self) -> bool:
         return not self.out.exists() or not any(self.out.iterdir())
 
+    def check_shape(self) -> None:
+        """Refuse a folder whose `samples/` or `figures/` is not a folder (before compute:
+        no part could be written there)."""
+        for folder in (self.samples, self.figures):
+            if folder.exists() and not folder.is_dir():
+                raise ValueError(
+                    f"{folder} is a file, not the folder a sweep writes into; move it out "
+                    f"of {self.out} (nothing was run), then run the command again"
+                )
+
     # ------------------------------------------------------------ the owner lock
 
     def owner(self) -> str:

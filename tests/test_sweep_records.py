@@ -1,0 +1,131 @@
+"""What `meta.json` says of each invocation matches its parts; a folder of the wrong
+shape and a bad scheduler setting are refused before anything runs, in the words of the
+setting that was given."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from iblf_jax import cli
+from iblf_jax.config import parse_config, to_toml
+from iblf_jax.sweep import chunks
+from iblf_jax.sweep.executors import Outcome
+from iblf_jax.sweep.runner import run_sweep
+from iblf_jax.sweep.store import Store
+
+SIM = {"t_final": 0.3, "dt": 2e-3, "settle_time": 0.1, "dtype": "float64", "audit": 0}
+
+
+def config(samples=16, chunk=4, **extra):
+    return parse_config({
+        "name": "rec", "plant": "case1", "simulation": SIM,
+        "sweep": {"samples": samples, "method": "sobol", "seed": 0, "chunk_size": chunk,
+                  "vary": {"k1": {"low": 0.5, "high": 2.0}}},
+        **extra,
+    })  # fmt: skip
+
+
+class Unheard:
+    """An executor whose workers write `writes` parts while the client hears of only the
+    first `heard` of them before it is interrupted (what an interrupted Dask client sees)."""
+
+    name = "unheard"
+
+    def __init__(self, writes: int, heard: int):
+        self.writes, self.heard = writes, heard
+
+    def run(self, tasks):
+        tasks = list(tasks)
+        results = [chunks.execute(t) for t in tasks[: self.writes]]
+        for task, result in zip(tasks[: self.heard], results, strict=False):
+            yield Outcome(task, result)
+        raise KeyboardInterrupt
+
+    def close(self):
+        pass
+
+
+def invocation_rows(store: Store) -> dict[str, int]:
+    return {k: v["samples"] for k, v in store.invocation_records().items()}
+
+
+def test_an_interrupted_invocation_is_credited_with_every_part_it_wrote(tmp_path):
+    out = tmp_path / "D"
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(config(), out, quiet=True, report=False, executor=Unheard(3, 1))
+    store = Store(out)
+    meta = store.read_meta()
+    (inv,) = meta["invocations"]
+    assert inv["state"] == "interrupted"
+    assert inv["samples_run"] == 12 == invocation_rows(store)[inv["id"]]
+    assert meta["samples_run"] == 12
+    assert inv["compute_s"] > 0
+
+
+def test_a_part_written_after_the_client_left_is_credited_on_the_next_run(tmp_path):
+    out = tmp_path / "D"
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(config(), out, quiet=True, report=False, executor=Unheard(1, 1))
+    store = Store(out)
+    first = store.read_meta()["invocations"][0]["id"]
+    # a worker of the first invocation finishes part 1 after its client wrote meta.json
+    fp = store.read_meta()["fingerprint"]
+    chunks.execute(chunks.ChunkTask(str(out), fp, 1, 4, 8, 4, first))
+    run_sweep(config(), out, quiet=True, report=False, resume=True)
+    meta = Store(out).read_meta()
+    credited = invocation_rows(Store(out))
+    assert [i["samples_run"] for i in meta["invocations"]] == [8, 8]
+    assert credited == {i["id"]: 8 for i in meta["invocations"]}
+    assert meta["samples_run"] == 16 and meta["complete"]
+
+
+@pytest.mark.parametrize("name", ["samples", "figures"])
+@pytest.mark.parametrize("mode", ["--resume", "--overwrite"])
+def test_a_folder_whose_samples_is_a_file_is_refused_before_compute(
+    tmp_path, capsys, monkeypatch, name, mode
+):
+    cfg = config()
+    out = tmp_path / "D"
+    run_sweep(cfg, out, quiet=True, report=False, max_parts=1)
+    path = tmp_path / "c.toml"
+    path.write_text(to_toml(cfg))
+    target = out / name
+    if target.is_dir():
+        for q in target.iterdir():
+            q.unlink()
+        target.rmdir()
+    target.write_text("not a folder")
+    ran = []
+    monkeypatch.setattr(chunks, "run_chunk", lambda *a, **k: ran.append(1))
+    code = cli.main(["sweep", str(path), "--out", str(out), mode, "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and not ran
+    assert f"{target} is a file" in err and len(err.strip().splitlines()) == 1
+    assert target.read_text() == "not a folder"
+
+
+def test_execution_scheduler_errors_name_the_config_key_not_the_flag(tmp_path, capsys):
+    for value in ("local:0", "nonsense", ""):
+        with pytest.raises(ValueError, match=r"^execution\.scheduler = ") as err:
+            config(execution={"scheduler": value})
+        assert "--scheduler" not in str(err.value)
+
+
+def test_an_empty_scheduler_flag_is_refused(tmp_path, capsys):
+    path = tmp_path / "c.toml"
+    path.write_text(to_toml(config()))
+    code = cli.main(["sweep", str(path), "--out", str(tmp_path / "o"), "--scheduler", ""])
+    err = capsys.readouterr().err
+    assert code == 2 and "--scheduler ''" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_meta_json_is_valid_json_with_every_invocation(tmp_path):
+    out = tmp_path / "D"
+    run_sweep(config(), out, quiet=True, report=False, max_parts=2)
+    run_sweep(config(), out, quiet=True, report=False, resume=True)
+    meta = json.loads((out / "meta.json").read_text())
+    assert [i["samples_run"] for i in meta["invocations"]] == [8, 8]
+    assert meta["samples_run"] == 16
