@@ -22,6 +22,7 @@ part-by-part reduction of `summarize` (parts of 4 rows), and its parquet files.
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pandas as pd
@@ -89,6 +90,7 @@ def sweeps(tmp_path_factory):
                 pd.read_parquet(folder / "summary_bins.parquet"),
                 pd.read_parquet(folder / "summary.parquet"),
             ),
+            "markdown": summary.markdown,
         }
         out[key] = (cfg, rows, tables)
     return out
@@ -270,3 +272,17 @@ def test_worst_table_recomputed(sweeps, key, way):
         if len(other) and not _same(other.min() if margin else other.max(), worst):
             pool_matters += 1
     assert pool_matters >= 3  # on these rows, the choice of pool shows in several rows
+
+
+@pytest.mark.parametrize("key", ["sobol", "grid"])
+def test_the_first_quantity_to_cross_line(sweeps, key):
+    """summary.md's line "First quantity to cross, among failed samples": each `fail_var`
+    with its count over the failed samples only, the commonest first."""
+    _, rows, tables = sweeps[key]
+    counts = rows.loc[rows["status"] != "ok", "fail_var"].value_counts()
+    assert counts.nunique() >= 2  # the order is not decided by ties alone
+    line = [s for s in tables["markdown"].splitlines() if s.startswith("First quantity to cross")]
+    assert len(line) == 1
+    got = [(name, int(c)) for name, c in re.findall(r"`([^`]*)` (\d+)", line[0])]
+    assert dict(got) == counts.to_dict() and len(got) == len(counts)
+    assert [c for _, c in got] == sorted(counts, reverse=True)
