@@ -14,7 +14,15 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from iblf_jax.params import CONTROLLERS, DTYPES, PROJECTIONS, Spec, default_params, param_names
+from iblf_jax.params import (
+    CONTROLLERS,
+    DTYPES,
+    INTEGRATORS,
+    PROJECTIONS,
+    Spec,
+    default_params,
+    param_names,
+)
 from iblf_jax.plants import Plant, get_plant
 from iblf_jax.search.settings import Search, parse_search, search_items
 from iblf_jax.sweep.sampling import METHODS, Choice, Range, VarySpec, check_design, parse_vary
@@ -23,7 +31,7 @@ _NAME = re.compile(r"[A-Za-z0-9_\-][A-Za-z0-9_.\-]*")
 TOP_KEYS = ("name", "plant", "params", "simulation", "sweep", "sensitivity", "execution", "search")
 STATIC_KEYS = (
     "plant", "dt", "t_final", "settle_time", "dtype", "projection", "record_dt",
-    "samples", "chunk_size", "method", "seed", "audit", "audit_tol", "controller",
+    "samples", "chunk_size", "method", "seed", "audit", "audit_tol", "controller", "integrator",
 )  # fmt: skip
 # Outputs of `iblf sensitivity` (each with its rule for failed samples in iblf_jax.sensitivity).
 SENSITIVITY_OUTPUTS = ("margin_rel_min", "z1_tail_max", "u_abs_max", "failed")
@@ -40,6 +48,7 @@ class Simulation:
     audit: int = 32  # sweeps: samples re-run at dt / 2 in float64 (0: no audit)
     audit_tol: float = 1e-3  # relative difference of margins and tail errors that flags
     controller: str = "iblf"  # "iblf", "blf" or "quadratic" (docs/baselines.md)
+    integrator: str = "rk4"  # "rk4" or "etd4" (exact filter decay, docs/design.md §3.6)
 
 
 @dataclass(frozen=True)
@@ -89,6 +98,7 @@ class Config:
         return Spec.from_times(
             self.plant_model, s.t_final, s.dt, s.settle_time,
             projection=s.projection, dtype=s.dtype, controller=s.controller,
+            integrator=s.integrator,
         )  # fmt: skip
 
     @property
@@ -233,6 +243,9 @@ def _parse_simulation(table: Mapping) -> Simulation:
         ),
         controller=_choice(
             "simulation.controller", table.get("controller", d.controller), CONTROLLERS
+        ),
+        integrator=_choice(
+            "simulation.integrator", table.get("integrator", d.integrator), INTEGRATORS
         ),
     )
     if sim.settle_time > sim.t_final:

@@ -23,7 +23,7 @@ from iblf_jax import metrics as mt
 from iblf_jax.closed_loop import State, closed_loop, network_factors
 from iblf_jax.params import Params, Spec
 from iblf_jax.rbf import outer
-from iblf_jax.rk4 import RK4, axpy, first_bad, start_tol
+from iblf_jax.rk4 import RK4, axpy, filter_stages, filter_state, first_bad, start_tol
 
 
 def contract(theta: jnp.ndarray, factor_list: tuple[jnp.ndarray, ...]) -> jnp.ndarray:
@@ -99,7 +99,8 @@ class _Net:
 
 
 def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
-    """`integrate.rk4_step` with the weights in factored form; same returns and checks."""
+    """`integrate.rk4_step` with the weights in factored form; same returns and checks
+    (and the same exponential filter stages for `spec.integrator = "etd4"`)."""
     tableau = tableau or RK4
     plant, dt, law = spec.plant, spec.dt, spec.law
     frozen = spec.projection == "frozen"
@@ -117,24 +118,28 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
             net.rates.append(w)
         return rates, out, norm_sq
 
+    filters = filter_stages(spec, p)
     start = [(1.0, [])] * len(nets)
     r1, out, _ = evaluate(t, y.x, y.u, y.alpha_d, start, None, start_tol(spec))
     mode = out.sliding if frozen else None
-    rates = [r1]
+    rates, alphas = [r1], [out.alpha]
     flags = mt.no_violations(plant, law)  # the start state passed as the last step's result
-    for row, c in zip(tableau.a, tableau.c[1:], strict=True):
+    for s, (row, c) in enumerate(zip(tableau.a, tableau.c[1:], strict=True)):
         x = axpy(y.x, dt, row, [r.x for r in rates])
         u = axpy(y.u, dt, row, [r.u for r in rates])
         a_d = axpy(y.alpha_d, dt, row, [r.alpha_d for r in rates])
+        a_d = filter_state(y.alpha_d, a_d, filters, s, alphas)
         coeffs = [net.combine(row, dt) for net in nets]
-        r, _, norm_sq = evaluate(t + c * dt, x, u, a_d, coeffs, mode, 0.0)
+        r, out_s, norm_sq = evaluate(t + c * dt, x, u, a_d, coeffs, mode, 0.0)
         stage = State(x, u, a_d, y.theta)
         finite = [jnp.isfinite(n) for n in norm_sq]
         flags = first_bad(flags, mt.violations(stage, p, plant, finite, t=t + c * dt, law=law))
         rates.append(r)
+        alphas.append(out_s.alpha)
     x = axpy(y.x, dt, tableau.b, [r.x for r in rates])
     u = axpy(y.u, dt, tableau.b, [r.u for r in rates])
     a_d = axpy(y.alpha_d, dt, tableau.b, [r.alpha_d for r in rates])
+    a_d = filter_state(y.alpha_d, a_d, filters, len(tableau.a), alphas)
     theta, finite = [], []
     for net in nets:
         A, B = net.combine(tableau.b, dt)

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 
 from iblf_jax import controller as ctl
 from iblf_jax import metrics as mt
+from iblf_jax import rk4
 from iblf_jax.closed_loop import Outputs, State, initial_state, vector_field
 from iblf_jax.fast import rk4_step_factored
 from iblf_jax.params import Params, Spec
@@ -29,19 +30,27 @@ def rk4_step(t, y: State, p: Params, spec: Spec, tableau: ButcherTableau = RK4):
     returned are those of the first of these states that left it. In `frozen` mode the
     projection of each network is decided at the start state and held through the
     stages, and the weights are rescaled onto their balls afterwards (docs/design.md §1.9).
+    With `spec.integrator = "etd4"` the command filters take the exponential stages of
+    `rk4.etd4_filter_stages` (docs/design.md §3.6); the tableau is then classic RK4's.
     """
     plant, dt, law = spec.plant, spec.dt, spec.law
     frozen = spec.projection == "frozen"
+    filters = rk4.filter_stages(spec, p)
     k1, out = vector_field(t, y, p, plant, tol=start_tol(spec), law=law)
     mode = out.sliding if frozen else None
-    ks = [k1]
+    ks, alphas = [k1], [out.alpha]
     flags = mt.no_violations(plant, law)  # the start state passed as the last step's result
-    for row, c in zip(tableau.a, tableau.c[1:], strict=True):
+    for s, (row, c) in enumerate(zip(tableau.a, tableau.c[1:], strict=True)):
         y_stage = axpy(y, dt, row, ks)
+        a_d = rk4.filter_state(y.alpha_d, y_stage.alpha_d, filters, s, alphas)
+        y_stage = y_stage._replace(alpha_d=a_d)
         flags = first_bad(flags, mt.violations(y_stage, p, plant, t=t + c * dt, law=law))
-        k, _ = vector_field(t + c * dt, y_stage, p, plant, sliding=mode, tol=0.0, law=law)
+        k, out_s = vector_field(t + c * dt, y_stage, p, plant, sliding=mode, tol=0.0, law=law)
         ks.append(k)
+        alphas.append(out_s.alpha)
     y_next = axpy(y, dt, tableau.b, ks)
+    a_d = rk4.filter_state(y.alpha_d, y_next.alpha_d, filters, len(tableau.a), alphas)
+    y_next = y_next._replace(alpha_d=a_d)
     if frozen:
         c_theta = [p[f"c_theta{i}"] for i in plant.learned]
         theta = tuple(map(ctl.rescale_to_ball, y_next.theta, c_theta))

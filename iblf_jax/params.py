@@ -22,6 +22,9 @@ Params = dict[str, jnp.ndarray]
 
 PROJECTIONS = ("frozen", "pointwise")
 DTYPES = ("float32", "float64")
+# "rk4": classic RK4 on every state; "etd4": the command filters' linear part integrated
+# exactly, the rest classic RK4 (docs/design.md §3.6, iblf_jax/rk4.py).
+INTEGRATORS = ("rk4", "etd4")
 
 # Fallbacks for a user-defined plant that does not give its own (the paper's cases do).
 _GENERIC = {
@@ -97,12 +100,15 @@ class Spec:
     projection: str = "frozen"
     dtype: str = "float64"
     controller: str = "iblf"  # a variant of iblf_jax.controllers: a different compile
+    integrator: str = "rk4"  # one of INTEGRATORS: a different compile
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller = {self.controller!r}; allowed: {CONTROLLERS}")
         if self.projection not in PROJECTIONS:
             raise ValueError(f"projection = {self.projection!r}; allowed: {PROJECTIONS}")
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"integrator = {self.integrator!r}; allowed: {INTEGRATORS}")
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype = {self.dtype!r}; allowed: {DTYPES}")
         if not self.dt > 0 or self.n_steps < 1:

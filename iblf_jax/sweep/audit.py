@@ -129,11 +129,11 @@ def audit_ids(rows: pd.DataFrame, n: int, seed: int) -> tuple[np.ndarray, dict[s
 
 
 def reference_spec(cfg: Config) -> Spec:
-    """The sweep's rollout at half its step, in float64."""
+    """The sweep's rollout (its integrator too) at half its step, in float64."""
     s = cfg.simulation
     return Spec.from_times(cfg.plant_model, s.t_final, s.dt / 2, s.settle_time,
                            projection=s.projection, dtype="float64",
-                           controller=s.controller)  # fmt: skip
+                           controller=s.controller, integrator=s.integrator)  # fmt: skip
 
 
 def _scale(metric: str, rows: pd.DataFrame, ref: pd.DataFrame, n: int) -> np.ndarray:
