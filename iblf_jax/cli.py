@@ -12,6 +12,8 @@ import os
 import signal
 import sys
 
+YES_HELP = "run even if estimated longer than execution.confirm_above_s (default 1 h)"
+
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
@@ -37,6 +39,7 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--scheduler", metavar="ADDRESS",
                     help="run the chunks on Dask: local:N (N worker processes) or a "
                     "scheduler address such as tcp://HOST:8786")  # fmt: skip
+    sw.add_argument("--yes", action="store_true", help=YES_HELP)
     sw.add_argument(
         "--quiet",
         action="store_true",
@@ -51,6 +54,7 @@ def _parser() -> argparse.ArgumentParser:
     se_mode.add_argument("--resume", action="store_true", help="complete an interrupted study")
     se_mode.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
     se.add_argument("--quiet", action="store_true", help="no progress bar, no table")
+    se.add_argument("--yes", action="store_true", help=YES_HELP)
 
     sr = sub.add_parser("search", help="worst-case search over the [sweep.vary] box")
     sr.add_argument("config")
@@ -60,6 +64,7 @@ def _parser() -> argparse.ArgumentParser:
     sr_mode.add_argument("--resume", action="store_true", help="complete an interrupted search")
     sr_mode.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
     sr.add_argument("--quiet", action="store_true", help="no per-trial lines, no table")
+    sr.add_argument("--yes", action="store_true", help=YES_HELP)
 
     sm = sub.add_parser("summarize", help="worst-case tables of a (partial) sweep folder")
     sm.add_argument("dir")
@@ -92,10 +97,39 @@ def _sweep(args) -> None:
     cfg = load_config(args.config, args.overrides)
     if args.samples is not None:
         cfg = with_samples(cfg, args.samples)
+    if not getattr(args, "resume", False):
+        _confirm(args, cfg, "sweep")
     out = run_sweep(cfg, args.out, resume=args.resume, overwrite=args.overwrite,
                     quiet=args.quiet, scheduler=args.scheduler, report=False)  # fmt: skip
     print(summarize(out, figures=True).headline)
     _audit_warning(out)
+
+
+def _confirm(args, cfg, command: str) -> None:
+    """Before a new run estimated longer than `execution.confirm_above_s`: ask at a
+    terminal, go on with `--yes`, refuse otherwise (iblf_jax/estimate.py)."""
+    from iblf_jax import estimate
+
+    if command == "search":
+        est = estimate.search(cfg) if cfg.search is not None else None
+    elif command == "sensitivity":
+        from iblf_jax.sensitivity.study import sensitivity_config
+
+        est = estimate.sweep(sensitivity_config(cfg)) if cfg.sweep is not None else None
+    else:
+        est = estimate.sweep(cfg) if cfg.sweep is not None else None
+    ask = _ask if sys.stdin is not None and sys.stdin.isatty() else None
+    line = estimate.check(est, cfg.execution.confirm_above_s, args.yes, f"iblf {command}", ask)
+    if line:
+        print(line, file=sys.stderr)
+
+
+def _ask(prompt: str) -> bool:
+    print(prompt, end="", file=sys.stderr, flush=True)
+    try:
+        return input().strip().lower() in ("y", "yes")
+    except EOFError:
+        return False
 
 
 def _audit_warning(out) -> None:
@@ -111,6 +145,8 @@ def _sensitivity(args) -> None:
     from iblf_jax.sensitivity import sensitivity
 
     cfg = load_config(args.config, args.overrides)
+    if not getattr(args, "resume", False):
+        _confirm(args, cfg, "sensitivity")
     result = sensitivity(cfg, args.out, resume=args.resume, overwrite=args.overwrite,
                          quiet=args.quiet)  # fmt: skip
     print(f"wrote {result.out}/sensitivity.md, sensitivity.parquet and sensitivity.png")
@@ -122,6 +158,8 @@ def _search(args) -> None:
     from iblf_jax.search import search
 
     cfg = load_config(args.config, args.overrides)
+    if not getattr(args, "resume", False):
+        _confirm(args, cfg, "search")
     result = search(cfg, args.out, overwrite=args.overwrite, resume=args.resume, quiet=args.quiet)
     print(f"wrote {result.out}/table.md, history.parquet, worst.md and best_so_far.png")
 

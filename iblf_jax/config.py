@@ -74,6 +74,7 @@ class Execution:
 
     scheduler: str | None = None  # None: in this process; "local:N" or a Dask address
     retries: int = 2  # re-tries of a chunk whose task raises (Dask only)
+    confirm_above_s: float = 3600.0  # the CLI asks before a longer run (iblf_jax/estimate.py)
 
 
 @dataclass(frozen=True)
@@ -326,7 +327,10 @@ def _parse_execution(table: Mapping) -> Execution:
 
         parse_scheduler(scheduler, "execution.scheduler")
     retries = _integer("execution.retries", table.get("retries", 2), minimum=0)
-    return Execution(scheduler=scheduler, retries=retries)
+    limit = table.get("confirm_above_s", Execution.confirm_above_s)
+    if not (_is_number(limit) and limit == math.inf):  # inf: never ask
+        limit = _number("execution.confirm_above_s", limit, nonneg=True)
+    return Execution(scheduler=scheduler, retries=retries, confirm_above_s=float(limit))
 
 
 def parse_override(item: str) -> tuple[str, Any]:
@@ -368,6 +372,25 @@ def apply_overrides(raw: Mapping, overrides: Sequence[str]) -> dict:
     return out
 
 
+def _owner_hint(name: str, plant: Plant, controller: str) -> str:
+    """`" (it belongs to simulation.controller = 'blf')"` for another controller's parameter."""
+    owners = [c for c in CONTROLLERS if c != controller and name in param_names(plant, c)]
+    if not owners:
+        return ""
+    return f" (it belongs to simulation.controller = {' or '.join(map(repr, owners))})"
+
+
+def _check_vary_names(raw: Mapping, plant: Plant, controller: str, allowed) -> None:
+    """A varied name of another controller, named with its owner (before the generic check)."""
+    vary = raw.get("sweep", {}).get("vary", {}) if isinstance(raw.get("sweep"), Mapping) else {}
+    for name in vary if isinstance(vary, Mapping) else ():
+        if name not in allowed and (hint := _owner_hint(name, plant, controller)):
+            raise ValueError(
+                f"sweep.vary.{name} is not a parameter of plant {plant.name!r} with "
+                f"simulation.controller = {controller!r}{hint}"
+            )
+
+
 def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
     """Validate a raw TOML dict (plus overrides) into a `Config`."""
     raw = apply_overrides(raw, overrides)
@@ -397,13 +420,13 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
             )
         if key not in allowed:
             raise ValueError(
-                f"params.{key} is not a parameter of plant {plant.name!r}"
-                + (f" with controller {controller!r}" if controller != "iblf" else "")
-                + "; allowed: "
-                + ", ".join(allowed)
+                f"params.{key} is not a parameter of plant {plant.name!r} with "
+                f"simulation.controller = {controller!r}{_owner_hint(key, plant, controller)}"
+                "; allowed: " + ", ".join(allowed)
             )
         params[key] = _number(f"params.{key}", value)
     simulation = _parse_simulation(_table(raw, "simulation"))
+    _check_vary_names(raw, plant, controller, allowed)
     sweep = _parse_sweep(_table(raw, "sweep"), allowed) if "sweep" in raw else None
     _check_values(params, sweep.vary if sweep else {}, plant)
     sens = _parse_sensitivity(_table(raw, "sensitivity")) if "sensitivity" in raw else None

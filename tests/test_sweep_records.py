@@ -129,3 +129,24 @@ def test_meta_json_is_valid_json_with_every_invocation(tmp_path):
     meta = json.loads((out / "meta.json").read_text())
     assert [i["samples_run"] for i in meta["invocations"]] == [8, 8]
     assert meta["samples_run"] == 16
+
+
+def test_the_sensitivity_memory_refusal_names_its_own_settings(tmp_path, monkeypatch):
+    from iblf_jax.sensitivity import sensitivity
+    from iblf_jax.sweep import runner
+
+    monkeypatch.setattr(runner, "_mem_available", lambda: 1024)
+    with pytest.raises(ValueError, match=r"^sensitivity\.base = 64 \(192 runs\)") as err:
+        sensitivity(config(sensitivity={"base": 64}), tmp_path / "S", quiet=True)
+    assert "method" not in str(err.value) and "sensitivity.base" in str(err.value)
+    assert not (tmp_path / "S").exists()
+
+
+def test_a_parameter_of_another_controller_names_its_owner():
+    for where in ({"params": {"kb1": 0.3}}, {}):
+        raw = {"name": "x", "plant": "case1", "simulation": SIM, **where}
+        if not where:
+            raw["sweep"] = {"samples": 4, "vary": {"kb1": {"low": 0.1, "high": 0.3}}}
+        with pytest.raises(ValueError, match=r"kb1 .*controller = 'iblf' .*belongs to "
+                           r"simulation\.controller = 'blf'"):  # fmt: skip
+            parse_config(raw)

@@ -88,11 +88,19 @@ def check_size(cfg: Config) -> None:
     """Refuse, before allocating anything, a sweep whose host-side tables cannot fit."""
     need, have = host_bytes(cfg), _mem_available()
     if have is not None and need > 0.8 * have:
+        sw = cfg.sweep
+        if sw.method == "saltelli":  # a sensitivity study: its design is fixed
+            what = f"sensitivity.base = {cfg.sensitivity.base} ({sample_count(cfg)} runs)"
+            advice = "use a smaller sensitivity.base or a smaller sweep.chunk_size"
+        else:
+            what = f"sweep.samples = {sample_count(cfg)}"
+            advice = "use fewer samples, a smaller chunk_size" + (
+                ", or method sobol/random (which never hold the whole design)"
+                if sw.method == "lhs" else ""
+            )
         raise ValueError(
-            f"sweep.samples = {sample_count(cfg)}: needs about {need / 2**30:.1f} GiB of host "
-            f"memory ({cfg.sweep.method} design, chunk_size {cfg.sweep.chunk_size}), "
-            f"{have / 2**30:.1f} GiB available; use fewer samples, a smaller chunk_size, "
-            "or method sobol/random (which never hold the whole design)"
+            f"{what}: needs about {need / 2**30:.1f} GiB of host memory ({sw.method} design, "
+            f"chunk_size {sw.chunk_size}), {have / 2**30:.1f} GiB available; {advice}"
         )
 
 

@@ -1,0 +1,92 @@
+"""How long a run will take, before it starts: an estimate, stated as one.
+
+A run costs `sample-steps` (samples x RK4 steps); on a CPU the rollout runs at about
+`CPU_RATE[dtype]` sample-steps per second per core (the sweep's factored step measured on
+2 cores: 540-620 ns per sample-step, benchmarks/run.py), and a gradient through the
+rollout (the search's `gradient` method, float64) costs about `GRADIENT_COST` forward
+steps. On other backends (GPU) the rate depends on the device too much to state, so no
+estimate is made there. The `iblf` command asks before a run whose estimate exceeds
+`execution.confirm_above_s` (docs/design.md, "Long runs"); the estimate never changes
+what a run computes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+CPU_RATE = {"float32": 0.85e6, "float64": 0.5e6}  # sample-steps per second per CPU core
+GRADIENT_COST = 4.0  # a value-and-gradient step over a forward step (float64)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    seconds: float
+    sample_steps: float
+    basis: str  # how it was estimated, for the message
+
+    def describe(self) -> str:
+        return f"about {human(self.seconds)} ({self.sample_steps:.3g} sample-steps; {self.basis})"
+
+
+def human(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def _cpu_cores() -> int | None:
+    """Local CPU devices, or None on another backend (no estimate is made there)."""
+    import jax
+
+    if jax.default_backend() != "cpu":
+        return None
+    return len(jax.local_devices())
+
+
+def of_sample_steps(steps: float, dtype: str, gradient_steps: float = 0.0) -> Estimate | None:
+    cores = _cpu_cores()
+    if cores is None:
+        return None
+    rate = CPU_RATE[dtype] * cores
+    seconds = steps / rate + gradient_steps * GRADIENT_COST / (CPU_RATE["float64"] * cores)
+    basis = f"at a nominal {CPU_RATE[dtype]:.2g} per second per core on {cores} CPU core(s)"
+    return Estimate(seconds, steps + gradient_steps, basis)
+
+
+def sweep(cfg) -> Estimate | None:
+    """A sweep (or a sensitivity study's derived sweep) of `cfg`."""
+    from iblf_jax.sweep.chunks import sample_count
+
+    spec = cfg.spec()
+    return of_sample_steps(float(sample_count(cfg)) * spec.n_steps, spec.dtype)
+
+
+def search(cfg) -> Estimate | None:
+    """Every trial of every method of `cfg.search` at its full budget."""
+    s, spec = cfg.search, cfg.spec()
+    sims = float(s.budget) * s.trials
+    forward = sims * sum(m != "gradient" for m in s.methods)
+    gradient = sims * sum(m == "gradient" for m in s.methods)
+    return of_sample_steps(forward * spec.n_steps, spec.dtype, gradient * spec.n_steps)
+
+
+def check(estimate: Estimate | None, limit: float, yes: bool, command: str, ask=None) -> str:
+    """Refuse (or ask) before a run estimated above `limit` seconds.
+
+    `yes` skips the question; `ask(prompt) -> bool` asks it (the CLI passes one only when
+    its standard input is a terminal); without either, a long run is refused with a
+    `ValueError` that says how to run it anyway. Returns the line to print before a long
+    run that goes ahead ('' for a run within the limit).
+    """
+    if estimate is None or not math.isfinite(limit) or estimate.seconds <= limit:
+        return ""
+    what = f"this run is estimated at {estimate.describe()}"
+    if yes or (ask is not None and ask(f"{command}: {what}; run it? [y/N] ")):
+        return f"{command}: {what}; running it"
+    raise ValueError(
+        f"{what}, above execution.confirm_above_s = {limit:g} s; pass --yes (or raise "
+        "execution.confirm_above_s) to run it; nothing was written"
+    )
