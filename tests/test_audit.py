@@ -181,3 +181,44 @@ def test_the_audit_pool_of_a_large_sweep_keeps_its_worst_and_stiffest_picks(tmp_
         assert audit_mod.stiffest_ids(pool, k) == audit_mod.stiffest_ids(rows, k)
     ids, worst = audit_ids(pool, 8, seed=0)
     assert len(ids) == 8 and set(worst.values()) <= set(ids)
+
+
+# Each margin against its own bound (the module docstring of sweep/audit.py): x_i against
+# kc_i, u against uc, alpha_{i,d} against kc_{i+1}, alpha_{n,d} (units of u) against uc.
+BOUND_OF = {"margin_x1": "kc1", "margin_x2": "kc2", "margin_u": "uc",
+            "margin_alpha1d": "kc2", "margin_alpha2d": "uc", "margin_rel_min": None}  # fmt: skip
+
+
+def test_compare_measures_every_margin_against_its_own_bound():
+    cfg = parse_config(STIFF)
+    rows = _rows()
+    rows["kc1"], rows["kc2"], rows["uc"] = 0.8, 2.5, 10.0  # three different bounds
+    ref = rows.copy()
+    for k, (metric, bound) in enumerate(BOUND_OF.items()):
+        scale = 1.0 if bound is None else rows.loc[k + 1, bound]
+        ref.loc[k + 1, metric] += 3e-4 * scale  # 3e-4 of its bound, at sample k + 1
+    ref.loc[10, "z1_max"] *= 1.0 + 2e-4  # any other metric: against its own value
+    got = {m.metric: m for m in compare(rows, ref, cfg, 1e-3)["metrics"]}
+    for k, metric in enumerate(BOUND_OF):
+        assert got[metric].max_rel == pytest.approx(3e-4, rel=1e-9), metric
+        assert got[metric].sample_id == k + 1 and got[metric].checked, metric
+    assert got["z1_max"].max_rel == pytest.approx(2e-4 / (1.0 + 2e-4), rel=1e-9)
+    assert not compare(rows, ref, cfg, 1e-3)["flagged_ids"]  # 3e-4 < 1e-3 everywhere
+    assert compare(rows, ref, cfg, 2e-4)["flagged_ids"] == tuple(range(1, 7))
+
+
+def test_compare_shifts_t_fail_over_the_samples_failed_in_both_runs():
+    cfg = parse_config(STIFF)
+    rows = _rows()
+    ref = rows.copy()
+    for frame, k, status, t in [
+        (rows, 2, "state_violation", 0.30), (ref, 2, "state_violation", 0.36),  # 0.06 earlier
+        (rows, 5, "input_violation", 0.50), (ref, 5, "input_violation", 0.47),  # 0.03 later
+        (rows, 8, "state_violation", 0.20), (ref, 8, "input_violation", 0.90),  # changed
+        (ref, 11, "state_violation", 0.95),  # ok at dt, failed at dt / 2: changed
+    ]:  # fmt: skip
+        frame.loc[k, ["status", "fail_var", "t_fail"]] = [status, "x1", t]
+    got = compare(rows, ref, cfg, 1e-3)
+    assert got["t_fail_max_shift"] == pytest.approx(0.06, rel=1e-12)
+    assert got["changed_ids"] == (8, 11) and got["status_changed"] == pytest.approx(2 / 20)
+    assert got["outcome_changed"] == pytest.approx(1 / 20)  # 11 only: 8 failed in both

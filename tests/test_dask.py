@@ -21,7 +21,7 @@ from pandas.testing import assert_frame_equal
 from iblf_jax import cli
 from iblf_jax.config import parse_config, to_toml
 from iblf_jax.sweep.chunks import chunk_table, run_chunk, sample_table
-from iblf_jax.sweep.executors import worker_environment
+from iblf_jax.sweep.executors import DaskExecutor, worker_environment
 from iblf_jax.sweep.runner import IncompleteSweep, read_rows, run_sweep
 from iblf_jax.sweep.store import Store
 
@@ -74,6 +74,23 @@ def test_two_workers_give_the_in_process_table_bit_for_bit(tmp_path, cluster, ho
     assert set(rows["status"]) - {"ok"}, "the config should make some samples fail"
     meta = json.loads((out / "meta.json").read_text())
     assert meta["complete"] and meta["invocations"][-1]["executor"].startswith("tcp://")
+
+
+def test_more_parts_than_the_window_of_tasks_in_flight(tmp_path, cluster, hooks, reference):
+    """11 parts on 2 workers: beyond the executor's first window of submitted tasks
+    (`max(8, 4 * workers)`), each finished task lets the next one in, to the last part."""
+    set_hooks(hooks)
+    executor = DaskExecutor(cluster.scheduler_address)
+    try:
+        assert executor._in_flight() == 8 < 11
+        out = run_sweep(config(chunk=2), tmp_path / "d", quiet=True, report=False,
+                        executor=executor)  # fmt: skip
+    finally:
+        executor.close()
+    assert sorted(Store(out).part_files()) == list(range(11))
+    assert_frame_equal(read_rows(out), reference, check_exact=True)
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["complete"] and meta["invocations"][-1]["samples_run"] == 22
 
 
 def test_a_worker_killed_mid_chunk_loses_nothing(tmp_path, cluster, hooks, reference):

@@ -20,6 +20,7 @@ from scipy import stats
 from iblf_jax.sweep.sampling import (
     Choice,
     Range,
+    draw_chunk,
     draw_samples,
     grid_size,
     parse_vary,
@@ -248,6 +249,27 @@ def test_grid_points_and_order() -> None:
     expected = list(itertools.product([0.0, 0.5, 1.0], [0.01, 0.1, 1.0], [-0.5, 0.5]))
     got = list(zip(out["k1"], out["tau1"], out["x1_0"], strict=True))
     assert np.allclose(np.array(got), np.array(expected), rtol=1e-12, atol=0.0)
+
+
+def test_grid_chunks_are_in_product_order_and_equal_the_whole_draw() -> None:
+    """A sweep draws its grid chunk by chunk (`draw_chunk`): every chunk, at any offset,
+    holds the rows of `itertools.product` (first parameter slowest) and of the whole
+    draw `draw_samples`, bit for bit."""
+    vary = {
+        "k1": Range(0.0, 1.0, count=3),
+        "tau1": Range(0.01, 1.0, scale="log", count=4),
+        "x1_0": Choice((0.5, -0.5)),
+    }
+    whole = draw_samples(vary, "grid", None, 0)
+    product = np.array(list(itertools.product(*(np.unique(whole[k]) if k != "x1_0"
+                                                else [0.5, -0.5] for k in vary))))  # fmt: skip
+    assert np.array_equal(np.column_stack([whole[k] for k in vary]), product)
+    assert product[:, 0].tolist() == [0.0] * 8 + [0.5] * 8 + [1.0] * 8  # slowest
+    assert product[:8, 2].tolist() == [0.5, -0.5] * 4  # fastest
+    for start, stop in [(0, 24), (0, 5), (5, 13), (13, 24), (23, 24), (7, 7)]:
+        chunk = draw_chunk(vary, "grid", None, 0, start, stop)
+        got = np.column_stack([chunk[k] for k in vary]).reshape(stop - start, 3)
+        assert np.array_equal(got, product[start:stop]), (start, stop)
 
 
 def test_grid_count_one_is_the_midpoint() -> None:
