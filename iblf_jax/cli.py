@@ -66,6 +66,13 @@ def _parser() -> argparse.ArgumentParser:
     sr.add_argument("--quiet", action="store_true", help="no per-trial lines, no table")
     sr.add_argument("--yes", action="store_true", help=YES_HELP)
 
+    pr = sub.add_parser("probability", help="how likely the [sweep.vary] box is to fail")
+    pr.add_argument("config")
+    pr.add_argument("--out", help="output folder (default results/NAME/probability)")
+    pr.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE")
+    pr.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
+    pr.add_argument("--quiet", action="store_true", help="no per-level lines, no report")
+
     sm = sub.add_parser("summarize", help="worst-case tables of a (partial) sweep folder")
     sm.add_argument("dir")
 
@@ -164,6 +171,15 @@ def _search(args) -> None:
     print(f"wrote {result.out}/table.md, history.parquet, worst.md and best_so_far.png")
 
 
+def _probability(args) -> None:
+    from iblf_jax.config import load_config
+    from iblf_jax.probability import probability
+    from iblf_jax.probability.run import summary_line
+
+    cfg = load_config(args.config, args.overrides)
+    print(summary_line(probability(cfg, args.out, overwrite=args.overwrite, quiet=args.quiet)))
+
+
 def _summarize(args) -> None:
     from iblf_jax.sweep.summary import summarize
 
@@ -177,7 +193,8 @@ def _reproduce(args) -> None:
 
 
 COMMANDS = {"simulate": _simulate, "sweep": _sweep, "summarize": _summarize,
-            "reproduce": _reproduce, "sensitivity": _sensitivity, "search": _search}  # fmt: skip
+            "reproduce": _reproduce, "sensitivity": _sensitivity, "search": _search,
+            "probability": _probability}  # fmt: skip
 
 
 _INTERRUPTED = []  # set by `_interrupt`: a KeyboardInterrupt that some library swallowed

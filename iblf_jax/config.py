@@ -24,11 +24,18 @@ from iblf_jax.params import (
     param_names,
 )
 from iblf_jax.plants import Plant, get_plant
+from iblf_jax.probability.settings import (
+    Probability,
+    normal_items,
+    parse_probability,
+    probability_items,
+)
 from iblf_jax.search.settings import Search, parse_search, search_items
 from iblf_jax.sweep.sampling import METHODS, Choice, Range, VarySpec, check_design, parse_vary
 
 _NAME = re.compile(r"[A-Za-z0-9_\-][A-Za-z0-9_.\-]*")
-TOP_KEYS = ("name", "plant", "params", "simulation", "sweep", "sensitivity", "execution", "search")
+TOP_KEYS = ("name", "plant", "params", "simulation", "sweep", "sensitivity", "execution", "search",
+            "probability")  # fmt: skip
 STATIC_KEYS = (
     "plant", "dt", "t_final", "settle_time", "dtype", "projection", "record_dt",
     "samples", "chunk_size", "method", "seed", "audit", "audit_tol", "controller", "integrator",
@@ -89,6 +96,7 @@ class Config:
     sensitivity: Sensitivity | None = None
     execution: Execution = Execution()
     search: Search | None = None  # `iblf search` (iblf_jax/search/settings.py)
+    probability: Probability | None = None  # `iblf probability` (iblf_jax/probability/)
 
     @property
     def plant_model(self) -> Plant:
@@ -363,7 +371,8 @@ def apply_overrides(raw: Mapping, overrides: Sequence[str]) -> dict:
             out[name] = value
         elif "." in name:
             table, key = name.split(".", 1)
-            tables = ("simulation", "sweep", "params", "sensitivity", "execution", "search")
+            tables = ("simulation", "sweep", "params", "sensitivity", "execution", "search",
+                      "probability")  # fmt: skip
             if table not in tables:
                 raise ValueError(f"--set {name}: tables are {', '.join(tables)}")
             out.setdefault(table, {})[key] = value
@@ -436,8 +445,14 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
         from iblf_jax.metrics import metric_names
 
         search = parse_search(raw["search"], metric_names(plant, controller))
+    probability = None
+    if "probability" in raw:
+        if sweep is None:
+            raise ValueError("[probability]: the inputs are the [sweep.vary] box; no [sweep]")
+        probability = parse_probability(raw["probability"], sweep.vary)
     return Config(name=name, plant=plant.name, params=params, simulation=simulation, sweep=sweep,
-                  sensitivity=sens, execution=execution, search=search)  # fmt: skip
+                  sensitivity=sens, execution=execution, search=search,
+                  probability=probability)  # fmt: skip
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
@@ -520,4 +535,10 @@ def to_toml(cfg: Config) -> str:
                   for k in Sensitivity.__dataclass_fields__]  # fmt: skip
     if cfg.search is not None:
         lines += ["", "[search]"] + [f"{k} = {_toml_value(v)}" for k, v in search_items(cfg.search)]
+    if cfg.probability is not None:
+        lines += ["", "[probability]"]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in probability_items(cfg.probability)]
+        if cfg.probability.normal:
+            lines += ["", "[probability.normal]"]
+            lines += [f"{k} = {v}" for k, v in normal_items(cfg.probability)]
     return "\n".join(lines) + "\n"

@@ -179,3 +179,123 @@ def test_failure_is_at_or_below_the_threshold():
     s = ss.subset_simulation(on_threshold, 2, n=100, threshold=0.0, seed=0)
     truth = 0.75
     assert abs(s.estimate - truth) < 4 * np.sqrt(truth * (1 - truth) / 100)
+
+
+# ---------------------------------------------------------------- on the rollout (Case 1)
+
+
+def case1_raw(**probability) -> dict:
+    """The rare falsification box at a 0.5 s horizon; failure: a relative margin <= 0.31
+    (about 1 sample in 100 of this box)."""
+    return {
+        "name": "prob_test",
+        "plant": "case1",
+        "simulation": {"t_final": 0.5, "dt": 1e-3, "settle_time": 0.25, "dtype": "float32",
+                       "audit": 0},
+        "sweep": {"samples": 16, "method": "random", "vary": {
+            "a1": {"low": 0.5, "high": 0.7}, "a2": {"low": 0.5, "high": 1.5},
+            "a3": {"low": 1.0, "high": 1.5}, "d_amp": {"low": 0.0, "high": 0.28},
+            "d_freq": {"low": 0.1, "high": 1.0}, "x1_0": {"low": -0.4, "high": 0.4},
+            "x2_0": {"low": -0.5, "high": 0.5}}},
+        "search": {"objective": "robustness", "threshold": 0.31},
+        "probability": {"batch": 100, **probability},
+    }  # fmt: skip
+
+
+def test_case1_subset_agrees_with_montecarlo():
+    from iblf_jax.config import parse_config
+    from iblf_jax.probability.run import estimate, limit_state
+
+    mc_cfg = parse_config(case1_raw(estimator="montecarlo", samples=3000, seed=1))
+    ss_cfg = parse_config(case1_raw(estimator="subset", per_level=300, seed=2))
+    mc = estimate(mc_cfg, limit_state(mc_cfg))
+    ss_ = estimate(ss_cfg, limit_state(ss_cfg))
+    assert 5 <= mc.failed <= 100  # the box is what the test is about (about 1e-2)
+    assert len(ss_.levels) >= 2 and ss_.converged
+    spread = np.hypot(mc.cov * mc.estimate, ss_.cov * ss_.estimate)
+    assert abs(ss_.estimate - mc.estimate) <= 3 * spread
+    assert ss_.simulations < mc.simulations / 3
+
+
+def test_iblf_probability_folder_and_rerun(tmp_path, capsys):
+    """The CLI writes every output, the resolved config loads back equal, and a failure
+    sample's `iblf simulate` line re-runs it to a failure."""
+    import shlex
+
+    import pandas as pd
+
+    from iblf_jax.cli import main
+    from iblf_jax.config import load_config, parse_config, to_toml
+
+    cfg = parse_config(case1_raw(per_level=100, normal={"x1_0": {"mean": 0.3, "std": 0.1}}))
+    src = tmp_path / "c.toml"
+    src.write_text(to_toml(cfg))
+    out = tmp_path / "prob"
+    assert main(["probability", str(src), "--out", str(out), "--quiet"]) == 0
+    for name in ("config.toml", "meta.json", "levels.parquet", "failures.parquet",
+                 "probability.md", "probability.png"):  # fmt: skip
+        assert (out / name).is_file(), name
+    assert load_config(out / "config.toml") == cfg
+    fails = pd.read_parquet(out / "failures.parquet")
+    assert len(fails) > 0 and (fails["objective"] <= 0.31).all()
+    assert fails["x1_0"].mean() > 0.1  # drawn around the normal's mean 0.3, not uniformly
+    levels = pd.read_parquet(out / "levels.parquet")
+    assert {"threshold", "acceptance", "samples", "simulations"} <= set(levels.columns)
+    # the first failure's `iblf simulate` line sets exactly its parameters, and a single
+    # (unbatched) rollout of those parameters fails with the same objective
+    from iblf_jax import as_params
+    from iblf_jax.config import parse_override
+    from iblf_jax.integrate import compiled_simulate
+    from iblf_jax.search import objective as ob
+    from iblf_jax.search.run import objective_of
+
+    first = fails.iloc[0]
+    argv = shlex.split(first["command"])
+    assert argv[:3] == ["iblf", "simulate", str(out / "config.toml")]
+    sets = dict(parse_override(argv[k + 1]) for k, a in enumerate(argv) if a == "--set")
+    assert set(sets) == set(cfg.sweep.vary)
+    assert all(sets[n] == first[n] for n in sets)
+    values = {**cfg.params, **sets}
+    spec = cfg.spec()
+    metrics = compiled_simulate(spec)(as_params(values, spec))
+    cols = {k: np.asarray(v, dtype=np.float64) if k != "status" else np.asarray(v)
+            for k, v in metrics.items()}  # fmt: skip
+    cols |= {k: np.asarray(v, dtype=np.float64) for k, v in values.items()}
+    value = float(ob.evaluate(objective_of(cfg), cols))
+    assert value <= 0.31
+    assert value == pytest.approx(first["objective"], abs=1e-6)
+    # a second run into the same folder is refused, nothing deleted
+    capsys.readouterr()
+    assert main(["probability", str(src), "--out", str(out), "--quiet"]) == 2
+    assert "not empty" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("key,value,match", [
+    ("p0", 0.3, "probability.p0 = 0.3: must be 1 / an integer"),
+    ("per_level", 105, "probability.per_level = 105: must be a multiple of 1 / p0 = 10"),
+    ("estimator", "ce", "probability.estimator = 'ce': allowed values are subset, montecarlo"),
+    ("bogus", 1, "unknown key probability.bogus"),
+    ("normal", {"k1": {"mean": 0, "std": 1}}, "probability.normal.k1 = .*not a parameter"),
+    ("normal", {"a1": {"mean": 0.6, "std": 0}}, r"probability.normal.a1.std = 0: must be > 0"),
+])  # fmt: skip
+def test_bad_probability_table(tmp_path, capsys, key, value, match):
+    """One line naming the key, the value and what is allowed; exit 2; nothing written."""
+    import re
+
+    from iblf_jax.cli import main
+    from iblf_jax.config import _toml_value, parse_config, to_toml
+
+    text = re.sub(rf"\n{key} = [^\n]*", "", to_toml(parse_config(case1_raw())))
+    if isinstance(value, dict):
+        text += f"\n[probability.{key}]\n" + "".join(
+            f"{k} = {{ mean = {v['mean']}, std = {v['std']} }}\n" for k, v in value.items()
+        )
+    else:
+        text = text.replace("[probability]\n", f"[probability]\n{key} = {_toml_value(value)}\n")
+    src = tmp_path / "c.toml"
+    src.write_text(text)
+    out = tmp_path / "never"
+    assert main(["probability", str(src), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and re.search(match, err), err
+    assert not out.exists()

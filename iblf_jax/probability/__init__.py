@@ -1,19 +1,31 @@
 """How likely is failure: estimators of small failure probabilities over a unit-cube box.
 
 `intervals` (Clopper-Pearson, Wilson), `montecarlo` (plain estimate), `subset` (subset
-simulation, Au and Beck 2001); `run` is `iblf probability` over a config's box.
+simulation, Au and Beck 2001), `settings` (the `[probability]` table); `run` is
+`iblf probability` over a config's box. Importing this package imports none of them
+(the config loader reads `settings` alone).
 """
 
-from iblf_jax.probability.intervals import Interval, clopper_pearson, wilson
-from iblf_jax.probability.montecarlo import MonteCarloResult, montecarlo
-from iblf_jax.probability.subset import SubsetResult, subset_simulation
+_NAMES = {
+    "Interval": "intervals", "clopper_pearson": "intervals", "wilson": "intervals",
+    "MonteCarloResult": "montecarlo", "montecarlo": "montecarlo",
+    "SubsetResult": "subset", "subset_simulation": "subset",
+    "ProbabilityResult": "run",
+}  # fmt: skip
 
-__all__ = [
-    "Interval",
-    "MonteCarloResult",
-    "SubsetResult",
-    "clopper_pearson",
-    "montecarlo",
-    "subset_simulation",
-    "wilson",
-]
+__all__ = [*_NAMES, "probability"]
+
+
+def probability(cfg, out=None, *, overwrite: bool = False, quiet: bool = False):
+    """`iblf probability`: see `iblf_jax.probability.run.probability`."""
+    from iblf_jax.probability.run import probability as run
+
+    return run(cfg, out, overwrite=overwrite, quiet=quiet)
+
+
+def __getattr__(name):
+    if name in _NAMES:
+        import importlib
+
+        return getattr(importlib.import_module(f"iblf_jax.probability.{_NAMES[name]}"), name)
+    raise AttributeError(f"module 'iblf_jax.probability' has no attribute {name!r}")

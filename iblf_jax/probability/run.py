@@ -1,0 +1,418 @@
+"""`iblf probability`: how likely the `[sweep.vary]` box is to fail, and which samples fail.
+
+The failure event is the search's: a sample fails when its `[search]` objective
+(`iblf_jax.search.objective`) is at or below the search's threshold, so `robustness`
+(any constraint crossed), `tracking` with `z1_bound` (the paper's specification) and
+`metric` mean here what they mean to `iblf search`. Without a `[search]` table the
+objective is `robustness` at threshold 0: a failure is a sample that crosses a bound.
+
+The inputs are uniform on the `[sweep.vary]` box (log-uniform on log ranges); a
+parameter named in `[probability.normal]` is normal with that mean and standard
+deviation, truncated to its range. The estimators see the unit cube (`subset`,
+`montecarlo`); `limit_state` maps it to parameters and runs the rollout in batches of
+`[probability] batch`.
+
+What is written to `results/NAME/probability/` (owned like a sweep's folder: the
+owner lock of `sweep.store.Store` is held while anything is written or deleted):
+`config.toml` (the resolved config with its `[probability]` table), `meta.json`,
+`levels.parquet` (per level: threshold, conditional probability, samples, new
+simulations, acceptance rate, correlation factor, c.o.v.), `failures.parquet` (every
+failure sample found, all its parameters and its objective, and the `iblf simulate`
+line that re-runs it), `probability.md` and `probability.png`.
+"""
+
+from __future__ import annotations
+
+import math
+import platform
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy import special
+
+from iblf_jax.config import Config, to_toml
+from iblf_jax.files import write_atomic, write_text_atomic
+from iblf_jax.probability.montecarlo import (
+    MonteCarloResult,
+    montecarlo,
+    samples_for_cov,
+)
+from iblf_jax.probability.settings import Probability
+from iblf_jax.probability.subset import SubsetResult, subset_simulation
+from iblf_jax.search import objective as ob
+from iblf_jax.search.box import Box
+from iblf_jax.search.rollout import Evaluator
+from iblf_jax.search.settings import Search
+from iblf_jax.sweep.store import Store, now_iso
+
+OUTPUTS = ("config.toml", "meta.json", "levels.parquet", "failures.parquet",
+           "probability.md", "probability.png")  # fmt: skip
+LOCK = ".lock"
+
+
+# ---------------------------------------------------------------- the failure event
+
+
+def failure_event(cfg: Config) -> tuple[ob.Objective, float, Search]:
+    """`(objective, threshold in objective units, the [search] settings used)`."""
+    from iblf_jax.search.run import objective_of
+
+    search = cfg.search or Search()
+    obj = objective_of(replace(cfg, search=search))
+    if not math.isfinite(search.target):
+        raise ValueError(
+            "search.threshold: missing; iblf probability with objective = 'metric' needs a "
+            "threshold (a failure is a value at or beyond it)"
+        )
+    return obj, float(search.target), search
+
+
+def input_map(box: Box, settings: Probability):
+    """Unit cube of the input law -> unit cube of the box (identity for uniform inputs;
+    the truncated-normal quantile for the parameters of `[probability.normal]`)."""
+    normal = settings.normal or {}
+    cols = []
+    for j, name in enumerate(box.names):
+        if name in normal:
+            lo, hi, n = box.low[j], box.high[j], normal[name]
+            a, b = special.ndtr((lo - n.mean) / n.std), special.ndtr((hi - n.mean) / n.std)
+            cols.append((j, lo, hi, n.mean, n.std, a, b))
+
+    def to_box(w: np.ndarray) -> np.ndarray:
+        x = np.array(w, dtype=np.float64, copy=True)
+        for j, lo, hi, mean, std, a, b in cols:
+            v = mean + std * special.ndtri(a + w[:, j] * (b - a))
+            x[:, j] = np.clip((v - lo) / (hi - lo), 0.0, 1.0)
+        return x
+
+    return to_box
+
+
+@dataclass
+class LimitState:
+    """`g(w)`: the objective of unit points `w` of the input law, `batch` rollouts a call."""
+
+    ev: Evaluator
+    to_box: object
+    batch: int
+    simulations: int = 0
+    wall_s: float = 0.0
+
+    def __call__(self, w: np.ndarray) -> np.ndarray:
+        t0 = time.perf_counter()
+        x = self.to_box(np.atleast_2d(w))
+        out = np.empty(len(x))
+        for i in range(0, len(x), self.batch):
+            part = x[i : i + self.batch]
+            m = len(part)
+            pad = np.concatenate([part, np.repeat(part[-1:], self.batch - m, axis=0)])
+            out[i : i + m] = self.ev.values(pad)[0][:m]  # always one batch size: one compile
+        self.simulations += len(x)
+        self.wall_s += time.perf_counter() - t0
+        return out
+
+
+def limit_state(cfg: Config) -> LimitState:
+    """The batched limit state of a config's box and failure event (validates both)."""
+    if cfg.sweep is None:
+        raise ValueError("iblf probability: the inputs are the [sweep.vary] box; no [sweep]")
+    settings = cfg.probability or Probability()
+    obj, _, _ = failure_event(cfg)
+    box = Box.from_vary(cfg.sweep.vary)
+    ev = Evaluator(cfg.spec(), dict(cfg.params), box, obj, settings.batch,
+                   names=cfg.param_names)  # fmt: skip
+    return LimitState(ev, input_map(box, settings), settings.batch)
+
+
+# ---------------------------------------------------------------- tables and text
+
+
+def levels_table(result) -> pd.DataFrame:
+    if isinstance(result, SubsetResult):
+        rows = [{"level": j, **lv.__dict__} for j, lv in enumerate(result.levels)]
+        frame = pd.DataFrame(rows)
+        frame["cumulative_simulations"] = frame["simulations"].cumsum()
+        return frame
+    return pd.DataFrame([{
+        "level": 0, "threshold": np.nan, "probability": result.estimate,
+        "samples": result.simulations, "simulations": result.simulations,
+        "acceptance": np.nan, "gamma": 0.0, "cov": result.cov,
+        "cumulative_simulations": result.simulations,
+    }])  # fmt: skip
+
+
+def rerun_command(out: Path, params: dict, names, index: int) -> str:
+    sets = " ".join(f"--set {n}={params[n]!r}" for n in names)
+    base = out if out.name not in ("", ".", "..") else out.resolve()
+    target = base.with_name(f"{base.name}-failure{index}")  # beside the folder, never inside
+    return f"iblf simulate {out / 'config.toml'} --out {target} {sets}"
+
+
+def failures_table(result, lim: LimitState, out: Path) -> pd.DataFrame:
+    w = np.asarray(result.failures, dtype=np.float64).reshape(-1, lim.ev.box.dim)
+    params = lim.ev.params_of(lim.to_box(w)) if len(w) else []
+    rows = []
+    for i, (p, v) in enumerate(zip(params, result.failure_values, strict=True)):
+        rows.append({"failure": i, "objective": float(v), **p,
+                     "command": rerun_command(out, p, lim.ev.box.names, i)})  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def _what(search: Search, obj: ob.Objective, target: float) -> str:
+    kind = search.objective
+    if kind == "tracking":
+        kind += f" (z1_bound = {search.z1_bound:g})"
+    if kind == "metric":
+        kind += f" `{search.metric}` ({search.direction})"
+    return (f"objective `{kind}`" + (", feasible samples only" if search.require_ok else "")
+            + f" at or below {target:g} (what `iblf search` calls falsified)")  # fmt: skip
+
+
+def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
+             fails: pd.DataFrame, wall_s: float) -> str:  # fmt: skip
+    s = cfg.probability or Probability()
+    obj, target, search = failure_event(cfg)
+    normal = s.normal or {}
+    inputs = ", ".join(
+        f"`{n}` " + (f"normal({normal[n].mean:g}, {normal[n].std:g}) truncated to "
+                     if n in normal else ("log-uniform on " if lg else "uniform on "))
+        + f"[{lo:g}, {hi:g}]"
+        for n, lo, hi, lg in zip(lim.ev.box.names, lim.ev.box.low, lim.ev.box.high,
+                                 lim.ev.box.log, strict=True)
+    )  # fmt: skip
+    lines = [f"# Probability of failure: `{cfg.name}`", "",
+             f"Failure: {_what(search, obj, target)}.", "", f"Inputs: {inputs}.", "",
+             f"{cfg.simulation.t_final:g} s horizon, dt = {cfg.simulation.dt:g}, "
+             f"{cfg.simulation.dtype}, controller `{cfg.simulation.controller}`.", ""]  # fmt: skip
+    p = result.estimate
+    if isinstance(result, MonteCarloResult):
+        iv = result.interval
+        from iblf_jax.probability.intervals import describe
+
+        lines += [
+            f"**Estimator `montecarlo`**: {describe(iv, result.failed, result.simulations)}.",
+            "",
+            f"- estimate: **{p:.3g}**, c.o.v. {result.cov:.3g}",
+            f"- {100 * iv.level:g} % interval ({iv.method}): [{iv.low:.3g}, {iv.high:.3g}]",
+            f"- simulations: {result.simulations} ({wall_s:.0f} s)",
+        ]
+    else:
+        brute = samples_for_cov(p, result.cov) if p > 0 else math.inf
+        lines += [
+            f"**Estimator `subset`** (subset simulation, Au and Beck 2001; p0 = {s.p0:g}, "
+            f"{s.per_level} samples per level, seed {s.seed}):",
+            "",
+            f"- estimate: **{p:.3g}**, c.o.v. **{result.cov:.3g}** (Au-Beck, with the "
+            "chains' correlation; levels taken as independent, so somewhat optimistic)",
+            f"- levels: {len(result.levels)}, simulations: **{result.simulations}** "
+            f"({wall_s:.0f} s)",
+            f"- plain Monte Carlo would need about {brute:.3g} simulations for the same "
+            f"c.o.v. ({brute / result.simulations:.3g} times as many)",
+        ]
+        if not result.converged:
+            lines += [f"- **not converged**: {s.max_levels} levels did not reach the "
+                      "threshold; the estimate is the last level's fraction times p0 per "
+                      "level (raise probability.max_levels)"]  # fmt: skip
+        lines += ["", "| level | threshold | probability | simulations | acceptance | "
+                  "gamma | c.o.v. |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for _, r in levels.iterrows():
+            lines.append(f"| {int(r.level)} | {r.threshold:.4g} | {r.probability:.3g} | "
+                         f"{int(r.simulations)} | {r.acceptance:.2f} | {r.gamma:.2f} | "
+                         f"{r['cov']:.3g} |")  # fmt: skip
+    lines += ["", f"## Failure samples: {len(fails)}", ""]
+    if len(fails):
+        lines += [
+            "All of them, with every parameter, in `failures.parquet`; each re-runs "
+            "alone, e.g. the first:",
+            "",
+            "```",
+            fails["command"].iloc[0],
+            "```",
+            "",
+        ]
+        names = ["objective", *lim.ev.box.names]
+        lines += ["| " + " | ".join(names) + " |", "|" + "---|" * len(names)]
+        for _, r in fails.head(10).iterrows():
+            lines.append("| " + " | ".join(f"{r[n]:.4g}" for n in names) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def important(unit: np.ndarray) -> tuple[int, int]:
+    """The two coordinates in which the failure samples depart most from a uniform law
+    (shift of the mean plus shrinking of the spread, in units of the uniform's std)."""
+    d = unit.shape[1]
+    if d < 2:
+        return 0, 0
+    if len(unit) < 2:
+        return 0, 1
+    sd = 1 / math.sqrt(12)
+    score = np.abs(unit.mean(axis=0) - 0.5) / sd + np.maximum(0.0, 1 - unit.std(axis=0) / sd)
+    a, b = np.argsort(-score, kind="stable")[:2]
+    return int(a), int(b)
+
+
+def figure(levels: pd.DataFrame, fails: pd.DataFrame, lim: LimitState, target: float,
+           path: Path) -> None:  # fmt: skip
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4.2))
+    ax, bx = fig.subplots(1, 2)
+    ax.plot(levels["cumulative_simulations"], levels["threshold"], "o-")
+    ax.axhline(target, color="k", linestyle=":", linewidth=1, label="failure threshold")
+    ax.set_xlabel("simulations")
+    ax.set_ylabel("level threshold (objective)")
+    ax.set_title("subset levels" if len(levels) > 1 else "montecarlo")
+    ax.legend(fontsize=8)
+    names = lim.ev.box.names
+    if len(fails) and len(names) >= 2:
+        unit = lim.ev.box.to_unit(fails[list(names)].to_numpy())
+        i, j = important(unit)
+        bx.scatter(fails[names[i]], fails[names[j]], s=8, c=fails["objective"], cmap="viridis")
+        bx.set_xlim(lim.ev.box.low[i], lim.ev.box.high[i])
+        bx.set_ylim(lim.ev.box.low[j], lim.ev.box.high[j])
+        bx.set_xlabel(names[i])
+        bx.set_ylabel(names[j])
+        if lim.ev.box.log[i]:
+            bx.set_xscale("log")
+        if lim.ev.box.log[j]:
+            bx.set_yscale("log")
+    bx.set_title(f"failure samples ({len(fails)}) in the two most telling coordinates")
+    fig.tight_layout()
+    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110))
+
+
+# ---------------------------------------------------------------- the folder
+
+
+def _prepare(store: Store, overwrite: bool) -> None:
+    """Under the lock: an empty folder, or (with `overwrite`) one holding only our files."""
+    out = store.out
+    present = [p for p in out.rglob("*") if (p.is_file() or p.is_symlink()) and p.name != LOCK]
+    if not present:
+        return
+    if not overwrite:
+        raise ValueError(f"{out} is not empty; use --overwrite to replace what iblf "
+                         "probability wrote there")  # fmt: skip
+    ours = set(OUTPUTS)
+    foreign = [str(p.relative_to(out)) for p in present
+               if not (p.parent == out and (p.name in ours or
+                       (p.name.startswith(".") and p.name.endswith(".tmp"))))]  # fmt: skip
+    if foreign:
+        raise ValueError(f"--overwrite: {out} holds files iblf probability did not write: "
+                         f"{sorted(foreign)[:5]}; nothing was deleted")  # fmt: skip
+    for p in present:
+        p.unlink()
+
+
+def _meta(cfg: Config, started: str, wall_s: float, result, lim: LimitState) -> dict:
+    import jax
+
+    meta = {
+        "command": "iblf probability", "name": cfg.name, "plant": cfg.plant,
+        "estimator": (cfg.probability or Probability()).estimator,
+        "started": started, "finished": now_iso(), "wall_s": wall_s,
+        "rollout_s": lim.wall_s, "simulations": lim.simulations,
+        "estimate": result.estimate, "cov": result.cov,
+        "versions": {"python": platform.python_version(), "jax": jax.__version__},
+        "backend": jax.default_backend(),
+    }  # fmt: skip
+    if isinstance(result, MonteCarloResult):
+        meta |= {
+            "failed": result.failed,
+            "interval": list(result.interval[1:3]),
+            "interval_method": result.interval.method,
+            "level": result.interval.level,
+        }
+    else:
+        meta |= {"levels": len(result.levels), "converged": result.converged}
+    return meta
+
+
+@dataclass(frozen=True)
+class ProbabilityResult:
+    out: Path
+    estimate: float
+    cov: float
+    simulations: int
+    result: object  # SubsetResult or MonteCarloResult
+    levels: pd.DataFrame
+    failures: pd.DataFrame
+    markdown: str
+
+
+def estimate(cfg: Config, lim: LimitState, quiet: bool = True):
+    """Run the config's estimator on `lim`; the `SubsetResult` or `MonteCarloResult`."""
+    s = cfg.probability or Probability()
+    _, target, _ = failure_event(cfg)
+    dim = lim.ev.box.dim
+    t0 = time.perf_counter()
+    if s.estimator == "montecarlo":
+        step = max(s.batch, s.samples // 10)
+
+        def progress(done, failed):
+            if not quiet and (done % step < s.batch or done == s.samples):
+                print(f"probability montecarlo: {done}/{s.samples} simulated, {failed} failed "
+                      f"({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
+
+        return montecarlo(lim, dim, s.samples, threshold=target, seed=s.seed, batch=s.batch,
+                          level=s.level, method=s.interval, progress=progress)  # fmt: skip
+
+    def level_line(lv):
+        if not quiet:
+            print(f"probability subset: level threshold {lv.threshold:.4g}, p {lv.probability:.3g},"
+                  f" acceptance {lv.acceptance:.2f}, {lim.simulations} simulations "
+                  f"({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
+
+    return subset_simulation(lim, dim, threshold=target, n=s.per_level, p0=s.p0, seed=s.seed,
+                             proposal_std=s.proposal_std, max_levels=s.max_levels,
+                             progress=level_line)  # fmt: skip
+
+
+def probability(cfg: Config, out: str | Path | None = None, *, overwrite: bool = False,
+                quiet: bool = False) -> ProbabilityResult:  # fmt: skip
+    """`iblf probability`: estimate how likely the config's box fails; write to `out`.
+
+    `out` defaults to `results/NAME/probability`; a non-empty folder is refused unless
+    `overwrite` (which deletes only what this command writes).
+    """
+    cfg = replace(cfg, probability=cfg.probability or Probability())
+    lim = limit_state(cfg)  # validates before anything is written
+    _, target, _ = failure_event(cfg)
+    out = Path(out) if out is not None else Path("results") / cfg.name / "probability"
+    store = Store(out)
+    with store.lock("run iblf probability"):
+        _prepare(store, overwrite)
+        started, t0 = now_iso(), time.perf_counter()
+        store.write_config(to_toml(cfg))
+        store.write_meta({"command": "iblf probability", "started": started,
+                          "state": "running"})  # fmt: skip
+        result = estimate(cfg, lim, quiet)
+        wall = time.perf_counter() - t0
+        levels = levels_table(result)
+        fails = failures_table(result, lim, out)
+        md = markdown(cfg, result, lim, levels, fails, wall)
+        write_atomic(out / "levels.parquet", lambda f: levels.to_parquet(f, index=False))
+        write_atomic(out / "failures.parquet", lambda f: fails.to_parquet(f, index=False))
+        write_text_atomic(out / "probability.md", md)
+        figure(levels, fails, lim, target, out / "probability.png")
+        store.write_meta(_meta(cfg, started, wall, result, lim) | {"state": "complete"})
+    if not quiet:
+        print(md)
+    return ProbabilityResult(out, result.estimate, result.cov, lim.simulations, result, levels,
+                             fails, md)  # fmt: skip
+
+
+def summary_line(r: ProbabilityResult) -> str:
+    """One line for the terminal."""
+    res = r.result
+    if isinstance(res, MonteCarloResult):
+        from iblf_jax.probability.intervals import describe
+
+        what = describe(res.interval, res.failed, res.simulations)
+    else:
+        what = (f"P = {r.estimate:.3g}, c.o.v. {r.cov:.3g}, {len(res.levels)} levels, "
+                f"{r.simulations} simulations")  # fmt: skip
+    return f"probability of failure: {what}; wrote {r.out}/probability.md"

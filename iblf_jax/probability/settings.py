@@ -1,0 +1,134 @@
+"""The `[probability]` config table: a frozen dataclass and its validation (no JAX here).
+
+`iblf_jax.config.parse_config` calls `parse_probability`; every bad key or value raises a
+`ValueError` naming `probability.KEY`, the value and what is allowed.
+
+The failure event is not set here: it is the `[search]` table's objective at or below
+its threshold (`iblf_jax.probability.run`), so a failure means what `iblf search` calls
+a falsification.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+ESTIMATORS = ("subset", "montecarlo")
+INTERVALS = ("clopper-pearson", "wilson")
+
+
+@dataclass(frozen=True)
+class Normal:
+    """A parameter drawn from a normal law truncated to its `[sweep.vary]` range."""
+
+    mean: float
+    std: float
+
+
+@dataclass(frozen=True)
+class Probability:
+    estimator: str = "subset"
+    samples: int = 10000  # montecarlo: i.i.d. samples
+    per_level: int = 1000  # subset: samples per level (N)
+    p0: float = 0.1  # subset: conditional probability of a level
+    max_levels: int = 16  # subset: at most this many levels (the estimate is then a bound)
+    proposal_std: float = 1.0  # subset: componentwise Metropolis step in normal space
+    seed: int = 0
+    batch: int = 100  # rollouts per vmapped call
+    interval: str = "clopper-pearson"  # montecarlo: the interval of k / n
+    level: float = 0.95  # montecarlo: its confidence level
+    normal: Mapping[str, Normal] | None = None  # truncated-normal inputs (default: uniform)
+
+
+def _fail(key: str, value: Any, allowed: str) -> ValueError:
+    return ValueError(f"probability.{key} = {value!r}: {allowed}")
+
+
+def _int(table: Mapping, key: str, default: int, minimum: int) -> int:
+    v = table.get(key, default)
+    if not isinstance(v, int) or isinstance(v, bool) or v < minimum:
+        raise _fail(key, v, f"must be an integer >= {minimum}")
+    return v
+
+
+def _number(table: Mapping, key: str, default: float, low: float, high: float) -> float:
+    v = table.get(key, default)
+    if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
+        raise _fail(key, v, "must be a finite number")
+    if not low < v < high:
+        raise _fail(key, v, f"must be in ({low:g}, {high:g})")
+    return float(v)
+
+
+def _normal(table: Any, vary: Mapping) -> dict[str, Normal] | None:
+    if table is None:
+        return None
+    if not isinstance(table, Mapping):
+        raise _fail("normal", table, "must be a table NAME = { mean = ..., std = ... }")
+    out = {}
+    for name, spec in table.items():
+        key = f"normal.{name}"
+        if name not in vary:
+            raise _fail(key, spec, f"not a parameter of [sweep.vary]: {', '.join(vary)}")
+        if getattr(vary[name], "scale", None) != "linear" or hasattr(vary[name], "values"):
+            raise _fail(key, spec, "needs a linear range { low = ..., high = ... } in [sweep.vary]")
+        if not isinstance(spec, Mapping) or set(spec) != {"mean", "std"}:
+            raise _fail(key, spec, "must be { mean = ..., std = ... }")
+        mean, std = spec["mean"], spec["std"]
+        for k, v in (("mean", mean), ("std", std)):
+            if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
+                raise _fail(f"{key}.{k}", v, "must be a finite number")
+        if not std > 0:
+            raise _fail(f"{key}.std", std, "must be > 0")
+        out[name] = Normal(float(mean), float(std))
+    return out
+
+
+def parse_probability(table: Mapping, vary: Mapping) -> Probability:
+    """Validate a raw `[probability]` table; `vary` is the parsed `[sweep.vary]`."""
+    if not isinstance(table, Mapping):
+        raise ValueError(f"[probability] must be a table, got {table!r}")
+    fields = tuple(Probability.__dataclass_fields__)
+    unknown = [k for k in table if k not in fields]
+    if unknown:
+        raise ValueError(f"unknown key probability.{unknown[0]}; allowed: {', '.join(fields)}")
+    d = Probability()
+    estimator = table.get("estimator", d.estimator)
+    if estimator not in ESTIMATORS:
+        raise _fail("estimator", estimator, f"allowed values are {', '.join(ESTIMATORS)}")
+    interval = table.get("interval", d.interval)
+    if interval not in INTERVALS:
+        raise _fail("interval", interval, f"allowed values are {', '.join(INTERVALS)}")
+    p = Probability(
+        estimator=estimator,
+        samples=_int(table, "samples", d.samples, 1),
+        per_level=_int(table, "per_level", d.per_level, 2),
+        p0=_number(table, "p0", d.p0, 0.0, 1.0),
+        max_levels=_int(table, "max_levels", d.max_levels, 1),
+        proposal_std=_number(table, "proposal_std", d.proposal_std, 0.0, math.inf),
+        seed=_int(table, "seed", d.seed, 0),
+        batch=_int(table, "batch", d.batch, 2),
+        interval=interval,
+        level=_number(table, "level", d.level, 0.0, 1.0),
+        normal=_normal(table.get("normal"), vary),
+    )
+    inverse = 1.0 / p.p0
+    if abs(inverse - round(inverse)) > 1e-9:
+        raise _fail("p0", p.p0, "must be 1 / an integer (0.1, 0.2, 0.25, 0.5)")
+    if p.per_level % round(inverse) or p.per_level < round(inverse):
+        raise _fail("per_level", p.per_level, f"must be a multiple of 1 / p0 = {round(inverse)}")
+    return p
+
+
+def probability_items(p: Probability) -> list[tuple[str, Any]]:
+    """The `[probability]` keys to write back (`config.to_toml`), `normal` left out (it is
+    written as `[probability.normal]` by `normal_items`)."""
+    return [(k, getattr(p, k)) for k in Probability.__dataclass_fields__ if k != "normal"]
+
+
+def normal_items(p: Probability) -> list[tuple[str, str]]:
+    """`NAME = { mean = ..., std = ... }` lines of `[probability.normal]`."""
+    return [(name, f"{{ mean = {n.mean!r}, std = {n.std!r} }}")
+            for name, n in (p.normal or {}).items()]  # fmt: skip
