@@ -7,6 +7,8 @@ law for the intervals' coverage.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy import special, stats
@@ -299,3 +301,63 @@ def test_bad_probability_table(tmp_path, capsys, key, value, match):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and re.search(match, err), err
     assert not out.exists()
+
+
+def test_sweep_headline_gives_the_failure_interval():
+    import pandas as pd
+
+    from iblf_jax.sweep.summary import headline
+
+    worst = pd.DataFrame({"metric": [], "worst": [], "sample_id": [], "over": []})
+    none = headline({"ok": 4096}, 4096, worst, Path("DIR"))
+    high = 1 - 0.025 ** (1 / 4096)  # the exact bound with nothing failed
+    assert f"0 of 4096: below {high:.3g} at 95 %" in none
+    some = headline({"ok": 997, "state_violation": 3}, 1000, worst, Path("DIR"))
+    ref = stats.binomtest(3, 1000).proportion_ci(0.95, method="exact")
+    assert f"3 of 1000 (0.003; 95 % interval {ref.low:.3g} .. {ref.high:.3g}" in some
+
+
+# ---------------------------------------------------------------- subset as a search method
+
+
+class _Linear:
+    """A search evaluator whose objective is `linear(beta, d)`: falsified at P = Phi(-beta)."""
+
+    def __init__(self, beta, dim):
+        self.g, self.seen = linear(beta, dim), []
+
+    def values(self, u):
+        self.seen.append(np.asarray(u))
+        return self.g(np.asarray(u)), None
+
+
+def test_subset_search_falsifies_a_rare_event_sooner_than_random():
+    """At P = Phi(-3.09) = 1e-3 random sampling needs 1000 simulations on average; the
+    subset falsifier (4 chains, p0 = 0.1) needs a few hundred at most, in every trial,
+    and never asks for a point outside the box."""
+    from iblf_jax.search.methods import make_method
+    from iblf_jax.search.run import run_trial
+
+    beta, dim = 3.09, 7
+    method = make_method("subset", dim, 16, chains=4, p0=0.1)
+    needed = []
+    for seed in range(10):
+        ev = _Linear(beta, dim)
+        trial = run_trial(method, seed, ev, 2000, 0.0, True)
+        needed.append(trial.needed(0.0))
+        pts = np.concatenate(ev.seen)
+        assert pts.min() >= 0.0 and pts.max() <= 1.0
+    assert all(n is not None for n in needed)
+    assert np.median(needed) < 200
+
+
+def test_subset_search_same_seed_same_result():
+    from iblf_jax.search.methods import make_method
+    from iblf_jax.search.run import run_trial
+
+    method = make_method("subset", 4, 16, chains=4)
+    runs = [run_trial(method, s, _Linear(2.5, 4), 200, -np.inf, False) for s in (5, 5, 6)]
+    np.testing.assert_array_equal(runs[0].values, runs[1].values)
+    assert not np.array_equal(runs[0].values, runs[2].values)
+    # without a stop it keeps walking down: the best of the later levels beats level 0's
+    assert runs[0].values[40:].min() < runs[0].values[:40].min()

@@ -72,6 +72,6 @@ def describe(iv: Interval, k: int, n: int) -> str:
     pct = f"{100 * iv.level:g} %"
     name = "Clopper-Pearson" if iv.method == "clopper-pearson" else "Wilson"
     if k == 0:
-        return f"0 of {n}: below {iv.high:.2g} at {pct} ({name}, two-sided)"
-    return (f"{k} of {n} ({iv.estimate:.3g}; {pct} interval {iv.low:.2g} .. {iv.high:.2g}, "
+        return f"0 of {n}: below {iv.high:.3g} at {pct} ({name}, two-sided)"
+    return (f"{k} of {n} ({iv.estimate:.3g}; {pct} interval {iv.low:.3g} .. {iv.high:.3g}, "
             f"{name})")  # fmt: skip

@@ -20,7 +20,8 @@ import numpy as np
 
 from iblf_jax.sweep.sampling import sobol_rows
 
-METHODS = ("random", "sobol", "cmaes", "gradient")
+METHODS = ("random", "sobol", "cmaes", "gradient")  # optimisers
+FALSIFIERS = ("subset",)  # walks its samples down to the threshold (subset simulation)
 
 
 def _finite(values) -> np.ndarray:
@@ -276,6 +277,78 @@ def _reset_rows(opt_state, rows):
     return jax.tree.map(reset, opt_state)
 
 
+# ---------------------------------------------------------------- subset simulation
+
+
+class SubsetState(NamedTuple):
+    seed: int
+    calls: int  # asks so far (each ask draws from its own generator: a pure state)
+    u: np.ndarray  # (k, dim) this level's samples in standard normal space so far
+    y: np.ndarray  # (k,) their values
+    chains_u: np.ndarray  # (chains, dim) the chains' current states (empty at level 0)
+    chains_y: np.ndarray  # (chains,)
+    threshold: float  # the level's threshold b_j (inf at level 0)
+    levels: int  # levels begun
+    asked: np.ndarray | None  # the normal-space points of the last ask
+
+
+@dataclass(frozen=True)
+class Subset:
+    """Subset simulation as a falsifier (`iblf_jax.probability.subset`, Au-Beck 2001).
+
+    Level 0 draws `chains / p0` i.i.d. points (in batches of `chains`); each later level
+    keeps the `chains` lowest values of the previous level as seeds below the level's
+    threshold (the midpoint of the `chains`-th and next values) and advances all its
+    chains together, one componentwise-Metropolis step per ask, in standard normal space
+    mapped into the box by `Phi` (every point lies in the box). The levels walk the
+    population down to the lowest values: a falsification is any sample at or below the
+    search's threshold, and the search stops there (`stop_at_threshold`).
+    """
+
+    dim: int
+    chains: int = 4
+    p0: float = 0.1
+    proposal_std: float = 1.0
+
+    @property
+    def per_level(self) -> int:
+        return round(self.chains / self.p0)
+
+    def init(self, seed: int) -> SubsetState:
+        e = np.zeros((0, self.dim))
+        return SubsetState(seed, 0, e, np.zeros(0), e, np.zeros(0), np.inf, 1, None)
+
+    def ask(self, state: SubsetState):
+        from iblf_jax.probability.subset import metropolis_proposal, to_unit
+
+        rng = np.random.default_rng([state.seed, state.calls])
+        if len(state.chains_u) == 0:  # level 0: i.i.d. standard normal
+            u = rng.standard_normal((self.chains, self.dim))
+        else:
+            u = metropolis_proposal(state.chains_u, self.proposal_std, rng)
+        return to_unit(u), False, state._replace(calls=state.calls + 1, asked=u)
+
+    def tell(self, state: SubsetState, points, values, grads=None):
+        values, u = _finite(values), state.asked
+        if len(state.chains_u):  # a chain step: keep a candidate only below the threshold
+            keep = values <= state.threshold
+            cu = np.where(keep[:, None], u, state.chains_u)
+            cy = np.where(keep, values, state.chains_y)
+            state = state._replace(chains_u=cu, chains_y=cy)
+            u, values = cu, cy
+        lu, ly = np.concatenate([state.u, u]), np.concatenate([state.y, values])
+        if len(ly) < self.per_level:
+            return state._replace(u=lu, y=ly)
+        order = np.argsort(ly, kind="stable")  # the level is complete: the next one's seeds
+        nc = self.chains
+        b = 0.5 * (ly[order[nc - 1]] + ly[order[nc]])
+        seeds = order[:nc]
+        e = np.zeros((0, self.dim))
+        return state._replace(u=np.concatenate([e, lu[seeds]]), y=ly[seeds],
+                              chains_u=lu[seeds], chains_y=ly[seeds], threshold=float(b),
+                              levels=state.levels + 1)  # fmt: skip
+
+
 def make_method(name: str, dim: int, batch: int, **options):
     """A method object by name (`METHODS`), population / batch of `batch` points."""
     if name == "random":
@@ -286,4 +359,7 @@ def make_method(name: str, dim: int, batch: int, **options):
         return CMAES(dim, batch, **options)
     if name == "gradient":
         return Gradient(dim, **options)
-    raise ValueError(f"search.methods: {name!r} is not a method; allowed: {', '.join(METHODS)}")
+    if name == "subset":
+        return Subset(dim, **options)
+    allowed = ", ".join(METHODS + FALSIFIERS)
+    raise ValueError(f"search.methods: {name!r} is not a method; allowed: {allowed}")

@@ -12,14 +12,14 @@ from dataclasses import dataclass
 from typing import Any
 
 OBJECTIVES = ("robustness", "tracking", "metric")
-METHODS = ("random", "sobol", "cmaes", "gradient")
+METHODS = ("random", "sobol", "cmaes", "gradient", "subset")  # subset: iblf_jax.probability
 DIRECTIONS = ("min", "max")
 
 
 @dataclass(frozen=True)
 class Search:
     objective: str = "robustness"
-    methods: tuple[str, ...] = METHODS
+    methods: tuple[str, ...] = METHODS[:4]  # subset runs only when named
     budget: int = 1024  # simulations per method and trial
     trials: int = 5  # independent trials (seeds seed, seed + 1, ...) per method
     threshold: float | None = None  # falsified / reached when the objective <= it

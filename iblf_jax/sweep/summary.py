@@ -225,7 +225,8 @@ def markdown(counts: dict, n_rows: int, cfg: Config, worst: pd.DataFrame, bins: 
     for status in mt.STATUSES:
         c = int(counts.get(status, 0))
         lines.append(f"| {status} | {c} | {c / n_rows:.3f} |")
-    lines += ["", f"Feasible (status ok) fraction: **{ok / n_rows:.3f}**.", ""]
+    lines += ["", f"Feasible (status ok) fraction: **{ok / n_rows:.3f}**.", "",
+              f"Failed (status not ok): {failure_line(n_rows - ok, n_rows)}.", ""]  # fmt: skip
     fails = counts.get("_fail_vars", {})
     if fails:
         lines += ["First quantity to cross, among failed samples: "
@@ -252,11 +253,21 @@ def markdown(counts: dict, n_rows: int, cfg: Config, worst: pd.DataFrame, bins: 
     return "\n".join(lines) + "\n"
 
 
+def failure_line(failed: int, n: int) -> str:
+    """`failed` of `n` with its exact 95 % interval (Clopper-Pearson), or "below X at 95 %"
+    when nothing failed: a sweep's failure fraction is an estimate, and "0 of 4096" is not
+    "never" (`iblf_jax.probability.intervals`)."""
+    from iblf_jax.probability.intervals import clopper_pearson, describe
+
+    return describe(clopper_pearson(failed, n, 0.95), failed, n)
+
+
 def headline(counts: dict, n_rows: int, worst: pd.DataFrame, out: Path) -> str:
     """The few lines a sweep prints when it ends: statuses, feasibility, worst cases."""
     parts = ", ".join(f"{s} {int(counts.get(s, 0))}" for s in mt.STATUSES if counts.get(s))
     ok = int(counts.get("ok", 0))
-    lines = [f"{n_rows} samples: {parts}; feasible fraction {ok / n_rows:.3f}"]
+    lines = [f"{n_rows} samples: {parts}; feasible fraction {ok / n_rows:.3f}",
+             f"  failed: {failure_line(n_rows - ok, n_rows)}"]  # fmt: skip
     w = worst.set_index("metric")
     for metric in MAIN_METRICS:
         if metric in w.index and np.isfinite(w.loc[metric, "worst"]):
