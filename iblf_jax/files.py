@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
+import json
 import os
 import tempfile
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
@@ -20,16 +23,25 @@ def _umask() -> int:
 FILE_MODE = 0o666 & ~_umask()
 
 
+LOCK = ".lock"  # the owner lock (`iblf_jax.sweep.store.Store.lock`): never ours to delete
+
+
+def _shape_problem(out: Path) -> str | None:
+    """Why `out` cannot be an output folder (a file in its place or above it), or None."""
+    for parent in (out, *out.parents):
+        if parent.exists() and not parent.is_dir():
+            return f"output folder {str(out)!r}: {str(parent)!r} is a file, not a folder"
+        if parent.exists():
+            return None
+    return None
+
+
 def check_writable_dir(path: str | Path) -> Path:
     """Create `path` (and its parents) or raise a one-line `ValueError` saying why not."""
     path = Path(path)
-    for parent in (path, *path.parents):
-        if parent.exists() and not parent.is_dir():
-            raise ValueError(
-                f"output folder {str(path)!r}: {str(parent)!r} is a file, not a folder"
-            )
-        if parent.exists():
-            break
+    problem = _shape_problem(path)
+    if problem:
+        raise ValueError(problem)
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -78,27 +90,89 @@ def _ours(path: Path, root: Path, patterns: tuple[str, ...]) -> bool:
     return False
 
 
-def prepare_output(out: str | Path, patterns: tuple[str, ...], overwrite: bool, cmd: str) -> Path:
-    """Make `out` ready for a command that writes the files matching `patterns`.
+def _present(out: Path) -> list[Path]:
+    """The files under `out` (symlinks included), its owner lock left out."""
+    if not out.is_dir():
+        return []
+    return [p for p in out.rglob("*")
+            if (p.is_file() or p.is_symlink()) and p != out / LOCK]  # fmt: skip
 
-    An empty or missing folder is created. A non-empty one needs `overwrite`; then only
-    the files the command writes (the `patterns`, relative to `out`) are removed, and a
-    folder holding anything else is refused before anything is deleted.
-    """
-    out = check_writable_dir(out)
-    present = [p for p in out.rglob("*") if p.is_file() or p.is_symlink()]
+
+def check_output(out: str | Path, patterns: tuple[str, ...], overwrite: bool, cmd: str,
+                 resume_hint: str = "") -> list[Path]:  # fmt: skip
+    """The refusals of `prepare_output`, creating and deleting nothing; returns the files
+    that `prepare_output` would remove. `resume_hint` adds a `--resume` alternative to the
+    "not empty" refusal (for commands that can complete an interrupted run)."""
+    out = Path(out)
+    problem = _shape_problem(out)
+    if problem:
+        raise ValueError(problem)
+    present = _present(out)
     if not present:
-        return out
+        return []
     if not overwrite:
-        raise ValueError(f"{out} is not empty; use --overwrite to replace what {cmd} wrote there")
+        raise ValueError(f"{out} is not empty; {resume_hint}use --overwrite to replace what "
+                         f"{cmd} wrote there")  # fmt: skip
     foreign = [str(p.relative_to(out)) for p in present if not _ours(p, out, patterns)]
     if foreign:
         raise ValueError(
             f"--overwrite: {out} holds files {cmd} did not write: {sorted(foreign)[:5]}; "
             "nothing was deleted"
         )
+    return present
+
+
+def prepare_output(out: str | Path, patterns: tuple[str, ...], overwrite: bool, cmd: str,
+                   resume_hint: str = "") -> Path:  # fmt: skip
+    """Make `out` ready for a command that writes the files matching `patterns`.
+
+    An empty or missing folder is created. A non-empty one needs `overwrite`; then only
+    the files the command writes (the `patterns`, relative to `out`) are removed, and a
+    folder holding anything else is refused before anything is deleted. The owner lock
+    `out/.lock` is neither counted nor removed.
+    """
+    out = check_writable_dir(out)
+    present = check_output(out, patterns, overwrite, cmd, resume_hint)
     for p in present:
         p.unlink()
     for d in sorted((p for p in out.rglob("*") if p.is_dir()), key=lambda p: -len(p.parts)):
         d.rmdir()
     return out
+
+
+@contextlib.contextmanager
+def owned_output(out: str | Path, patterns: tuple[str, ...], overwrite: bool, cmd: str,
+                 what: str, resume_hint: str = "") -> Iterator[Path]:  # fmt: skip
+    """`with owned_output(...) as out:` the folder is this process's, prepared for `cmd`.
+
+    The owner lock (`Store.lock`, refusing a second writer with a line that names the
+    owner) is taken before anything is written or deleted and held to the end of the
+    block. A folder without a lock file is checked first, so that a refused command
+    creates nothing; the checks are repeated under the lock.
+    """
+    from iblf_jax.sweep.store import Store  # store imports this module
+
+    out = Path(out)
+    if not (out / LOCK).exists():
+        check_output(out, patterns, overwrite, cmd, resume_hint)
+    with Store(out).lock(what):
+        yield prepare_output(out, patterns, overwrite, cmd, resume_hint)
+
+
+def hook_pause(key: str) -> None:
+    """Fault injection for the test suite only (as `sweep.chunks` has for chunks): pause
+    here while the file named by `key` in the JSON file that `IBLF_TEST_HOOKS` names does
+    not exist (at most 300 s), so that a test meets the process at this point. Unset:
+    nothing happens."""
+    path = os.environ.get("IBLF_TEST_HOOKS")
+    if not path:
+        return
+    try:
+        until = json.loads(Path(path).read_text()).get(key)
+    except (OSError, ValueError, AttributeError):
+        return
+    if not isinstance(until, str):
+        return
+    t0 = time.monotonic()
+    while not Path(until).exists() and time.monotonic() - t0 < 300:
+        time.sleep(0.05)

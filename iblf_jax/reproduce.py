@@ -8,8 +8,8 @@ from pathlib import Path
 
 from iblf_jax import report
 from iblf_jax.config import Config, parse_config
-from iblf_jax.files import prepare_output, write_text_atomic
-from iblf_jax.run import OUTPUTS, simulate_config
+from iblf_jax.files import owned_output, write_text_atomic
+from iblf_jax.run import OUTPUTS, simulate_into
 
 # The plants' defaults are the paper's values, so each run only names what differs.
 PAPER_RUNS = {
@@ -117,15 +117,20 @@ def reproduce(out: str | Path = "results/reproduce", quiet: bool = False, *,
               overwrite: bool = False) -> Path:  # fmt: skip
     """Run the paper's four simulations; write per-run outputs, Figs. 1-13, `claims.md`.
 
-    A non-empty `out` needs `overwrite`, which replaces only what `reproduce` writes.
+    The command owns `out` while it writes (the owner lock `out/.lock`). A non-empty `out`
+    needs `overwrite`, which replaces only what `reproduce` writes.
     """
     outputs = ("claims.md", "figures/*.png", *(f"{run}/{p}" for run in PAPER_RUNS for p in OUTPUTS))
-    out = prepare_output(out, outputs, overwrite, "iblf reproduce")  # before any compute
+    with owned_output(out, outputs, overwrite, "iblf reproduce", "reproduce the paper's runs"):
+        return _reproduce(Path(out), quiet)
+
+
+def _reproduce(out: Path, quiet: bool) -> Path:
     rows, trajs, cfgs, timings = {}, {}, {}, {}
     for run in PAPER_RUNS:
         cfg = paper_config(run)
         start = time.perf_counter()
-        result = simulate_config(cfg, out / run)
+        result = simulate_into(cfg, out / run)
         rows[run], trajs[run] = result.metrics, result.trajectory
         timings[run] = time.perf_counter() - start
         cfgs[run] = cfg

@@ -14,7 +14,7 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config
-from iblf_jax.files import prepare_output, write_atomic, write_text_atomic
+from iblf_jax.files import hook_pause, owned_output, write_atomic, write_text_atomic
 from iblf_jax.integrate import Record, compiled_simulate
 from iblf_jax.params import as_params
 
@@ -78,12 +78,21 @@ def simulate_config(
     """`iblf simulate`: write `trajectory.parquet`, `metrics.json` and PNG figures to `out`
     (default `results/NAME`).
 
-    A non-empty `out` needs `overwrite`, which replaces only the files a run writes.
+    The run owns `out` while it writes (the owner lock `out/.lock`: a second writer is
+    refused, naming this one). A non-empty `out` needs `overwrite`, which replaces only
+    the files a run writes.
     """
+    out = Path(out) if out is not None else Path("results") / cfg.name
+    with owned_output(out, OUTPUTS, overwrite, "iblf simulate", "write a simulation"):
+        hook_pause("simulate_pause")  # tests: meet the run holding its folder
+        return simulate_into(cfg, out, figures)
+
+
+def simulate_into(cfg: Config, out: Path, figures: bool = True) -> RunResult:
+    """Run `cfg` and write its files into `out`, a folder the caller owns and has prepared
+    (`simulate_config` for one run, `reproduce` for its four)."""
     from iblf_jax import report
 
-    out = Path(out) if out is not None else Path("results") / cfg.name
-    prepare_output(out, OUTPUTS, overwrite, "iblf simulate")  # before any compute
     start = time.perf_counter()
     row, traj = run_single(cfg)
     wall = time.perf_counter() - start

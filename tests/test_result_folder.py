@@ -94,8 +94,10 @@ def run_cli(args, capsys) -> tuple[int, str, str]:
 def test_a_second_writer_is_refused_and_a_dead_owner_does_not_block(tmp_path, reference, capsys):
     cfg_path = write_config(tmp_path / "c.toml", config())
     out = tmp_path / "D"
+    hold = tmp_path / "hold"  # parts 1 and 2 wait while it exists: the owner cannot finish
+    hold.touch()
     first = cli_proc(["sweep", str(cfg_path), "--out", str(out), "--quiet"],
-                     {"delay_s": 1.0}, tmp_path)  # fmt: skip
+                     {"hold_at": [1, 2], "hold": str(hold)}, tmp_path)  # fmt: skip
     wait_for_parts(out, 1, first)
     other = write_config(tmp_path / "other.toml", config(samples=32, k2=5.0))
     for args in (["sweep", str(other), "--out", str(out), "--overwrite", "--quiet"],
@@ -108,6 +110,7 @@ def test_a_second_writer_is_refused_and_a_dead_owner_does_not_block(tmp_path, re
     # the owner is killed (no cleanup at all): its lock goes with it
     first.send_signal(signal.SIGKILL)
     first.communicate()
+    hold.unlink()
     assert Store(out).config_path.read_text() == to_toml(config())  # not the second sweep's
     code, _, err = run_cli(["sweep", str(cfg_path), "--out", str(out), "--resume", "--quiet"],
                            capsys)  # fmt: skip
@@ -116,7 +119,7 @@ def test_a_second_writer_is_refused_and_a_dead_owner_does_not_block(tmp_path, re
     meta = json.loads((out / "meta.json").read_text())
     killed = [i for i in meta["invocations"] if i["state"] == "killed"]
     # 2. the killed invocation is not forgotten: its samples come from its parts' proofs
-    assert len(killed) == 1 and killed[0]["pid"] == first.pid and killed[0]["samples_run"] >= 4
+    assert len(killed) == 1 and killed[0]["pid"] == first.pid and killed[0]["samples_run"] == 4
     assert sum(i["samples_run"] for i in meta["invocations"]) == 12
     assert meta["samples_run"] == 12 and meta["complete"] is True
 
@@ -125,8 +128,15 @@ def test_two_resumes_at_once_do_not_both_work(tmp_path, reference):
     cfg_path = write_config(tmp_path / "c.toml", config())
     out = tmp_path / "D"
     run_sweep(config(), out, quiet=True, report=False, max_parts=1)
+    hold = tmp_path / "hold"  # part 1 waits while it exists: the owner cannot finish
+    hold.touch()  # before the other process has tried (and been refused)
     procs = [cli_proc(["sweep", str(cfg_path), "--out", str(out), "--resume", "--quiet"],
-                      {"delay_s": 0.5}, tmp_path) for _ in range(2)]  # fmt: skip
+                      {"hold_at": [1], "hold": str(hold)}, tmp_path) for _ in range(2)]  # fmt: skip
+    t0 = time.time()
+    while all(p.poll() is None for p in procs):
+        assert time.time() - t0 < 180, "neither process was refused"
+        time.sleep(0.1)
+    hold.unlink()
     results = [(*p.communicate(timeout=180), p.returncode) for p in procs]
     codes = sorted(r[2] for r in results)
     assert codes == [0, 2], results
@@ -328,7 +338,7 @@ def test_reproduce_checks_its_folder_before_any_compute(tmp_path, capsys, monkey
     from iblf_jax import reproduce as rp
 
     ran = []
-    monkeypatch.setattr(rp, "simulate_config", lambda *a, **k: ran.append(a))
+    monkeypatch.setattr(rp, "simulate_into", lambda *a, **k: ran.append(a))
     out = tmp_path / "r"
     out.mkdir()
     (out / "notes.txt").write_text("mine")

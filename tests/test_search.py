@@ -261,7 +261,7 @@ def test_search_writes_tables_and_a_command_that_reruns_the_worst_case(tmp_path,
 @pytest.mark.parametrize(
     ("change", "match"),
     [
-        ({"budgett": 3}, "search.'budgett'"),
+        ({"budgett": 3}, "unknown key search.budgett; allowed"),
         ({"methods": ["random", "annealing"]}, "search.methods = 'annealing'"),
         ({"budget": 0}, "search.budget = 0"),
         ({"objective": "tracking"}, "search.z1_bound: missing"),

@@ -6,8 +6,8 @@
 """
 
 
-def search(cfg, out=None, *, overwrite: bool = False, quiet: bool = False):
+def search(cfg, out=None, *, overwrite: bool = False, resume: bool = False, quiet: bool = False):
     """`iblf search`: see `iblf_jax.search.run.search`."""
     from iblf_jax.search.run import search as run
 
-    return run(cfg, out, overwrite=overwrite, quiet=quiet)
+    return run(cfg, out, overwrite=overwrite, resume=resume, quiet=quiet)

@@ -13,54 +13,46 @@ vmapped rollout (`rollout.Evaluator`). What is written to `results/NAME/search/`
   re-run alone, and the `iblf simulate` command that re-runs it;
 - `best_so_far.png`: best-so-far against simulations, median and interquartile band;
 - `config.toml`: the resolved config with its `[search]` table (a valid `iblf simulate`
-  config: simulate ignores the table).
+  config: simulate ignores the table);
+- `trials/METHOD-TRIAL.parquet`: each trial as it ends, with its proof (`trials.py`), so
+  an interrupted search loses only the trials it was running and `resume` completes it.
+
+The search owns its folder as a sweep does (the owner lock of `sweep.store.Store`, taken
+before anything is written or deleted); `overwrite` deletes only the files listed here.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import sys
 import time
 import warnings
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from iblf_jax.config import Config, to_toml
-from iblf_jax.files import prepare_output, write_atomic, write_text_atomic
+from iblf_jax.config import Config, Execution, to_toml
+from iblf_jax.files import hook_pause, owned_output, write_atomic, write_text_atomic
 from iblf_jax.search import objective as ob
+from iblf_jax.search import trials as tf
 from iblf_jax.search.box import Box
 from iblf_jax.search.methods import make_method
 from iblf_jax.search.rollout import Evaluator
+from iblf_jax.search.trials import Planned, Trial
+from iblf_jax.sweep.store import Store, fingerprint
 
 OUTPUTS = ("config.toml", "history.parquet", "table.md", "table.parquet",
-           "worst.json", "worst.md", "best_so_far.png")  # fmt: skip
+           "worst.json", "worst.md", "best_so_far.png", tf.PATTERN)  # fmt: skip
 BUDGET_MARKS = (256, 1024, 4096, 16384)
+ROW_BYTES = 128  # host memory per history row at its peak (values, frame, concat copy)
 
 # A peer: (evaluator, seed, budget, target, stop) -> (objective per simulation, units).
 Peer = Callable[[Evaluator, int, int, float, bool], tuple[np.ndarray, np.ndarray]]
-
-
-@dataclass
-class Trial:
-    method: str
-    trial: int
-    values: np.ndarray  # objective of every simulation, in the order run
-    best_unit: np.ndarray  # the unit-cube point of the best value
-    wall_s: float
-    info: dict = field(default_factory=dict)
-
-    @property
-    def best(self) -> float:
-        return float(np.min(self.values))
-
-    def needed(self, target: float) -> int | None:
-        """Simulations until the best-so-far first reached `target` (None: never)."""
-        hit = np.flatnonzero(self.values <= target)
-        return int(hit[0]) + 1 if hit.size else None
 
 
 def objective_of(cfg: Config) -> ob.Objective:
@@ -122,25 +114,42 @@ def run_trial(method, seed: int, ev: Evaluator, budget: int, target: float, stop
     return Trial("", 0, np.concatenate(values), best_unit, time.perf_counter() - t0, info)
 
 
-def run_methods(cfg: Config, ev: Evaluator, peers: Mapping[str, Peer] | None = None,
-                quiet: bool = False) -> list[Trial]:  # fmt: skip
-    """Every method (then every peer) for every trial, trials seeded `seed + trial`."""
+def plan(cfg: Config, peers: Mapping[str, Peer] | None = None) -> list[Planned]:
+    """Every trial a search runs, in order: each method, then each peer, trials seeded
+    `seed + trial`."""
     s = cfg.search
+    return [Planned(name, t, s.seed + t, s.budget)
+            for name in (*s.methods, *(peers or {})) for t in range(s.trials)]  # fmt: skip
+
+
+def run_methods(cfg: Config, ev: Evaluator, peers: Mapping[str, Peer] | None = None,
+                quiet: bool = False, kept: Mapping[Planned, Trial] | None = None,
+                done: Callable[[Planned, Trial], object] | None = None) -> list[Trial]:  # fmt: skip
+    """Every trial of `plan(cfg, peers)`, in its order; those in `kept` are not run again.
+
+    `done(planned, trial)` is called as each new trial ends (the search writes it there).
+    """
+    s, kept = cfg.search, kept or {}
+    methods = {name: method_of(cfg, name, ev.box.dim) for name in s.methods}
     trials = []
-    for name in s.methods:
-        method = method_of(cfg, name, ev.box.dim)
-        for t in range(s.trials):
-            trial = run_trial(method, s.seed + t, ev, s.budget, s.target, s.stop_at_threshold)
-            trial.method, trial.trial = name, t
-            trials.append(_report(trial, s.target, quiet))
-    for name, peer in (peers or {}).items():
-        for t in range(s.trials):
+    for planned in plan(cfg, peers):
+        if planned in kept:
+            trials.append(kept[planned])
+            continue
+        if planned.method in methods:
+            trial = run_trial(methods[planned.method], planned.seed, ev, s.budget, s.target,
+                              s.stop_at_threshold)  # fmt: skip
+        else:
             t0 = time.perf_counter()
-            values, units = peer(ev, s.seed + t, s.budget, s.target, s.stop_at_threshold)
+            values, units = peers[planned.method](ev, planned.seed, s.budget, s.target,
+                                                  s.stop_at_threshold)  # fmt: skip
             values = np.asarray(values, dtype=np.float64)[: s.budget]
             best = np.asarray(units)[int(np.argmin(values))]
-            trial = Trial(name, t, values, best, time.perf_counter() - t0)
-            trials.append(_report(trial, s.target, quiet))
+            trial = Trial("", 0, values, best, time.perf_counter() - t0)
+        trial.method, trial.trial = planned.method, planned.trial
+        trials.append(_report(trial, s.target, quiet))
+        if done is not None:
+            done(planned, trial)
     return trials
 
 
@@ -216,9 +225,15 @@ def table_markdown(tab: pd.DataFrame, cfg: Config, target: float) -> str:
 # ---------------------------------------------------------------- worst case
 
 
+def worst_folder(out: Path) -> Path:
+    """Where the re-run line of `worst.md` writes: beside the search folder, never inside."""
+    base = out if out.name not in ("", ".", "..") else out.resolve()
+    return base.with_name(f"{base.name}-worst")
+
+
 def _command(out: Path, params: Mapping[str, float], names) -> str:
     sets = " ".join(f"--set {n}={params[n]!r}" for n in names)
-    return f"iblf simulate {out / 'config.toml'} --out {out / 'worst'} {sets}"
+    return f"iblf simulate {out / 'config.toml'} --out {worst_folder(out)} {sets}"
 
 
 def worst_case(trials: list[Trial], ev: Evaluator, obj: ob.Objective, out: Path) -> dict:
@@ -304,26 +319,149 @@ class SearchResult:
     worst: dict
 
 
+class SearchInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a search; the message says which trials were kept and how to resume."""
+
+
+def _mem_available() -> int | None:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def check_size(cfg: Config, peers: Mapping[str, Peer] | None = None) -> None:
+    """Refuse a search whose history (budget x trials x methods rows) cannot fit in the
+    memory available, before anything is computed or written."""
+    s = cfg.search
+    n_methods = len(s.methods) + len(peers or {})
+    rows = s.budget * s.trials * n_methods
+    need, have = rows * ROW_BYTES, _mem_available()
+    if have is not None and need > 0.8 * have:
+        fits = max(int(0.8 * have) // (ROW_BYTES * s.trials * n_methods), 0)
+        raise ValueError(
+            f"search.budget = {s.budget}: its history of budget x trials x methods = "
+            f"{s.budget} x {s.trials} x {n_methods} = {rows:.3g} rows needs about "
+            f"{need / 2**30:.1f} GiB of host memory, {have / 2**30:.1f} GiB available; "
+            f"allowed here: search.budget <= {fits} with {s.trials} trials of {n_methods} methods"
+        )
+
+
+def _warn_execution(cfg: Config) -> None:
+    if cfg.execution != Execution():
+        print("iblf search: warning: [execution] is ignored: a search runs in this process "
+              "(its batches are vmapped on this process's devices); only sweeps and "
+              "sensitivity studies use a scheduler", file=sys.stderr)  # fmt: skip
+
+
+def _first_difference(old: str, new: str) -> str:
+    a = [line for line in old.splitlines() if line.strip()]
+    b = [line for line in new.splitlines() if line.strip()]
+    for x, y in zip(a, b, strict=False):
+        if x != y:
+            return f"{x!r} there, {y!r} now"
+    return "one has more lines than the other"
+
+
+@contextlib.contextmanager
+def _owned(out: Path, text: str, overwrite: bool, resume: bool) -> Iterator[Path]:
+    """The search folder, locked for this process, with this config's `config.toml`."""
+    if not resume:
+        with owned_output(out, OUTPUTS, overwrite, "iblf search", "run a search",
+                          "use --resume to complete the search in it, or ") as out:  # fmt: skip
+            write_text_atomic(out / "config.toml", text)
+            yield out
+        return
+    store = Store(out)
+    if not store.exists() and not (out / ".lock").exists():
+        raise ValueError(f"--resume: {out} holds no search (no config.toml); run without it")
+    with store.lock("run a search"):
+        if not store.exists():
+            raise ValueError(f"--resume: {out} holds no search (no config.toml); run without it")
+        old = store.read_config_text()
+        if old != text:
+            raise ValueError(
+                f"--resume: the config differs from the one in {store.config_path}: "
+                f"{_first_difference(old, text)}; resume with the same config, or use "
+                "--overwrite to start again"
+            )
+        yield out
+
+
+def kept_trials(out: Path, planned: list[Planned], fp: str, quiet: bool) -> dict[Planned, Trial]:
+    """The finished trials on disk that this config would compute again; the others are
+    named (unless `quiet`) and run again."""
+    kept = {}
+    for p in planned:
+        if not tf.path_of(out, p).exists():
+            continue
+        got = tf.read_trial(out, p, fp)
+        if isinstance(got, Trial):
+            kept[p] = got
+        elif not quiet:
+            print(f"{tf.path_of(out, p)}: {got}; running it again", file=sys.stderr)
+    return kept
+
+
 def search(
     cfg: Config,
     out: str | Path | None = None,
     *,
     overwrite: bool = False,
+    resume: bool = False,
     quiet: bool = False,
     peers: Mapping[str, Peer] | None = None,
 ) -> SearchResult:
     """`iblf search`: run `[search]` over the `[sweep.vary]` box; write to `out`.
 
     `out` defaults to `results/NAME/search`; a non-empty folder is refused unless
-    `overwrite`. `peers` adds other optimisers (name -> `Peer`) on the same evaluator,
-    budget and objective: they appear in the same table (`benchmarks/search_peer.py`).
+    `overwrite` (which deletes only what a search writes) or `resume` (which keeps the
+    finished trials that this config would compute again and runs the others; the
+    result equals that of an uninterrupted search). `peers` adds other optimisers
+    (name -> `Peer`) on the same evaluator, budget and objective: they appear in the
+    same table (`benchmarks/search_peer.py`). Ctrl-C raises `SearchInterrupted`, saying
+    what was kept.
     """
+    if resume and overwrite:
+        raise ValueError("--resume and --overwrite exclude each other")
     ev = evaluator(cfg)  # validates before anything is written
     out = Path(out) if out is not None else Path("results") / cfg.name / "search"
-    prepare_output(out, (*OUTPUTS, "worst/*"), overwrite, "iblf search")
-    write_text_atomic(out / "config.toml", to_toml(cfg))
+    check_size(cfg, peers)
+    _warn_execution(cfg)
+    # Every refusal above this line leaves nothing behind: nothing has been written yet.
+    text = to_toml(cfg)
+    fp = fingerprint(text)
+    planned = plan(cfg, peers)
+    with _owned(out, text, overwrite, resume):
+        kept = kept_trials(out, planned, fp, quiet) if resume else {}
+        ended = set(kept)
+
+        def done(p: Planned, trial: Trial) -> None:
+            tf.write_trial(out, p, trial, fp)
+            ended.add(p)
+            hook_pause("trial_pause")  # tests: meet the search between two trials
+
+        try:
+            trials = run_methods(cfg, ev, peers, quiet, kept, done)
+            result = _write_results(cfg, ev, trials, out)
+        except KeyboardInterrupt:
+            raise SearchInterrupted(
+                f"{len(ended)} of {len(planned)} trials kept in {out}; "
+                f"iblf search CONFIG --out {out} --resume completes it"
+            ) from None
+    if not quiet:
+        print(result.markdown)
+        print(f"worst case: {result.worst['command']}")
+    return result
+
+
+def _write_results(cfg: Config, ev: Evaluator, trials: list[Trial], out: Path) -> SearchResult:
+    """The history, the tables, the worst case and the figure of a search's trials."""
     obj, s = ev.obj, cfg.search
-    trials = run_methods(cfg, ev, peers, quiet)
     hist = history(trials, obj)
     tab = table(trials, obj, s.target, s.budget)
     md = table_markdown(tab, cfg, s.target)
@@ -334,7 +472,4 @@ def search(
     write_text_atomic(out / "worst.json", json.dumps(worst, indent=2))
     write_text_atomic(out / "worst.md", _worst_md(worst))
     figure(hist, obj, out / "best_so_far.png", s.target if s.threshold is not None else None)
-    if not quiet:
-        print(md)
-        print(f"worst case: {worst['command']}")
     return SearchResult(out, tab, md, worst)

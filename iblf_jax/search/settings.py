@@ -89,7 +89,7 @@ def parse_search(table: Mapping, metric_names: Sequence[str]) -> Search:
     fields = tuple(Search.__dataclass_fields__)
     unknown = [k for k in table if k not in fields]
     if unknown:
-        raise ValueError(f"unknown key search.{unknown[0]!r}; allowed: {', '.join(fields)}")
+        raise ValueError(f"unknown key search.{unknown[0]}; allowed: {', '.join(fields)}")
     d = Search()
     methods = table.get("methods", list(d.methods))
     if not isinstance(methods, list | tuple) or not methods:
@@ -123,6 +123,9 @@ def parse_search(table: Mapping, metric_names: Sequence[str]) -> Search:
     if objective != "tracking" and "z1_bound" in table:
         raise _fail("z1_bound", s.z1_bound, "only used by objective = 'tracking'")
     if objective == "metric":
+        if "metric" not in table:
+            raise ValueError("search.objective = 'metric' needs search.metric, one of "
+                             + ", ".join(metric_names))  # fmt: skip
         if s.metric not in metric_names:
             raise _fail("metric", s.metric, f"allowed metric columns are {', '.join(metric_names)}")
     else:
@@ -131,6 +134,17 @@ def parse_search(table: Mapping, metric_names: Sequence[str]) -> Search:
                 raise _fail(key, table[key], "only used by objective = 'metric'")
     if s.sobol_starts < s.starts:
         raise _fail("sobol_starts", s.sobol_starts, f"must be >= search.starts = {s.starts}")
+    if s.stop_at_threshold and s.threshold is None and objective == "metric":
+        raise _fail("stop_at_threshold", True, "a metric objective has no default "
+                    "threshold, so no trial could stop: set search.threshold or leave it "
+                    "false")  # fmt: skip
+    first_step = s.sobol_starts + s.starts  # the Sobol batch, then the gradients at the starts
+    if "gradient" in s.methods and s.budget <= first_step:
+        raise _fail("budget", s.budget, f"the gradient method spends its first {first_step} "
+                    f"simulations on its Sobol batch (search.sobol_starts = {s.sobol_starts}) "
+                    f"and the gradients at its starts (search.starts = {s.starts}), so it would "
+                    f"evaluate no gradient step: use a budget > {first_step}, or smaller "
+                    "sobol_starts and starts")  # fmt: skip
     return s
 
 
