@@ -1,9 +1,10 @@
 """What a part proves, field by field; a config edited mid-sweep; a killed invocation.
 
 One small in-process sweep (12 samples, 3 parts of 4) is the ground truth. Each part's
-proof is forged one field at a time (the data kept, the parquet metadata rewritten with
-pyarrow), so that exactly one check of `Store.verify_part` stands between the forged part
-and a folder that mixes rows: every check has a case that only it catches.
+proof is forged one field at a time (the parquet metadata rewritten with pyarrow, the
+data checksum recomputed for the rows written unless the checksum is the field), so
+that exactly one check of `Store.verify_part` stands between the forged part and a
+folder that mixes rows: every check has a case that only it catches.
 """
 
 from __future__ import annotations
@@ -13,13 +14,14 @@ import shutil
 from datetime import datetime
 from pathlib import Path
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
 from iblf_jax.config import parse_config, to_toml
 from iblf_jax.sweep.chunks import ChunkTask, execute
 from iblf_jax.sweep.runner import run_sweep
-from iblf_jax.sweep.store import META_KEY, Store, fingerprint
+from iblf_jax.sweep.store import META_KEY, Store, data_checksum, fingerprint
 
 SIM = {"t_final": 0.5, "dt": 2e-3, "settle_time": 0.25, "dtype": "float64", "audit": 0}
 VARY = {"k1": {"low": 0.2, "high": 2.0}, "x1_0": {"low": -0.4, "high": 0.4}}
@@ -43,10 +45,11 @@ def proof_of(path: Path) -> dict:
 
 
 def forge(src: Path, dst: Path, table=None, **changes) -> None:
-    """Write `table` (default: `src`'s rows) with `src`'s proof, `changes` applied."""
+    """Write `table` (default: `src`'s rows) with `src`'s proof, `changes` applied; the
+    proof stays consistent with itself and with the rows written in every other field."""
     table = pq.read_table(src) if table is None else table
-    proof = {**proof_of(src), **changes}
-    proof["rows"] = proof["stop"] - proof["start"]  # a consistent proof, only one field off
+    proof = {**proof_of(src), "checksum": data_checksum(table), **changes}
+    proof["rows"] = proof["stop"] - proof["start"]
     meta = {**(pq.read_schema(src).metadata or {}), META_KEY: json.dumps(proof).encode()}
     pq.write_table(table.replace_schema_metadata(meta), dst)
 
@@ -64,12 +67,21 @@ def forged_parts(folder: Path) -> dict:
         "rows": lambda p: forge(one, p, rows.slice(0, 3)),  # a row lost, proof kept
         # another part's rows under this part's proof: ids 8..11 instead of 4..7
         "sample_id": lambda p: forge(one, p, pq.read_table(two)),
+        # a value changed after the write, the proof (and its checksum) kept
+        "checksum": lambda p: forge(one, p, edited(rows), checksum=proof_of(one)["checksum"]),
     }
+
+
+def edited(table):
+    frame = table.to_pandas()
+    frame.loc[2, "margin_rel_min"] += 0.25
+    return pa.Table.from_pandas(frame, preserve_index=False)
 
 
 WORDS = {"index": "claims part 2", "start": "claims part 1, samples 3..7",
          "stop": "claims part 1, samples 4..8", "fingerprint": "different config",
-         "rows": "3 rows, expected 4", "sample_id": "sample_ids are not 4..7"}  # fmt: skip
+         "rows": "3 rows, expected 4", "sample_id": "sample_ids are not 4..7",
+         "checksum": "checksum in its proof does not match"}  # fmt: skip
 
 
 @pytest.mark.parametrize("field", list(WORDS))
