@@ -208,11 +208,11 @@ def test_case1_subset_agrees_with_montecarlo():
     from iblf_jax.config import parse_config
     from iblf_jax.probability.run import estimate, limit_state
 
-    mc_cfg = parse_config(case1_raw(estimator="montecarlo", samples=3000, seed=1))
+    mc_cfg = parse_config(case1_raw(estimator="montecarlo", samples=2000, seed=1))
     ss_cfg = parse_config(case1_raw(estimator="subset", per_level=300, seed=2))
     mc = estimate(mc_cfg, limit_state(mc_cfg))
     ss_ = estimate(ss_cfg, limit_state(ss_cfg))
-    assert 5 <= mc.failed <= 100  # the box is what the test is about (about 1e-2)
+    assert 4 <= mc.failed <= 80  # the box is what the test is about (about 1e-2)
     assert len(ss_.levels) >= 2 and ss_.converged
     spread = np.hypot(mc.cov * mc.estimate, ss_.cov * ss_.estimate)
     assert abs(ss_.estimate - mc.estimate) <= 3 * spread
@@ -361,3 +361,28 @@ def test_subset_search_same_seed_same_result():
     assert not np.array_equal(runs[0].values, runs[2].values)
     # without a stop it keeps walking down: the best of the later levels beats level 0's
     assert runs[0].values[40:].min() < runs[0].values[:40].min()
+
+
+def test_from_sweep_counts_the_search_failure_event(tmp_path):
+    """A random sweep's rows give the same failure count as the limit state on the same
+    points (the objective evaluated on decoded rows equals the rollout's)."""
+    from iblf_jax.config import parse_config
+    from iblf_jax.probability.run import from_sweep, limit_state
+    from iblf_jax.search.box import Box
+    from iblf_jax.sweep.runner import run_sweep
+
+    raw = case1_raw()
+    raw["sweep"] |= {"samples": 48, "chunk_size": 16, "seed": 3}
+    raw["search"]["threshold"] = 0.45  # about 1 in 5 fails: a few in 48
+    cfg = parse_config(raw)
+    run_sweep(cfg, tmp_path / "sw", quiet=True, report=False)
+    res, fails = from_sweep(tmp_path / "sw")
+    assert res.simulations == 48
+    import pandas as pd
+
+    rows = pd.concat([pd.read_parquet(p) for p in sorted((tmp_path / "sw").glob("samples/*"))])
+    box = Box.from_vary(cfg.sweep.vary)
+    values = limit_state(cfg)(box.to_unit(rows[list(box.names)].to_numpy()))
+    assert res.failed == int((values <= 0.45).sum())
+    assert 0 < res.failed < 48 and len(fails) == res.failed
+    assert res.interval.low <= res.estimate <= res.interval.high

@@ -37,6 +37,7 @@ from iblf_jax.config import Config, to_toml
 from iblf_jax.files import write_atomic, write_text_atomic
 from iblf_jax.probability.montecarlo import (
     MonteCarloResult,
+    cov_of,
     montecarlo,
     samples_for_cov,
 )
@@ -416,3 +417,53 @@ def summary_line(r: ProbabilityResult) -> str:
         what = (f"P = {r.estimate:.3g}, c.o.v. {r.cov:.3g}, {len(res.levels)} levels, "
                 f"{r.simulations} simulations")  # fmt: skip
     return f"probability of failure: {what}; wrote {r.out}/probability.md"
+
+
+def from_sweep(
+    sweep_dir: str | Path, level: float = 0.95, method: str = "clopper-pearson"
+) -> tuple[MonteCarloResult, pd.DataFrame]:
+    """Plain Monte Carlo from a sweep folder of `method = "random"`: the failure event of
+    its config (the `[search]` objective at or below its threshold, as `limit_state`)
+    on every row, so a brute-force estimate gets the sweep's parts, `--resume` and Dask.
+
+    Returns the estimate with its interval and the failed rows. Refuses a folder whose
+    parts do not prove their contents, and a design that is not i.i.d. (a Sobol or LHS
+    sweep's fraction has no binomial interval).
+    """
+    import tomllib
+
+    from iblf_jax.config import parse_config
+    from iblf_jax.probability.intervals import interval
+    from iblf_jax.sweep.chunks import plan
+    from iblf_jax.sweep.store import fingerprint
+
+    store = Store(sweep_dir)
+    if not store.config_path.is_file():
+        raise ValueError(f"{store.out}: not a sweep folder (no config.toml)")
+    text = store.read_config_text()
+    cfg = parse_config(tomllib.loads(text))
+    if cfg.sweep is None or cfg.sweep.method != "random":
+        method_ = cfg.sweep.method if cfg.sweep else None
+        raise ValueError(f"{store.config_path}: sweep.method = {method_!r}: a binomial "
+                         "estimate needs i.i.d. samples, sweep.method = 'random'")  # fmt: skip
+    bad = [c for c in store.check_parts(list(plan(cfg)), fingerprint(text)) if c.problem]
+    if bad:
+        raise ValueError(f"{store.out}: {len(bad)} part(s) do not hold what they claim "
+                         f"({bad[0].path.name}: {bad[0].problem})")  # fmt: skip
+    obj, target, _ = failure_event(cfg)
+    failed, n, rows = 0, 0, []
+    for part in store.iter_parts():
+        cols = {k: np.full(len(part), v, dtype=np.float64) for k, v in cfg.params.items()}
+        for c in part.columns:
+            v = part[c].to_numpy()
+            cols[c] = v if v.dtype == object else v.astype(np.float64, copy=False)
+        fail = np.asarray(ob.evaluate(obj, cols)) <= target
+        failed, n = failed + int(fail.sum()), n + len(part)
+        rows.append(part[fail])
+    if n == 0:
+        raise ValueError(f"{store.out}: no result parts under {store.samples}")
+    p = failed / n
+    iv = interval(failed, n, level, method)
+    fails = pd.concat(rows, ignore_index=True)
+    empty = np.zeros((0, 0))
+    return MonteCarloResult(p, cov_of(p, n), failed, n, iv, empty, np.zeros(0)), fails
