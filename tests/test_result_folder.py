@@ -352,12 +352,19 @@ def test_reproduce_checks_its_folder_before_any_compute(tmp_path, capsys, monkey
 
 def test_size_guard_refuses_before_allocating(tmp_path, capsys, monkeypatch):
     cfg_path = write_config(tmp_path / "c.toml", config())
+    # --yes: past the run-time estimate's confirmation, to the size guard
     args = ["sweep", str(cfg_path), "--out", str(tmp_path / "o"), "--samples", "1000000000",
-            "--set", "sweep.method=lhs"]  # fmt: skip
-    t0 = time.perf_counter()
+            "--yes", "--set", "sweep.method=lhs"]  # fmt: skip
+    from iblf_jax.sweep import sampling
+
+    def never(*a, **k):  # no design row is drawn, no executor made: refused before both
+        raise AssertionError("the sweep went past its size guard")
+
+    monkeypatch.setattr(sampling, "_lhs_whole", never)
+    monkeypatch.setattr(runner, "make_executor", never)
     code, _, err = run_cli(args, capsys)
     assert code == 2 and "GiB of host memory" in err and "available" in err
-    assert time.perf_counter() - t0 < 5 and not (tmp_path / "o").exists()
+    assert not (tmp_path / "o").exists()
     # a design that never holds its rows is still bounded by what the machine has
     monkeypatch.setattr(runner, "_mem_available", lambda: 64 * 2**20)
     code, _, err = run_cli(args[:-2], capsys)
