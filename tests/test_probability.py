@@ -386,3 +386,32 @@ def test_from_sweep_counts_the_search_failure_event(tmp_path):
     assert res.failed == int((values <= 0.45).sum())
     assert 0 < res.failed < 48 and len(fails) == res.failed
     assert res.interval.low <= res.estimate <= res.interval.high
+
+
+def test_subset_search_levels_and_chains():
+    """Driven by hand: each level holds `chains / p0` samples; the next threshold is the
+    midpoint of its `chains`-th and next smallest values (recomputed here from what was
+    told); every chain state stays at or below its level's threshold."""
+    from iblf_jax.search.methods import make_method
+
+    g = linear(2.0, 3)
+    m = make_method("subset", 3, 16, chains=4, p0=0.2)
+    state, level_values, thresholds = m.init(0), [], [np.inf]
+    for _ in range(5 + 4 * 4):  # level 0: 5 asks of 4; then 4 seeds + 4 chain steps a level
+        points, needs_grad, state = m.ask(state)
+        assert not needs_grad and points.shape == (4, 3)
+        values = g(points)
+        before = state.threshold
+        state = m.tell(state, points, values, None)
+        if np.isfinite(before):  # a chain step: keep a candidate only at or below b
+            level_values.append(np.where(values <= before, values, np.nan))
+        else:
+            level_values.append(values)
+        if len(state.chains_y):
+            assert (state.chains_y <= state.threshold).all()
+        if state.threshold != thresholds[-1]:
+            thresholds.append(state.threshold)
+    assert len(thresholds) == 6 and np.all(np.diff(thresholds[1:]) < 0)
+    # level 0: the 20 i.i.d. values told; its threshold is their midpoint quantile
+    first = np.sort(np.concatenate(level_values[:5]))
+    assert thresholds[1] == pytest.approx(0.5 * (first[3] + first[4]))
