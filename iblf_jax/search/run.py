@@ -49,7 +49,7 @@ from iblf_jax.sweep.store import Store, fingerprint
 OUTPUTS = ("config.toml", "history.parquet", "table.md", "table.parquet",
            "worst.json", "worst.md", "best_so_far.png", tf.PATTERN)  # fmt: skip
 BUDGET_MARKS = (256, 1024, 4096, 16384)
-ROW_BYTES = 128  # host memory per history row at its peak (values, frame, concat copy)
+ROW_BYTES = 256  # host memory per history row at its peak (benchmarks/search_memory.py)
 
 # A peer: (evaluator, seed, budget, target, stop) -> (objective per simulation, units).
 Peer = Callable[[Evaluator, int, int, float, bool], tuple[np.ndarray, np.ndarray]]
