@@ -415,3 +415,20 @@ def test_subset_search_levels_and_chains():
     # level 0: the 20 i.i.d. values told; its threshold is their midpoint quantile
     first = np.sort(np.concatenate(level_values[:5]))
     assert thresholds[1] == pytest.approx(0.5 * (first[3] + first[4]))
+
+
+def test_failure_event_defaults_and_refusals(tmp_path):
+    """Without [search]: robustness at 0 (a crossed bound); a metric objective needs a
+    threshold, refused before anything is written."""
+    from iblf_jax.config import parse_config
+    from iblf_jax.probability import probability
+    from iblf_jax.probability.run import failure_event
+
+    raw = case1_raw()
+    del raw["search"]
+    obj, target, _ = failure_event(parse_config(raw))
+    assert (obj.kind, target) == ("robustness", 0.0)
+    raw["search"] = {"objective": "metric", "metric": "z1_tail_max", "direction": "max"}
+    with pytest.raises(ValueError, match=r"search\.threshold: missing"):
+        probability(parse_config(raw), tmp_path / "never")
+    assert not (tmp_path / "never").exists()

@@ -1,0 +1,50 @@
+"""Subset simulation on analytic limit states: mean and spread over runs against the truth.
+
+    python benchmarks/probability_analytic.py [--runs 100] [--per-level 1000] [--dim 7]
+
+`g(x) = beta - sum_k Phi^-1(x_k) / sqrt(d)` on the unit cube, `P = Phi(-beta)`, for
+beta = 2, 3, 4.5 (`P` = 2.3e-2, 1.3e-3, 3.4e-6). Per beta: the mean estimate over the
+runs relative to the truth, the c.o.v. over runs (the spread), the mean stated c.o.v.
+(Au-Beck), their ratio, and the mean simulations; plain Monte Carlo's simulations for the
+same c.o.v. beside them. No rollout: seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+from scipy import special
+
+from iblf_jax.probability.montecarlo import samples_for_cov
+from iblf_jax.probability.subset import subset_simulation
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=100)
+    ap.add_argument("--per-level", type=int, default=1000)
+    ap.add_argument("--dim", type=int, default=7)
+    args = ap.parse_args()
+    d = args.dim
+    print("| beta | P | mean / P | c.o.v. over runs | stated c.o.v. | ratio | simulations | "
+          "Monte Carlo for the same c.o.v. |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
+    for beta in (2.0, 3.0, 4.5):
+        truth = float(special.ndtr(-beta))
+
+        def g(x, beta=beta):
+            return beta - special.ndtri(x).sum(axis=1) / np.sqrt(d)
+
+        runs = [subset_simulation(g, d, n=args.per_level, seed=s) for s in range(args.runs)]
+        est = np.array([r.estimate for r in runs])
+        spread = est.std(ddof=1) / est.mean()
+        stated = float(np.mean([r.cov for r in runs]))
+        sims = float(np.mean([r.simulations for r in runs]))
+        print(f"| {beta:g} | {truth:.3g} | {est.mean() / truth:.3f} | {spread:.3f} | "
+              f"{stated:.3f} | {spread / stated:.2f} | {sims:.0f} | "
+              f"{samples_for_cov(truth, spread):.3g} |")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
