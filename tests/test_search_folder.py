@@ -245,6 +245,11 @@ def test_resume_with_another_config_is_refused_in_one_line(tmp_path, reference, 
     assert code == 2 and "config differs" in err and "seed" in err, err
     assert len(err.strip().splitlines()) == 1
     assert files() == before
+    with pytest.raises(ValueError, match="holds no search"):
+        search(parse_config(raw()), tmp_path / "empty", resume=True)
+    with pytest.raises(ValueError, match="exclude each other"):
+        search(parse_config(raw()), out, resume=True, overwrite=True)
+    assert not (tmp_path / "empty").exists() and files() == before
 
 
 def test_resume_reruns_an_edited_trial(tmp_path, reference, capsys, counted):
@@ -259,9 +264,12 @@ def test_resume_reruns_an_edited_trial(tmp_path, reference, capsys, counted):
     values[3] -= 5.0  # a worse worst case, the proof kept
     table = table.set_column(1, "objective", pa.array(values))
     pq.write_table(table.replace_schema_metadata(pq.read_schema(part).metadata), part)
+    stale = out / "trials" / ".random-0.parquet.k3j9x_ab.tmp"  # a write killed mid-way
+    stale.write_bytes(b"PAR1")
     search(parse_config(raw()), out, resume=True)
     err = capsys.readouterr().err
     assert "random-1.parquet: its objective values do not match their checksum" in err
+    assert not stale.exists()
     assert counted == [("random", 1)]
     assert_same_search(out, reference)
 

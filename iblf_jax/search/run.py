@@ -10,7 +10,8 @@ vmapped rollout (`rollout.Evaluator`). What is written to `results/NAME/search/`
   needed, the best value (median over trials, and overall), the median best-so-far at
   budgets 256, 1024, 4096, 16384 (those within the budget) and the wall time;
 - `worst.json`, `worst.md`: the worst case found, all its parameters, its metrics when
-  re-run alone, and the `iblf simulate` command that re-runs it;
+  re-run alone, and the `iblf simulate` command that re-runs it (into `DIR-worst`,
+  beside the search folder);
 - `best_so_far.png`: best-so-far against simulations, median and interquartile band;
 - `config.toml`: the resolved config with its `[search]` table (a valid `iblf simulate`
   config: simulate ignores the table);
@@ -393,17 +394,21 @@ def _owned(out: Path, text: str, overwrite: bool, resume: bool) -> Iterator[Path
 
 
 def kept_trials(out: Path, planned: list[Planned], fp: str, quiet: bool) -> dict[Planned, Trial]:
-    """The finished trials on disk that this config would compute again; the others are
-    named (unless `quiet`) and run again."""
+    """The finished trials on disk that this config would compute again; any other trial
+    file is named (unless `quiet`) and removed, to be run again. The caller owns `out`."""
+    tf.remove_temporaries(out)
     kept = {}
     for p in planned:
-        if not tf.path_of(out, p).exists():
+        path = tf.path_of(out, p)
+        if not path.exists():
             continue
         got = tf.read_trial(out, p, fp)
         if isinstance(got, Trial):
             kept[p] = got
-        elif not quiet:
-            print(f"{tf.path_of(out, p)}: {got}; running it again", file=sys.stderr)
+            continue
+        if not quiet:
+            print(f"{path}: {got}; running it again", file=sys.stderr)
+        path.unlink()
     return kept
 
 
@@ -437,20 +442,19 @@ def search(
     fp = fingerprint(text)
     planned = plan(cfg, peers)
     with _owned(out, text, overwrite, resume):
-        kept = kept_trials(out, planned, fp, quiet) if resume else {}
-        ended = set(kept)
 
         def done(p: Planned, trial: Trial) -> None:
             tf.write_trial(out, p, trial, fp)
-            ended.add(p)
             hook_pause("trial_pause")  # tests: meet the search between two trials
 
         try:
+            kept = kept_trials(out, planned, fp, quiet) if resume else {}
             trials = run_methods(cfg, ev, peers, quiet, kept, done)
             result = _write_results(cfg, ev, trials, out)
         except KeyboardInterrupt:
+            on_disk = sum(tf.path_of(out, p).is_file() for p in planned)
             raise SearchInterrupted(
-                f"{len(ended)} of {len(planned)} trials kept in {out}; "
+                f"{on_disk} of {len(planned)} trials kept in {out}; "
                 f"iblf search CONFIG --out {out} --resume completes it"
             ) from None
     if not quiet:

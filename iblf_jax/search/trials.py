@@ -121,3 +121,11 @@ def read_trial(out: Path, planned: Planned, fp: str) -> Trial | str:
     except (OSError, ValueError, KeyError, TypeError) as err:  # pyarrow's errors included
         first = str(err).splitlines()[0] if str(err) else type(err).__name__
         return f"unreadable ({first[:120]})"
+
+
+def remove_temporaries(out: Path) -> None:
+    """Remove the temporary files of trial writes killed mid-way (the caller owns `out`)."""
+    folder = Path(out) / DIR
+    if folder.is_dir():
+        for p in folder.glob(".*.tmp"):
+            p.unlink(missing_ok=True)
