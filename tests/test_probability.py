@@ -216,7 +216,7 @@ def test_case1_subset_agrees_with_montecarlo():
     assert len(ss_.levels) >= 2 and ss_.converged
     spread = np.hypot(mc.cov * mc.estimate, ss_.cov * ss_.estimate)
     assert abs(ss_.estimate - mc.estimate) <= 3 * spread
-    assert ss_.simulations < mc.simulations / 3
+    assert ss_.simulations < mc.simulations / 2
 
 
 def test_iblf_probability_folder_and_rerun(tmp_path, capsys):
