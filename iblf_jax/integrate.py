@@ -120,6 +120,16 @@ def finish(carry: Carry, p: Params, spec: Spec):
     return cols
 
 
+def run_steps(carry: Carry, p: Params, spec: Spec, start, length: int, fast: bool = False):
+    """`advance` over steps `start .. start + length - 1` (`start` may be traced): a
+    segment of `simulate`'s scan, the same arithmetic step by step."""
+    step_fn = rk4_step_factored if fast else rk4_step
+    steps = start + jnp.arange(length)
+    body = lambda c, k: (advance(c, k, p, spec, step_fn), None)  # noqa: E731
+    carry, _ = jax.lax.scan(body, carry, steps)
+    return carry
+
+
 def simulate(p: Params, spec: Spec, fast: bool = False) -> dict[str, jnp.ndarray]:
     """One closed-loop run, reduced to the metrics of docs/design.md §4 (a dict of scalars).
 

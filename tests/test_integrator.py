@@ -236,3 +236,66 @@ def test_integrator_setting(tmp_path):
     assert reference_spec(new).integrator == "etd4"
     with pytest.raises(ValueError, match="integrator"):
         ib.Spec(ib.CASE1, integrator="euler")
+
+
+# ---------------------------------------------------------------------------------------
+# e. The segmented rollout (failed lanes dropped between segments) against the plain one.
+
+
+def test_segmented_rollout_equals_unsegmented_row_for_row(monkeypatch):
+    """Case 1 (float32, as the main job), 64 lanes: 26 outside their barrier at t = 0,
+    6 with a small input bound that fail within 0.07 s, the rest ok, in 4 segments of
+    0.1 s. Uncompacted, and compacted (64 lanes, then 32), every column equals
+    `vmap(simulate)` bit for bit. With the batch shuffled, status, `fail_var` and
+    `t_fail` are equal and the metrics to float32 rounding: in another slot XLA:CPU may
+    round a sample differently by an ulp (measured: one `z1_tail_rms` of 64), as the
+    unsegmented rollout does (`test_sweep.py`, "other slots: equal to rounding")."""
+    from iblf_jax.sweep import segments
+    from iblf_jax.sweep.chunks import batch_sharding, batched_rollout
+
+    spec = ib.Spec.from_times(ib.CASE1, 0.4, 1e-3, 0.2, dtype="float32")
+    base = ib.default_params(ib.CASE1)
+    rng = np.random.default_rng(0)
+    n = 64
+    values = {k: np.full(n, v) for k, v in base.items()}
+    values["k1"] = base["k1"] * rng.uniform(0.9, 1.1, n)
+    values["x1_0"][:26] = 1.2 * base["kc1"]  # fails at t = 0
+    values["uc"][26:32] = [2.0, 3.0, 4.0] * 2  # saturates: fails at about 0.02..0.06 s
+    params = {k: np.asarray(v, spec.jnp_dtype) for k, v in values.items()}
+    sharding, size = batch_sharding(n)
+    assert size == n
+    plain = jax.device_get(batched_rollout(spec)(jax.device_put(params, sharding)))
+    status, t_fail = np.asarray(plain["status"]), np.asarray(plain["t_fail"])
+    assert (status[:32] != mt.OK).all() and (status[32:] == mt.OK).all()
+    assert (t_fail[:26] == 0).all() and ((t_fail[26:32] > 0) & (t_fail[26:32] < 0.1)).all()
+
+    def check(cols, want, label, exact=True):
+        for k in want:
+            a, b = np.asarray(cols[k]), np.asarray(want[k])
+            if exact or k in ("status", "fail_var", "t_fail"):
+                np.testing.assert_array_equal(a, b, err_msg=f"{label}: {k}")
+            else:
+                np.testing.assert_allclose(a, b, rtol=1e-6, atol=0, err_msg=f"{label}: {k}")
+
+    sizes = []  # the batch size of every segment run
+    real_segment = segments._segment
+
+    def spy(s, length, fast):
+        run = real_segment(s, length, fast)
+        return lambda carry, p, start: sizes.append(len(carry.status.code)) or run(carry, p, start)
+
+    monkeypatch.setattr(segments, "_segment", spy)
+    with monkeypatch.context() as m:
+        m.setattr(segments, "BUCKETS", (1.0,))
+        got = segments.segmented_rollout(spec, params, batch_sharding, segments=4)
+        check(got, plain, "uncompacted")
+    assert sizes == [64] * 4
+    sizes.clear()
+    got = segments.segmented_rollout(spec, params, batch_sharding, segments=4)
+    assert sizes == [64, 32, 32, 32]
+    check(got, plain, "compacted")
+    perm = rng.permutation(n)
+    shuffled = segments.segmented_rollout(
+        spec, {k: v[perm] for k, v in params.items()}, batch_sharding, segments=4
+    )
+    check(shuffled, {k: np.asarray(v)[perm] for k, v in plain.items()}, "shuffled", False)

@@ -1,0 +1,87 @@
+"""Samples per second of the main job at audited accuracy: each integrator at its own
+largest passing `dt` (README, "Step size of the main job"), side by side in one process,
+and the saving of dropping failed lanes between segments (`sweep/segments.py`) alone.
+
+Runs the first `--samples` points of `configs/case1_robustness.toml` (40 s, float32,
+factored fast path, one batch sharded over the CPU devices, as a sweep chunk runs),
+each timed after a warm-up compile, and prints the figures:
+
+    nice -n 10 python benchmarks/audited_speed.py [--samples 1024] \\
+        [--runs rk4:1e-3,etd4:1e-3] [--repeats 1]
+
+Not a test: the numbers depend on the machine and its load (print `uptime` with them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import jax
+import numpy as np
+
+from iblf_jax.config import load_config, with_samples
+from iblf_jax.sweep.chunks import batch_sharding, batched_rollout, sample_table
+from iblf_jax.sweep.segments import segmented_rollout
+
+CONFIG = "configs/case1_robustness.toml"
+
+
+def timed(fn, repeats: int) -> tuple[float, dict]:
+    out = fn()  # compile and warm up
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def _one_scan(spec, params, sharding):
+    rollout = batched_rollout(spec)
+    return lambda: jax.device_get(rollout(jax.device_put(params, sharding)))
+
+
+def _segmented(spec, params):
+    return lambda: segmented_rollout(spec, params, batch_sharding)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=1024)
+    ap.add_argument("--runs", default="rk4:1e-3,etd4:1e-3")
+    ap.add_argument("--repeats", type=int, default=1)
+    a = ap.parse_args()
+    cfg = with_samples(load_config(CONFIG), a.samples)
+    rows = sample_table(cfg)
+    sharding, size = batch_sharding(a.samples)
+    print(
+        f"{a.samples} samples of {CONFIG} (40 s, {cfg.simulation.dtype}, fast path), "
+        f"{len(jax.local_devices())} CPU devices; best of {a.repeats} after a warm-up\n"
+    )
+    print("| integrator | dt | rollout | s | samples/s | failed samples |")
+    print("|---|---|---|---|---|---|")
+    for run in a.runs.split(","):
+        integrator, dt = run.split(":")
+        sim = dataclasses.replace(cfg.simulation, dt=float(dt), integrator=integrator)
+        spec = dataclasses.replace(cfg, simulation=sim).spec()
+        pad = np.concatenate([np.arange(len(rows)), np.full(size - len(rows), len(rows) - 1)])
+        params = {n: np.asarray(rows[n].to_numpy()[pad], spec.jnp_dtype)
+                  for n in spec.param_names}  # fmt: skip
+        ways = {
+            "one scan": _one_scan(spec, params, sharding),
+            "segments, failed lanes dropped": _segmented(spec, params),
+        }
+        for label, fn in ways.items():
+            seconds, cols = timed(fn, a.repeats)
+            failed = int(np.sum(np.asarray(cols["status"])[: len(rows)] != 0))
+            print(
+                f"| {integrator} | {float(dt):g} | {label} | {seconds:.1f} | "
+                f"{len(rows) / seconds:.1f} | {failed} |",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()

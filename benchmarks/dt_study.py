@@ -1,0 +1,106 @@
+"""The main job's dt study: which step sizes pass, for each integrator (README "Step size").
+
+Runs the first `--samples` points of the main job's design (`configs/case1_robustness.toml`,
+40 s, float32 fast path, as the sweep runs them) at each `dt` and integrator, and
+compares them with an independent fine reference (the plain reference RK4 step,
+float64, `--ref-dt`) and with the audit's own selection (`simulation.audit` samples at
+`dt / 2` in float64, same integrator). A row passes when no margin and no `z1_tail_max`
+differs by more than `simulation.audit_tol` (relative to its bound, or to its value) and
+no status changes, against both. Prints a markdown table:
+
+    nice -n 10 python benchmarks/dt_study.py [--samples 256] [--ref-dt 2.5e-4] \\
+        [--runs rk4:1e-3,rk4:8e-4,rk4:5e-4,etd4:2e-3,etd4:1e-3,etd4:5e-4] [--cache DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+import jax
+import numpy as np
+import pandas as pd
+
+from iblf_jax import metrics as mt
+from iblf_jax.config import load_config, with_samples
+from iblf_jax.sweep.audit import compare, run_audit
+from iblf_jax.sweep.chunks import batch_sharding, batched_rollout, run_chunk, sample_table
+
+CONFIG = "configs/case1_robustness.toml"
+
+
+def with_step(cfg, dt: float, integrator: str, dtype: str | None = None):
+    sim = dataclasses.replace(cfg.simulation, dt=dt, integrator=integrator,
+                              dtype=dtype or cfg.simulation.dtype)  # fmt: skip
+    return dataclasses.replace(cfg, simulation=sim)
+
+
+def reference_rows(cfg, rows: pd.DataFrame, dt: float) -> pd.DataFrame:
+    """The plain reference RK4 step (not the factored one), float64, at `dt`."""
+    spec = with_step(cfg, dt, "rk4", "float64").spec()
+    sharding, size = batch_sharding(len(rows))
+    pad = np.concatenate([np.arange(len(rows)), np.full(size - len(rows), len(rows) - 1)])
+    params = {n: np.asarray(rows[n].to_numpy()[pad], np.float64) for n in spec.param_names}
+    cols = jax.device_get(batched_rollout(spec, fast=False)(jax.device_put(params, sharding)))
+    decoded = mt.decode({k: np.asarray(v)[: len(rows)] for k, v in cols.items()}, spec.plant)
+    out = rows.reset_index(drop=True).copy()
+    for key in ("status", "t_fail", "fail_var", *mt.metric_names(spec.plant, spec.controller)):
+        out[key] = decoded[key]
+    return out
+
+
+def cached(path: Path | None, make) -> pd.DataFrame:
+    if path is not None and path.exists():
+        return pd.read_parquet(path)
+    frame = make()
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        frame.to_parquet(path)
+    return frame
+
+
+def largest(metrics) -> str:
+    checked = [d for d in metrics if d.checked and d.max_rel is not None]
+    worst = max(checked, key=lambda d: d.max_rel)
+    return f"{worst.max_rel:.2g} (`{worst.metric}`, sample {worst.sample_id})"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=256)
+    ap.add_argument("--ref-dt", type=float, default=2.5e-4)
+    ap.add_argument("--runs", default="rk4:1e-3,rk4:8e-4,rk4:5e-4,etd4:2e-3,etd4:1e-3,etd4:5e-4")
+    ap.add_argument("--cache", type=Path, default=None, help="keep each run's rows here")
+    a = ap.parse_args()
+    cfg = with_samples(load_config(CONFIG), a.samples)
+    rows = sample_table(cfg)
+    tol = cfg.simulation.audit_tol
+    key = lambda name: None if a.cache is None else a.cache / f"{name}.parquet"  # noqa: E731
+    ref = cached(key(f"ref_{a.ref_dt:g}"), lambda: reference_rows(cfg, rows, a.ref_dt))
+    print(
+        f"{a.samples} samples of {CONFIG}, 40 s, {cfg.simulation.dtype} fast path; fine "
+        f"reference: plain RK4 step, float64, dt = {a.ref_dt:g}; tolerance {tol:g}\n"
+    )
+    print(
+        "| integrator | dt | largest difference against the fine reference | samples "
+        "flagged | status changed (ok <-> failed) | the 32-sample audit | passes |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for run in a.runs.split(","):
+        integrator, dt = run.split(":")
+        c = with_step(cfg, float(dt), integrator)
+        got = cached(key(f"{integrator}_{float(dt):g}"),
+                     lambda c=c: run_chunk(c.spec(), rows, len(rows)))  # fmt: skip
+        fine = compare(got, ref, c, tol)
+        audit = run_audit(c, got)
+        passes = not fine["flagged_ids"] and not audit.flagged
+        verdict = "**flagged**" if audit.flagged else "passes"
+        changed = f"{100 * fine['status_changed']:.1f} % ({100 * fine['outcome_changed']:.1f} %)"
+        print(f"| {integrator} | {float(dt):g} | {largest(fine['metrics'])} | "
+              f"{len(fine['flagged_ids'])} | {changed} | {verdict}: {largest(audit.metrics)} | "
+              f"{'**yes**' if passes else 'no'} |", flush=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,116 @@
+"""A batch's horizon in segments, with the lanes that have failed dropped in between.
+
+A sample that fails is frozen from its failing step on (`integrate.advance` keeps its
+state, status and running metrics), so its carry at the end of the segment in which it
+failed is its carry at `t_final`. Between segments the host keeps those carries and
+compacts the surviving lanes into a smaller batch: a batch that mostly failed early
+costs what its survivors cost. Each segment runs the same steps with the same arithmetic
+as the one `lax.scan` of `integrate.simulate`, and the compacted sizes stay multiples of
+`LANES` per device, so every row is bit for bit the unsegmented one and does not depend
+on its slot or on its neighbours (`tests/test_integrator.py` holds them together).
+
+Sizes are bucketed (the full batch, then 3/4, 1/2, 1/4, ... of it, rounded up to whole
+lane blocks), so a sweep compiles a segment for a few sizes only.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+
+import jax
+import numpy as np
+
+from iblf_jax import integrate
+from iblf_jax import metrics as mt
+from iblf_jax.params import Spec
+
+SEGMENTS = 16  # segments per horizon: a failed lane costs at most 1/16 of it after failing
+BUCKETS = (1.0, 0.75, 0.5, 0.375, 0.25, 0.125, 0.0625)  # batch sizes, fractions of the full
+
+
+def segment_plan(n_steps: int, segments: int = SEGMENTS) -> list[tuple[int, int]]:
+    """`(start, length)` of each segment: equal lengths, the remainder last."""
+    length = math.ceil(n_steps / segments)
+    return [(s, min(length, n_steps - s)) for s in range(0, n_steps, length)]
+
+
+def bucket(alive: int, full: int, block: int) -> int:
+    """The smallest bucketed size (whole `block`s) that holds `alive` lanes."""
+    sizes = sorted({max(block, -(-round(f * full) // block) * block) for f in BUCKETS})
+    return next(s for s in sizes if s >= alive) if alive <= full else full
+
+
+@functools.lru_cache(maxsize=16)
+def _initial(spec: Spec):
+    return jax.jit(jax.vmap(lambda p: integrate.initial_carry(p, spec)))
+
+
+@functools.lru_cache(maxsize=64)
+def _segment(spec: Spec, length: int, fast: bool):
+    def run(carry, p, start):
+        return integrate.run_steps(carry, p, spec, start, length, fast)
+
+    return jax.jit(jax.vmap(run, in_axes=(0, 0, None)))
+
+
+@functools.lru_cache(maxsize=16)
+def _finish(spec: Spec):
+    return jax.jit(jax.vmap(lambda c, p: integrate.finish(c, p, spec)))
+
+
+def _take(tree, idx: np.ndarray):
+    return jax.tree.map(lambda a: a[idx], tree)
+
+
+def segmented_rollout(
+    spec: Spec,
+    params: dict[str, np.ndarray],
+    shard: Callable[[int], tuple[object, int]],
+    fast: bool = True,
+    segments: int = SEGMENTS,
+) -> dict[str, np.ndarray]:
+    """The metric columns of `jax.vmap(simulate)` over `params` (host arrays, one row
+    per lane, a whole number of lane blocks), with failed lanes dropped between segments.
+
+    `shard(size)` returns `(sharding, padded size)` for a batch (`chunks.batch_sharding`);
+    `padded size - size` is the block granularity it rounds to.
+    """
+    full = len(next(iter(params.values())))
+    if shard(full)[1] != full:
+        raise ValueError(f"segmented_rollout: a batch of {full} is not whole lane blocks")
+    block = shard(1)[1]
+
+    def put(tree, size):
+        return jax.device_put(tree, shard(size)[0])
+
+    carry = jax.device_get(_initial(spec)(put(params, full)))  # host copies from here on
+    final = carry  # every lane's last carry; a lane's entry is final once it has failed
+    lanes = np.arange(full)  # the original lane of each slot of the running batch
+    for start, length in segment_plan(spec.n_steps, segments):
+        alive = np.flatnonzero(np.asarray(carry.status.code) == mt.OK)
+        if not len(alive):
+            break
+        size = bucket(len(alive), full, block)
+        if size < len(lanes):  # compact: survivors first, padded with the first survivor
+            slots = np.concatenate([alive, np.full(size - len(alive), alive[0])])
+            lanes, carry = lanes[slots], _take(carry, slots)
+        run = _segment(spec, length, fast)
+        carry = jax.device_get(run(put(carry, size), put(_take(params, lanes), size),
+                                   np.int64(start)))  # fmt: skip
+        final = _store(final, lanes, carry)
+    return jax.device_get(_finish(spec)(put(final, full), put(params, full)))
+
+
+def _store(final, lanes: np.ndarray, carry):
+    """`final` with each running lane's carry written back to its original lane (the
+    padding repeats a lane: its first slot is the one kept)."""
+    _, first = np.unique(lanes, return_index=True)
+
+    def write(target, values):
+        out = np.array(target, copy=True)
+        out[lanes[first]] = values[first]
+        return out
+
+    return jax.tree.map(write, final, carry)
