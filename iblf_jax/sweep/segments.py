@@ -9,8 +9,8 @@ as the one `lax.scan` of `integrate.simulate`, and the compacted sizes stay mult
 `LANES` per device, so every row is bit for bit the unsegmented one and does not depend
 on its slot or on its neighbours (`tests/test_integrator.py` holds them together).
 
-Sizes are bucketed (the full batch, then 3/4, 1/2, 1/4, ... of it, rounded up to whole
-lane blocks), so a sweep compiles a segment for a few sizes only.
+Sizes are bucketed (the full batch, then 7/8, 3/4, ... of it, rounded up to whole lane
+blocks), so a sweep compiles a segment for a few sizes only.
 """
 
 from __future__ import annotations
@@ -27,7 +27,9 @@ from iblf_jax import metrics as mt
 from iblf_jax.params import Spec
 
 SEGMENTS = 16  # segments per horizon: a failed lane costs at most 1/16 of it after failing
-BUCKETS = (1.0, 0.75, 0.5, 0.375, 0.25, 0.125, 0.0625)  # batch sizes, fractions of the full
+# Batch sizes, fractions of the full one: eighths (the main job's chunks lose 15-25 % of
+# their lanes early, so 7/8 is the first size that pays), then sixteenths.
+BUCKETS = (1.0, 0.875, 0.75, 0.625, 0.5, 0.375, 0.25, 0.125, 0.0625)
 
 
 def segment_plan(n_steps: int, segments: int = SEGMENTS) -> list[tuple[int, int]]:
