@@ -52,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--out", help="folder for table.md and table.parquet")
     ap.add_argument("--analytic", type=float, help="beta of the analytic linear check")
+    ap.add_argument("--only", choices=("iblf", "openturns"), help="run one estimator only")
     args = ap.parse_args(argv)
 
     from iblf_jax.config import load_config
@@ -86,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in range(args.runs):
         seed = s.seed + r
         for name in ("iblf subset", "openturns SubsetSampling"):
+            if args.only and not name.startswith(args.only):
+                continue
             before, t0 = lim.simulations, time.perf_counter()
             if name == "iblf subset":
                 res = subset_simulation(lim, dim, threshold=target, n=s.per_level, p0=s.p0,
