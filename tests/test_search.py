@@ -91,7 +91,8 @@ def test_constraint_margin_is_the_smallest_relative_margin_over_each_bound():
     assert ob.constraint_margin(_cols(margin_alpha2d=0.5), 2) == pytest.approx(0.05)  # / uc
     tracking = ob.Objective("tracking", t_final=T, z1_bound=0.015)
     assert ob.evaluate(tracking, _cols(z1_tail_max=0.012)) == pytest.approx(0.2)
-    assert ob.evaluate(tracking, _cols(z1_tail_max=0.02)) == pytest.approx(-1 / 3)
+    # a violation r = (0.015 - 0.02) / 0.015 = -1/3 is squeezed into (-1, 0): r / (1 - r)
+    assert ob.evaluate(tracking, _cols(z1_tail_max=0.02)) == pytest.approx(-0.25)
 
 
 def test_failed_samples_are_ordered_by_t_fail():
