@@ -307,7 +307,7 @@ class Subset:
 
     dim: int
     chains: int = 4
-    p0: float = 0.1
+    p0: float = 0.2  # on the rare Case 1 box: 5 of 5 trials falsified, against 4 of 5 at 0.1
     proposal_std: float = 1.0
 
     @property
