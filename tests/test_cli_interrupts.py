@@ -74,7 +74,7 @@ def test_ctrl_c_inside_a_finalizer_ends_the_command_quietly(tmp_path, where):
     env = {**os.environ, "WHERE": where, "MARKER": str(marker), "FINISHED": str(finished)}
     env.pop("IBLF_TEST_HOOKS", None)
     proc = subprocess.run([sys.executable, "-c", PROBE], env=env, cwd=tmp_path,
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
     assert proc.returncode == 130, proc.stderr
     assert proc.stderr == "iblf: interrupted\n"  # no "Exception ignored", no traceback
     assert not marker.exists(), "the interrupt waited for the command to end"

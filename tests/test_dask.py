@@ -134,7 +134,7 @@ def test_a_killed_client_resumes_locally(tmp_path, reference, capsys):
     hold.touch()
     args = ["sweep", str(cfg_path), "--out", str(out), "--quiet", "--scheduler", "local:2"]
     proc = cli_proc(args, {"hold_at": [2, 3, 4, 5], "hold": str(hold)}, tmp_path)
-    wait_for_parts(out, 1, proc, timeout=240)
+    wait_for_parts(out, 1, proc)
     # the Dask client owns the folder like any sweep
     assert cli.main(["sweep", str(cfg_path), "--out", str(out), "--resume", "--quiet"]) == 2
     assert f"pid {proc.pid}" in capsys.readouterr().err

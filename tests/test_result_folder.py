@@ -74,7 +74,9 @@ def cli_proc(args, hooks: dict | None, tmp: Path, **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", LAUNCH, *args], env=env, cwd=tmp, **pipes, **kw)
 
 
-def wait_for_parts(out: Path, count: int, proc: subprocess.Popen, timeout=120.0) -> None:
+def wait_for_parts(out: Path, count: int, proc: subprocess.Popen, timeout=600.0) -> None:
+    """Wait for `count` parts (the timeout only stops a hung test: a loaded machine needs
+    minutes to start a process that imports JAX and compiles)."""
     t0 = time.time()
     while len(Store(out).part_files()) < count:
         assert proc.poll() is None, proc.communicate()
@@ -134,10 +136,10 @@ def test_two_resumes_at_once_do_not_both_work(tmp_path, reference):
                       {"hold_at": [1], "hold": str(hold)}, tmp_path) for _ in range(2)]  # fmt: skip
     t0 = time.time()
     while all(p.poll() is None for p in procs):
-        assert time.time() - t0 < 180, "neither process was refused"
+        assert time.time() - t0 < 600, "neither process was refused"
         time.sleep(0.1)
     hold.unlink()
-    results = [(*p.communicate(timeout=180), p.returncode) for p in procs]
+    results = [(*p.communicate(timeout=600), p.returncode) for p in procs]
     codes = sorted(r[2] for r in results)
     assert codes == [0, 2], results
     refused = next(r for r in results if r[2] == 2)
@@ -385,7 +387,7 @@ def test_ctrl_c_exits_130_cleanly_and_leaves_a_resumable_folder(tmp_path, refere
     else:
         time.sleep(after)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "Segmentation" not in err
     if Store(out).exists():

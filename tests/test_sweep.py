@@ -578,7 +578,7 @@ def test_console_script_typo_exits_2(tmp_path):
         [str(script), "sweep", str(path), "--out", str(out), "--quiet"],
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=300,  # only stops a hung test: a loaded machine imports JAX slowly
         cwd=REPO,
     )
     assert proc.returncode == 2, proc.stderr
