@@ -133,9 +133,9 @@ def _params_np(batch: int, dtype: str, seed: int | None) -> dict:
 
 
 def _jax_setup_like_the_project() -> None:
-    """For the diffrax peer: the process setup importing `iblf_jax` would do (one CPU
-    device per core unless XLA_FLAGS says otherwise, float64 enabled), without importing
-    the project into the peer's process."""
+    """For the diffrax peer: the process setup of `iblf_jax.setup()` (one CPU device per
+    core unless XLA_FLAGS says otherwise, float64 enabled), without importing the project
+    into the peer's process."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
@@ -233,7 +233,9 @@ def _run_iblf(fast: bool, dtype: str, batch: int, steps: int, min_time: float, s
     import jax
     import numpy as np
 
-    import iblf_jax  # sets the CPU device count (before any backend starts), float64
+    import iblf_jax
+
+    iblf_jax.setup()  # the CPU device count (before any backend starts), float64
     from iblf_jax.sweep.runner import batch_sharding, batched_rollout
 
     names = iblf_jax.param_names(iblf_jax.CASE1)

@@ -66,7 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--peers", default=",".join(PEERS), help="comma-separated subset of peers")
     args = ap.parse_args(argv)
 
-    import iblf_jax  # noqa: F401  (x64, devices)
+    import iblf_jax
+
+    iblf_jax.setup()  # x64, one CPU device per core (the script owns its process)
     from iblf_jax.config import load_config
     from iblf_jax.search.run import search
 

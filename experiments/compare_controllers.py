@@ -225,6 +225,9 @@ def maps_figure(maps: dict, path: Path) -> None:
 
 
 def main(argv=None) -> int:
+    import iblf_jax
+
+    iblf_jax.setup()  # x64, one CPU device per core (the script owns its process)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=512, help="Sobol samples per plant")
     ap.add_argument("--grid", type=int, default=21, help="initial-state grid points a side")

@@ -57,6 +57,9 @@ ORDER3 = Plant(
 
 
 if __name__ == "__main__":
+    import iblf_jax
+
+    iblf_jax.setup()  # x64, one CPU device per core (the script owns its process)
     from iblf_jax.config import parse_config
     from iblf_jax.plants import register
     from iblf_jax.run import simulate_config

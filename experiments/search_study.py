@@ -132,6 +132,9 @@ def figure(studies, path: Path) -> None:
 
 
 def main(argv=None) -> None:
+    import iblf_jax
+
+    iblf_jax.setup()  # x64, one CPU device per core (the script owns its process)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ref", type=Path, required=True)
     ap.add_argument("--margin", nargs="+", required=True)

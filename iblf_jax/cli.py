@@ -243,12 +243,32 @@ def _unraisable(hook) -> None:
     sys.__unraisablehook__(hook)
 
 
-def main(argv: list[str] | None = None) -> int:
-    import iblf_jax
+def _early_interrupt(signum, frame) -> None:
+    """Ctrl-C while the command starts (importing JAX takes seconds): end at once, one line."""
+    os.write(2, b"iblf: interrupted\n")
+    os._exit(130)
 
-    if signal.getsignal(signal.SIGINT) is iblf_jax._early_interrupt:
+
+def _setup_process(console: bool) -> None:
+    """The command's process: its interrupt handling (the console script only: `argv`
+    not given), then `iblf_jax.setup()` (CPU devices, float64)."""
+    from iblf_jax.process import setup
+
+    handled = console and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    if handled:  # not when a parent ignores SIGINT
+        try:
+            signal.signal(signal.SIGINT, _early_interrupt)
+        except ValueError:  # not the main thread
+            handled = False
+    setup()
+    if handled:
         signal.signal(signal.SIGINT, _interrupt)  # Ctrl-C as usual from here
         sys.unraisablehook = _unraisable
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The `iblf` command. It owns its process: it sets it up first (`_setup_process`)."""
+    _setup_process(console=argv is None)
     try:
         args = _parser().parse_args(argv)
         try:

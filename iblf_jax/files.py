@@ -6,21 +6,22 @@ import contextlib
 import fnmatch
 import json
 import os
-import tempfile
+import secrets
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
 
-def _umask() -> int:
-    old = os.umask(0o022)
-    os.umask(old)
-    return old
-
-
-# Read once: `mkstemp` creates 0600 files, which a write then widens to what the umask allows.
-FILE_MODE = 0o666 & ~_umask()
+def _temporary(path: Path) -> tuple[int, Path]:
+    """A new temporary file beside `path`, created with mode 0666 so that the kernel
+    applies the process's umask, as `open` would (the umask is never read or changed)."""
+    while True:
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
+        try:
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), tmp
+        except FileExistsError:
+            continue
 
 
 LOCK = ".lock"  # the owner lock (`iblf_jax.sweep.store.Store.lock`): never ours to delete
@@ -60,12 +61,11 @@ def write_atomic(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = _temporary(path)
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
-            os.fchmod(f.fileno(), FILE_MODE)
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:

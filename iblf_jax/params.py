@@ -131,6 +131,10 @@ class Spec:
 
     @property
     def jnp_dtype(self):
+        """The rollout's dtype; float64 is refused while JAX's 64-bit mode is off."""
+        from iblf_jax.process import require_x64
+
+        require_x64(self.dtype)
         return jnp.dtype(self.dtype)
 
     @property

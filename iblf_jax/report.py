@@ -4,20 +4,24 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import pandas as pd
 
 from iblf_jax.config import Config
 from iblf_jax.files import write_atomic
 
 
+def subplots(nrows: int = 1, ncols: int = 1, *, figsize=None, layout=None, **kw):
+    """`pyplot.subplots` without pyplot: a `Figure` of its own (no global backend, no
+    figure manager), so drawing never touches the process's matplotlib state."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, layout=layout)
+    return fig, fig.subplots(nrows, ncols, **kw)
+
+
 def save(fig, path: Path) -> Path:
-    """Save a figure atomically as PNG and close it."""
+    """Save a figure atomically as PNG (a `Figure` needs no closing: nothing holds it)."""
     write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110, bbox_inches="tight"))
-    plt.close(fig)
     return path
 
 
@@ -27,7 +31,7 @@ def _title(cfg: Config, what: str) -> str:
 
 def tracking_error_figure(traj: pd.DataFrame, cfg: Config):
     """z_1 = x_1 - y_d against t (paper Figs. 1, 6, 8, 12)."""
-    fig, ax = plt.subplots(figsize=(7, 3.2), layout="constrained")
+    fig, ax = subplots(figsize=(7, 3.2), layout="constrained")
     ax.plot(traj["t"], traj["z1"], lw=1.2)
     ax.axhline(0.0, color="0.6", lw=0.6)
     ax.axvline(cfg.simulation.settle_time, color="0.6", ls=":", lw=0.8, label="settle_time")
@@ -39,9 +43,7 @@ def tracking_error_figure(traj: pd.DataFrame, cfg: Config):
 def states_figure(traj: pd.DataFrame, cfg: Config):
     """x_i and u with their constraint lines (paper Figs. 2, 7, 9, 13)."""
     n = cfg.plant_model.order
-    fig, axes = plt.subplots(
-        n + 1, 1, figsize=(7, 2.2 * (n + 1)), sharex=True, layout="constrained"
-    )
+    fig, axes = subplots(n + 1, 1, figsize=(7, 2.2 * (n + 1)), sharex=True, layout="constrained")
     for i in range(n + 1):
         ax = axes[i]
         col, bound = (f"x{i + 1}", cfg.params[f"kc{i + 1}"]) if i < n else ("u", cfg.params["uc"])
@@ -60,7 +62,7 @@ def states_figure(traj: pd.DataFrame, cfg: Config):
 def estimates_figure(traj: pd.DataFrame, cfg: Config):
     """f_i against fhat_i (Figs. 4, 5, 11) and the NN errors f_i - fhat_i (Figs. 3, 10)."""
     learned = cfg.plant_model.learned
-    fig, axes = plt.subplots(
+    fig, axes = subplots(
         len(learned), 2, figsize=(11, 2.8 * len(learned)), squeeze=False, layout="constrained"
     )
     for row, i in enumerate(learned):
@@ -80,7 +82,7 @@ def estimates_figure(traj: pd.DataFrame, cfg: Config):
 def weights_figure(traj: pd.DataFrame, cfg: Config):
     """|theta_i| against its projection bound c_theta_i."""
     learned = cfg.plant_model.learned
-    fig, axes = plt.subplots(
+    fig, axes = subplots(
         len(learned), 1, figsize=(7, 2.4 * len(learned)), squeeze=False, layout="constrained"
     )
     for row, i in enumerate(learned):
@@ -115,7 +117,7 @@ def single_run_figures(traj: pd.DataFrame, cfg: Config, out: Path) -> list[Path]
 
 def nn_error_figure(traj: pd.DataFrame, cfg: Config):
     """The NN estimation errors f_i - fhat_i of every learned step (Figs. 3, 10)."""
-    fig, ax = plt.subplots(figsize=(7, 3.2), layout="constrained")
+    fig, ax = subplots(figsize=(7, 3.2), layout="constrained")
     for i in cfg.plant_model.learned:
         ax.plot(traj["t"], traj[f"f{i}"] - traj[f"fhat{i}"], lw=1.0, label=rf"$\tilde f_{i}$")
     ax.axvline(cfg.simulation.settle_time, color="0.6", ls=":", lw=0.8)
@@ -126,7 +128,7 @@ def nn_error_figure(traj: pd.DataFrame, cfg: Config):
 
 def estimate_figure(traj: pd.DataFrame, cfg: Config, i: int):
     """One uncertainty f_i and its NN estimate fhat_i (Figs. 4, 5, 11)."""
-    fig, ax = plt.subplots(figsize=(7, 3.2), layout="constrained")
+    fig, ax = subplots(figsize=(7, 3.2), layout="constrained")
     ax.plot(traj["t"], traj[f"f{i}"], lw=1.2, label=f"$f_{i}$")
     ax.plot(traj["t"], traj[f"fhat{i}"], lw=1.0, ls="--", label=rf"$\hat f_{i}$")
     ax.set(xlabel="t (s)", ylabel=f"f{i}", title=_title(cfg, f"f{i} and its NN estimate"))

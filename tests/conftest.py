@@ -1,19 +1,23 @@
 """Shared helpers for the numerics tests.
 
-Importing `iblf_jax` enables float64 in JAX (`jax_enable_x64`) before any test builds an
-array, so float64 is the default here; float32 runs ask for it through `Spec.dtype`.
-Horizons are short by default; anything over about 10 s is marked `slow`.
+The test process is set up as the `iblf` command sets up its own (`iblf_jax.setup()`,
+before JAX starts: one XLA CPU device per core, float64 on), as diffrax's tests enable
+x64 in their conftest; importing the package itself changes nothing
+(`tests/test_process.py`). float32 runs ask for it through `Spec.dtype`. Horizons are
+short by default; anything over about 10 s is marked `slow`.
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
-import numpy as np
-import pytest
+import iblf_jax as ib
 
-import iblf_jax as ib  # enables jax float64 on import
+ib.setup()  # before the first JAX computation of the session
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 
 class Run(NamedTuple):

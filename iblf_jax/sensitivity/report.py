@@ -41,15 +41,13 @@ def markdown(indices: pd.DataFrame, *, title: str, lines_before: list[str] = ())
 
 def figure(indices: pd.DataFrame, path: Path, *, title: str = "") -> Path:
     """Horizontal bars of `S1` and `ST` per parameter and output, with their intervals."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from iblf_jax.files import write_atomic
+    from iblf_jax.report import subplots
 
     outputs = list(dict.fromkeys(indices["output"]))
     params = list(dict.fromkeys(indices["parameter"]))
     size = (3.2 * len(outputs), 0.32 * len(params) + 1.4)
-    fig, axes = plt.subplots(1, len(outputs), figsize=size, sharey=True, squeeze=False)
+    fig, axes = subplots(1, len(outputs), figsize=size, sharey=True, squeeze=False)
     y = np.arange(len(params))
     for ax, name in zip(axes[0], outputs, strict=True):
         g = indices[indices["output"] == name].set_index("parameter").loc[params]
@@ -67,7 +65,5 @@ def figure(indices: pd.DataFrame, path: Path, *, title: str = "") -> Path:
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110))
     return path

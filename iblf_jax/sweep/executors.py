@@ -118,6 +118,15 @@ def worker_environment(threads: int) -> dict[str, str]:
     }
 
 
+def execute_on_worker(task: ChunkTask) -> ChunkResult:
+    """A chunk on a Dask worker: the worker's process is ours to set up (`iblf_jax.setup`:
+    float64, and its CPU devices when its environment does not say), then `execute`."""
+    from iblf_jax.process import setup
+
+    setup()
+    return execute(task)
+
+
 class DaskExecutor:
     """Run chunks as Dask tasks; results and parts land in the shared result folder."""
 
@@ -166,7 +175,7 @@ class DaskExecutor:
             task = next(pending, None)
             if task is None:
                 return False
-            fut = self.client.submit(execute, task, key=task.key, pure=False,
+            fut = self.client.submit(execute_on_worker, task, key=task.key, pure=False,
                                      retries=self.retries)  # fmt: skip
             futures[fut.key] = task
             ac.add(fut)

@@ -4,16 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config
-from iblf_jax.report import save
+from iblf_jax.report import save, subplots
 from iblf_jax.sweep.sampling import Range
 
 COLOURS = {"ok": "tab:green", "state_violation": "tab:red", "input_violation": "tab:orange",
@@ -42,7 +38,7 @@ def _log_axis(cfg: Config, name: str) -> bool:
 def worst_vs_parameter(rows: pd.DataFrame, bins: pd.DataFrame, cfg: Config, name: str):
     """Feasible fraction, worst relative margin and tail tracking error against one
     varied parameter."""
-    fig, (ax_f, ax_m, ax_e) = plt.subplots(1, 3, figsize=(15, 3.8), layout="constrained")
+    fig, (ax_f, ax_m, ax_e) = subplots(1, 3, figsize=(15, 3.8), layout="constrained")
     b = bins[bins["parameter"] == name]
     mid = 0.5 * (b["bin_low"] + b["bin_high"])
     ax_f.hlines(b["ok_fraction"], b["bin_low"], b["bin_high"], color="tab:green", lw=2.5)
@@ -70,7 +66,7 @@ def worst_vs_parameter(rows: pd.DataFrame, bins: pd.DataFrame, cfg: Config, name
 
 def scatter_pair(rows: pd.DataFrame, cfg: Config, a: str, b: str):
     """Two parameters against each other, coloured by status and by the relative margin."""
-    fig, (ax_s, ax_m) = plt.subplots(1, 2, figsize=(11, 4.2), layout="constrained")
+    fig, (ax_s, ax_m) = subplots(1, 2, figsize=(11, 4.2), layout="constrained")
     _by_status(ax_s, rows, a, b)
     ax_s.legend(fontsize=7, loc="best")
     sc = ax_m.scatter(rows[a], rows[b], c=rows["margin_rel_min"], s=6, cmap="viridis")
@@ -89,7 +85,7 @@ def scatter_pair(rows: pd.DataFrame, cfg: Config, a: str, b: str):
 
 def grid_heatmap(rows: pd.DataFrame, cfg: Config, a: str, b: str):
     """A 2-D grid sweep as heatmaps of the margin and the tail error; failed cells hatched."""
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), layout="constrained")
+    fig, axes = subplots(1, 2, figsize=(11, 4.4), layout="constrained")
     xs, ys = np.sort(rows[a].unique()), np.sort(rows[b].unique())
 
     def grid(values: pd.Series) -> np.ndarray:  # every cell, NaN where a metric is undefined
@@ -117,7 +113,6 @@ def _safe(problems: list[str], name: str, make) -> Path | None:
     try:
         return make()
     except Exception as err:  # matplotlib raises many kinds on degenerate data
-        plt.close("all")
         problems.append(f"{name}: {type(err).__name__}: {str(err).splitlines()[0][:120]}")
         return None
 

@@ -24,6 +24,7 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config, to_toml
+from iblf_jax.process import require_x64
 from iblf_jax.sweep.chunks import (
     ChunkTask,
     batch_sharding,
@@ -285,6 +286,9 @@ def run_sweep(
     out = Path(out) if out is not None else Path("results") / cfg.name
     n, size = sample_count(cfg), chunk_size(cfg)
     check_size(cfg)
+    require_x64(cfg.simulation.dtype)
+    if cfg.simulation.audit:  # the audit re-runs samples in float64: refuse now, not after
+        require_x64("float64")
     where = "--scheduler" if scheduler is not None else "execution.scheduler"
     if scheduler is not None:
         parse_scheduler(scheduler, where)  # fails before anything is written
