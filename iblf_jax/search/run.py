@@ -282,12 +282,9 @@ def _worst_md(w: dict) -> str:
 
 
 def figure(hist: pd.DataFrame, obj: ob.Objective, path: Path, target: float | None) -> None:
-    import matplotlib
+    from iblf_jax.report import subplots
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = subplots(figsize=(7, 4.5))
     # a best-so-far that is still a failed sample under require_ok is not drawn
     hist = hist.assign(best_value=hist.best_value.where(hist.best_so_far < ob.FAIL_VALUE))
     for method, g in hist.groupby("method", sort=False):
@@ -309,7 +306,6 @@ def figure(hist: pd.DataFrame, obj: ob.Objective, path: Path, target: float | No
     ax.legend(fontsize=8)
     fig.tight_layout()
     write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=120))
-    plt.close(fig)
 
 
 @dataclass(frozen=True)
