@@ -67,6 +67,9 @@ def largest(metrics) -> str:
 
 
 def main() -> None:
+    import iblf_jax
+
+    iblf_jax.setup()  # x64, one CPU device per core (the script owns its process)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=256)
     ap.add_argument("--ref-dt", type=float, default=2.5e-4)

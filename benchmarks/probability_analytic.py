@@ -21,6 +21,9 @@ from iblf_jax.probability.subset import subset_simulation
 
 
 def main() -> None:
+    import iblf_jax
+
+    iblf_jax.setup()  # x64, one CPU device per core (the script owns its process)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=100)
     ap.add_argument("--per-level", type=int, default=1000)

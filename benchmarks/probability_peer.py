@@ -46,6 +46,9 @@ def openturns_subset(g, dim: int, n: int, p0: float, threshold: float, seed: int
 
 
 def main(argv: list[str] | None = None) -> int:
+    import iblf_jax
+
+    iblf_jax.setup()  # x64, one CPU device per core (the script owns its process)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("config")
     ap.add_argument("--set", dest="overrides", action="append", default=[])

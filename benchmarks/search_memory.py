@@ -16,6 +16,9 @@ import numpy as np
 
 
 def main() -> None:
+    import iblf_jax
+
+    iblf_jax.setup()  # x64, one CPU device per core (the script owns its process)
     from iblf_jax.files import write_atomic
     from iblf_jax.search import objective as ob
     from iblf_jax.search.run import ROW_BYTES, figure, history, table

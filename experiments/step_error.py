@@ -69,6 +69,9 @@ def state_errors(rec, ref, alive):
 
 
 def main() -> None:
+    import iblf_jax
+
+    iblf_jax.setup()  # x64, one CPU device per core (the script owns its process)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=16)
     ap.add_argument("--t-final", type=float, default=40.0)
