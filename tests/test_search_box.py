@@ -54,14 +54,11 @@ def test_box_values_never_leave_the_range(xp):
     np.testing.assert_allclose(back, inner, atol=1e-12)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="product bug (search/box.py, reported): the low face of a log range maps to "
-    "exp(log(low)) = 0.010000000000000004, not low = 0.01",
-)
 def test_the_low_face_of_a_log_range_is_low_exactly():
+    """exp(log(0.01)) = 0.010000000000000004: the faces are set exactly, not computed."""
     box = Box.from_vary(parse_vary(VARY, VARY))
     assert box.to_values(np.array([0.0, 0.5]))[0] == 0.01
+    assert box.to_values(np.array([-0.5, 0.5]))[0] == 0.01
 
 
 def test_box_faces_stay_inside_under_jit():
@@ -69,4 +66,4 @@ def test_box_faces_stay_inside_under_jit():
     f = jax.jit(lambda u: box.to_values(u, jnp))
     got = np.asarray(f(jnp.asarray([[1.0, 1.0], [0.0, 0.0], [1.0 + 1e-15, -1e-15]])))
     assert np.array_equal(got[[0, 2]], np.array([[0.3, 0.2], [0.3, -0.6]]))
-    assert got[1, 1] == -0.6 and 0.01 <= got[1, 0] <= 0.3
+    assert got[1, 1] == -0.6 and got[1, 0] == 0.01

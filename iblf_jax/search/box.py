@@ -49,9 +49,13 @@ class Box:
     def to_values(self, unit, xp=np):
         """Unit coordinates `(..., dim)` -> parameter values `(..., dim)` (traceable)."""
         lo, hi = self._ends(xp)
-        y = lo + xp.clip(unit, 0.0, 1.0) * (hi - lo)
+        unit = xp.clip(unit, 0.0, 1.0)
+        y = lo + unit * (hi - lo)
         log = xp.asarray(self.log)
-        return xp.clip(xp.where(log, xp.exp(y), y), xp.asarray(self.low), xp.asarray(self.high))
+        low, high = xp.asarray(self.low), xp.asarray(self.high)
+        values = xp.clip(xp.where(log, xp.exp(y), y), low, high)
+        # the faces exactly (exp(log(low)) may round past low, inside the range)
+        return xp.where(unit <= 0.0, low, xp.where(unit >= 1.0, high, values))
 
     def to_unit(self, values, xp=np):
         lo, hi = self._ends(xp)

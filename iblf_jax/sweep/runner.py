@@ -97,7 +97,8 @@ def check_size(cfg: Config) -> None:
             what = f"sweep.samples = {sample_count(cfg)}"
             advice = "use fewer samples, a smaller chunk_size" + (
                 ", or method sobol/random (which never hold the whole design)"
-                if sw.method == "lhs" else ""
+                if sw.method == "lhs"
+                else ""
             )
         raise ValueError(
             f"{what}: needs about {need / 2**30:.1f} GiB of host memory ({sw.method} design, "
