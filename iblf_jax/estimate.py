@@ -1,4 +1,4 @@
-"""How long a run will take, before it starts: an estimate, stated as one.
+"""How long a run will take, and the memory it may use, before it starts: estimates.
 
 A run costs `sample-steps` (samples x RK4 steps); on a CPU the rollout runs at about
 `CPU_RATE[dtype]` sample-steps per second per core (the sweep's factored step measured on
@@ -27,6 +27,19 @@ class Estimate:
 
     def describe(self) -> str:
         return f"about {human(self.seconds)} ({self.sample_steps:.3g} sample-steps; {self.basis})"
+
+
+def mem_available() -> int | None:
+    """Host memory available to a new allocation (`MemAvailable`, bytes), or None where
+    the system does not say (the size guards of sweeps and searches then pass)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
 
 
 def human(seconds: float) -> str:

@@ -38,6 +38,7 @@ import numpy as np
 import pandas as pd
 
 from iblf_jax.config import Config, Execution, to_toml
+from iblf_jax.estimate import mem_available as _mem_available  # tests patch it here
 from iblf_jax.files import hook_pause, owned_output, write_atomic, write_text_atomic
 from iblf_jax.search import objective as ob
 from iblf_jax.search import trials as tf
@@ -318,17 +319,6 @@ class SearchResult:
 
 class SearchInterrupted(KeyboardInterrupt):
     """Ctrl-C during a search; the message says which trials were kept and how to resume."""
-
-
-def _mem_available() -> int | None:
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
 
 
 def check_size(cfg: Config, peers: Mapping[str, Peer] | None = None) -> None:

@@ -24,6 +24,7 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config, to_toml
+from iblf_jax.estimate import mem_available as _mem_available  # tests patch it here
 from iblf_jax.process import require_x64
 from iblf_jax.sweep.chunks import (
     ChunkTask,
@@ -58,17 +59,6 @@ class IncompleteSweep(ValueError):
 def read_rows(out: str | Path) -> pd.DataFrame:
     """All rows written so far under `DIR/samples`, sorted by `sample_id`."""
     return Store(out).read_rows()
-
-
-def _mem_available() -> int | None:
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
 
 
 def host_bytes(cfg: Config) -> int:
