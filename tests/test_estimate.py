@@ -62,7 +62,7 @@ def test_a_long_run_is_refused_without_yes_and_leaves_nothing(tmp_path, capsys, 
     err = capsys.readouterr().err
     assert "estimated at about" in err and "--yes" in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
-    if command == "sensitivity":  # the same path as a sweep's from here on
+    if command != "sweep":  # the same `--yes` path as a sweep's from here on
         return
     assert cli.main([*args, "--yes", "--quiet"]) == 0
     err = capsys.readouterr().err
