@@ -174,7 +174,10 @@ def test_chunk_tables_equal_the_whole_table(method, size):
     assert len(np.unique(whole[list(sweep["vary"])].to_numpy(), axis=0)) == n  # real draws
 
 
-def test_a_bad_scheduler_is_one_line_before_anything_is_written(tmp_path, capsys):
+def test_a_bad_scheduler_is_one_line_before_anything_is_written(tmp_path, capsys, monkeypatch):
+    from iblf_jax.sweep import executors
+
+    monkeypatch.setattr(executors, "CONNECT_TIMEOUT", "2s")  # nobody listens: no need for 20
     cfg_path = tmp_path / "c.toml"
     cfg_path.write_text(to_toml(config()))
     for value in ("local:0", "nonsense", "tcp://127.0.0.1:1"):  # the last: nobody listens

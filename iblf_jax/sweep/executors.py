@@ -127,6 +127,9 @@ def execute_on_worker(task: ChunkTask) -> ChunkResult:
     return execute(task)
 
 
+CONNECT_TIMEOUT = "20s"  # how long a scheduler address is tried before the run is refused
+
+
 class DaskExecutor:
     """Run chunks as Dask tasks; results and parts land in the shared result folder."""
 
@@ -153,7 +156,7 @@ class DaskExecutor:
             self.client = distributed.Client(self._cluster)
         else:
             try:
-                self.client = distributed.Client(value, timeout="20s")
+                self.client = distributed.Client(value, timeout=CONNECT_TIMEOUT)
             except (OSError, TimeoutError) as err:
                 raise ValueError(f"{where} {value}: cannot connect ({err})") from None
         self.window = window
