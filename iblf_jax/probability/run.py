@@ -390,7 +390,13 @@ def probability(cfg: Config, out: str | Path | None = None, *, overwrite: bool =
         store.write_config(to_toml(cfg))
         store.write_meta({"command": "iblf probability", "started": started,
                           "state": "running"})  # fmt: skip
-        result = estimate(cfg, lim, quiet)
+        try:
+            result = estimate(cfg, lim, quiet)
+        except BaseException as err:  # Ctrl-C or a failure: the record says so, not "running"
+            state = "interrupted" if isinstance(err, KeyboardInterrupt) else "failed"
+            store.write_meta({"command": "iblf probability", "started": started,
+                              "state": state, "ended": now_iso()})  # fmt: skip
+            raise
         wall = time.perf_counter() - t0
         levels = levels_table(result)
         fails = failures_table(result, lim, out)
