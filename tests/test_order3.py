@@ -1,8 +1,8 @@
-"""The order-3 example plant of experiments/: a user-defined plant runs end to end."""
+"""The order-3 example plant of examples/: a user-defined plant runs end to end."""
 
 from __future__ import annotations
 
-import sys
+import importlib.util
 from pathlib import Path
 
 import jax
@@ -13,8 +13,17 @@ import iblf_jax as ib
 from iblf_jax import metrics as mt
 from iblf_jax.sweep.runner import batched_rollout
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-from order3_plant import ORDER3
+
+def load_example(relpath: str):
+    """A file under examples/, loaded by its path (no sys.path change, nothing registered)."""
+    path = Path(__file__).resolve().parents[1] / "examples" / relpath
+    spec = importlib.util.spec_from_file_location(f"example_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+ORDER3 = load_example("order3/plant.py").ORDER3
 
 
 def test_order3_names_and_shapes():

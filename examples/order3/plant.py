@@ -5,8 +5,8 @@
     x3' = a3 x2^2 x3 + b u + d(t),   b = 1.5
 
 The controller does not know f_i: three raised-cosine networks approximate them. Run
-with `python experiments/order3_plant.py` (writes results/order3_example/), or use
-`register(ORDER3)` to make `plant = "order3"` available to configs.
+with `python examples/order3/plant.py` (writes results/order3_example/; `--short` for a
+1 s horizon), or use `register(ORDER3)` to make `plant = "order3"` available to configs.
 """
 
 from __future__ import annotations
@@ -52,21 +52,31 @@ ORDER3 = Plant(
     ),
     # With an initial tracking error (x1_0 = 0.2) this chain of three fast filters drives
     # u to its bound within milliseconds: a sweep over x1_0 shows where it breaks.
-    description="an order-3 example plant (experiments/order3_plant.py)",
+    description="an order-3 example plant (examples/order3/plant.py)",
 )
 
 
-if __name__ == "__main__":
-    import iblf_jax
-
-    iblf_jax.setup()  # x64, one CPU device per core (the script owns its process)
+# --8<-- [start:run]
+def main(out=None, short: bool = False):
+    """Register the plant and run it once from a config written in Python."""
     from iblf_jax.config import parse_config
     from iblf_jax.plants import register
     from iblf_jax.run import simulate_config
 
     register(ORDER3)
-    sim = {"t_final": 20.0, "settle_time": 10.0}
+    sim = {"t_final": 1.0, "settle_time": 0.5} if short else {"t_final": 20.0, "settle_time": 10.0}
     cfg = parse_config({"name": "order3_example", "plant": "order3", "simulation": sim})
-    result = simulate_config(cfg)
+    result = simulate_config(cfg, out)
     m = result.metrics
     print(f"status {m['status']}, tail max |z1| {m['z1_tail_max']:.3g}, wrote {result.out}")
+    return result
+
+
+# --8<-- [end:run]
+if __name__ == "__main__":
+    import sys
+
+    import iblf_jax
+
+    iblf_jax.setup()  # x64, one CPU device per core (the script owns its process)
+    main(short="--short" in sys.argv[1:])
