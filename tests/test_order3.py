@@ -23,7 +23,8 @@ def load_example(relpath: str):
     return module
 
 
-ORDER3 = load_example("order3/plant.py").ORDER3
+EXAMPLE = load_example("order3/plant.py")  # examples/order3/plant.py
+ORDER3 = EXAMPLE.ORDER3
 
 
 def test_order3_names_and_shapes():
@@ -49,6 +50,15 @@ def test_order3_tracks_and_keeps_its_bounds():
     # the third network really learns and stays in its ball
     theta3 = np.linalg.norm(np.asarray(rec.state.theta[2]), axis=-1)
     assert theta3.max() > 0 and theta3.max() <= values["c_theta3"] * (1 + 1e-12)
+
+
+def test_the_example_runs_from_a_config(tmp_path):
+    """`main(short=True)` registers the plant and runs `plant = "order3"` from a config,
+    on the spec (8 s, record every 10 steps) of the test above: no compile of its own."""
+    result = EXAMPLE.main(out=tmp_path / "run", short=True)
+    assert result.metrics["status"] == "ok" and result.metrics["margin_rel_min"] > 0
+    assert ib.get_plant("order3") is ORDER3
+    assert (tmp_path / "run" / "trajectory.parquet").is_file()
 
 
 @pytest.mark.parametrize("x1_0", [0.2])

@@ -5,8 +5,9 @@
     x3' = a3 x2^2 x3 + b u + d(t),   b = 1.5
 
 The controller does not know f_i: three raised-cosine networks approximate them. Run
-with `python examples/order3/plant.py` (writes results/order3_example/; `--short` for a
-1 s horizon), or use `register(ORDER3)` to make `plant = "order3"` available to configs.
+with `python examples/order3/plant.py` (writes results/order3_example/; `--short` for an
+8 s horizon, as tests/test_order3.py runs it), or use `register(ORDER3)` to make
+`plant = "order3"` available to configs.
 """
 
 from __future__ import annotations
@@ -64,9 +65,9 @@ def main(out=None, short: bool = False):
     from iblf_jax.run import simulate_config
 
     register(ORDER3)
-    sim = {"t_final": 1.0, "settle_time": 0.5} if short else {"t_final": 20.0, "settle_time": 10.0}
+    sim = {"t_final": 8.0, "settle_time": 4.0} if short else {"t_final": 20.0, "settle_time": 10.0}
     cfg = parse_config({"name": "order3_example", "plant": "order3", "simulation": sim})
-    result = simulate_config(cfg, out)
+    result = simulate_config(cfg, out, figures=not short)
     m = result.metrics
     print(f"status {m['status']}, tail max |z1| {m['z1_tail_max']:.3g}, wrote {result.out}")
     return result
