@@ -8,17 +8,17 @@ on the same designs:
   `configs/case2_robustness.toml` (same Sobol design, same seed), cut to `--samples`;
 - with a fourth variant, `blf-wide`: the BLF with `kb_2 = kc_2`, `kb_3 = uc` (the law
   defined on more of the box, no guarantee left on `x_2` and `u`);
-- an initial-state grid for each plant (`configs/case1_initial_states.toml`, with the
+- an initial-state grid for each plant (`experiments/initial_states/config.toml`, with the
   Case 2 box scaled the same way: 97.5 % of `kc_1`, 96 % of `kc_2`), `--grid` points a side.
 
 Gains are comparable by construction: every controller runs the same flat parameters
 (gains `k_i`, filters, networks, `p_i`, `c_theta_i`, bounds), and each design's gain on
 its errors is 1 at zero error (`beta_i(0) = 1`, `g_i(0) = 1`); the BLF's own bounds `kb_i`
 take their default rule (B6). Writes `results/compare/` (one sweep folder per plant,
-design and controller, `summary.md`, `maps.png`) and copies the maps to
-`docs/compare_maps.png`.
+design and controller, `summary.md`, `maps.png`); `--figures DIR` also copies the maps to
+`DIR/compare_maps.png` (the study page's figure: `--figures docs/figures`).
 
-    nice -n 10 .venv/bin/python experiments/compare_controllers.py [--samples 512] [--grid 21]
+    nice -n 10 .venv/bin/python experiments/baselines/run.py [--samples 512] [--grid 21]
 """
 
 from __future__ import annotations
@@ -37,7 +37,8 @@ from iblf_jax.params import default_params
 from iblf_jax.plants import get_plant
 from iblf_jax.sweep import runner
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
+GRID_CONFIG = ROOT / "experiments" / "initial_states" / "config.toml"
 # (label, controller, parameter overrides from the nominal values): `blf-wide` gives the
 # BLF the whole state and input bounds for z_2 and z_{n+1} (kb_2 = kc_2, kb_3 = uc), which
 # keeps the law defined on more of the box but drops the guarantee on x_2 and u (B6).
@@ -50,7 +51,7 @@ VARIANTS = (
 PLANTS = {"case1": "case1_robustness.toml", "manipulator": "case2_robustness.toml"}
 LABEL = {"case1": "Case 1", "manipulator": "Case 2 (manipulator)"}
 SHORT = {"case1": "Case 1", "manipulator": "Case 2"}
-GRID_FRACTION = (0.975, 0.96)  # of kc_1, kc_2: the box of configs/case1_initial_states.toml
+GRID_FRACTION = (0.975, 0.96)  # of kc_1, kc_2: the box of experiments/initial_states/
 STATUS_COLOURS = {
     "ok": "#4daf4a", "state_violation": "#e41a1c", "input_violation": "#ff7f00",
     "infeasible": "#377eb8", "nonfinite": "#000000",
@@ -84,7 +85,7 @@ def robustness_config(plant: str, variant: tuple, samples: int) -> Config:
 
 def grid_config(plant: str, variant: tuple, count: int) -> Config:
     label, controller, overrides = variant
-    raw = tomllib.loads((ROOT / "configs" / "case1_initial_states.toml").read_text())
+    raw = tomllib.loads(GRID_CONFIG.read_text())
     case = tomllib.loads((ROOT / "configs" / PLANTS[plant]).read_text())
     raw["name"] = f"{plant}_initial_states_{label}"
     raw["plant"] = plant
@@ -232,7 +233,8 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=512, help="Sobol samples per plant")
     ap.add_argument("--grid", type=int, default=21, help="initial-state grid points a side")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "compare")
-    ap.add_argument("--figure", type=Path, default=ROOT / "docs" / "compare_maps.png")
+    ap.add_argument("--figures", type=Path, default=None,
+                    help="also copy the maps to DIR/compare_maps.png")  # fmt: skip
     ap.add_argument("--t-final", type=float, default=None, help="shorter runs (smoke test)")
     ap.add_argument("--report-only", action="store_true", help="tables from the folders on disk")
     args = ap.parse_args(argv)
@@ -271,8 +273,9 @@ def main(argv=None) -> int:
             box = " x ".join(f"[{s.low:g}, {s.high:g}]" for s in cfg.sweep.vary.values())
             md.append(f"| `{controller}` | {frac:.1%} | {area:.3f} | {box} | {_failures(rows)} |")
     maps_figure(maps, args.out / "maps.png")
-    args.figure.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(args.out / "maps.png", args.figure)
+    if args.figures is not None:
+        args.figures.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(args.out / "maps.png", args.figures / "compare_maps.png")
     if not REPORT_ONLY:
         md += ["", f"Wall time {time.perf_counter() - start:.0f} s.", ""]
     text = "\n".join(md)

@@ -1,10 +1,11 @@
 """The worst-case study of the main job's box: searches against a random reference sweep.
 
 Reads the reference sweep (`iblf sweep configs/case1_search.toml`) and the search folders
-of the two objectives (the README's "Worst-case search" shows the `iblf search` lines),
-prints the comparison in markdown and draws `docs/case1_search.png`:
+of the two objectives (docs/studies/worst-case.md shows the `iblf search` lines), prints
+the comparison in markdown and draws the figure into `--out` (and `--figures DIR`, the
+study page's figure: `--figures docs/figures`):
 
-    python experiments/search_study.py --ref results/case1_search_ref40 \
+    python experiments/worst_case/run.py --ref results/case1_search_ref40 \
         --margin results/case1_search/margin40_cmaes results/case1_search/margin40_gradient \
         --tail results/case1_search/tail40_cmaes results/case1_search/tail40_gradient
 
@@ -16,6 +17,7 @@ random search of budget `n` finds, without running one.
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import warnings
 from pathlib import Path
@@ -139,7 +141,10 @@ def main(argv=None) -> None:
     ap.add_argument("--ref", type=Path, required=True)
     ap.add_argument("--margin", nargs="+", required=True)
     ap.add_argument("--tail", nargs="+", required=True)
-    ap.add_argument("--figure", type=Path, default=Path("docs/case1_search.png"))
+    ap.add_argument("--out", type=Path, default=Path("results/case1_search"),
+                    help="where the figure case1_search.png is drawn")  # fmt: skip
+    ap.add_argument("--figures", type=Path, default=None,
+                    help="also copy the figure to DIR/case1_search.png")  # fmt: skip
     args = ap.parse_args(argv)
     rows = reference(args.ref)
     ok = (rows.status == "ok").mean()
@@ -150,8 +155,13 @@ def main(argv=None) -> None:
         values, hist = worst_feasible(rows, metric, direction), search_history(folders)
         print("\n".join(["", *study_table(name, values, hist, direction)]))
         studies[name] = (values, hist)
-    figure(studies, args.figure)
-    print(f"\nwrote {args.figure}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    figure(studies, args.out / "case1_search.png")
+    print(f"\nwrote {args.out / 'case1_search.png'}")
+    if args.figures is not None:
+        args.figures.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(args.out / "case1_search.png", args.figures / "case1_search.png")
+        print(f"copied it to {args.figures / 'case1_search.png'}")
 
 
 if __name__ == "__main__":
@@ -163,5 +173,5 @@ if __name__ == "__main__":
             text = f"{err.filename}: {err.strerror}"
         elif isinstance(err, FileNotFoundError):
             text = f"no such file: {err}"
-        print(f"search_study: error: {text}", file=sys.stderr)
+        print(f"experiments/worst_case/run.py: error: {text}", file=sys.stderr)
         sys.exit(2)

@@ -7,7 +7,7 @@ difference against the reference (filter states, `u`, `x`, the weights' norms), 
 margins and tail error, the projection switches, and how the error of `margin_u` scales
 with `dt / min_i tau_i`:
 
-    python experiments/step_error.py [--integrator rk4] [--samples 16] [--t-final 40]
+    python experiments/step_size/run.py [--integrator rk4] [--samples 16] [--t-final 40]
 """
 
 from __future__ import annotations
