@@ -20,7 +20,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
-SNIPPET = re.compile(r'--8<-- "(examples/[^":]+)(?::[\w-]+)?"')
+SNIPPET = re.compile(r'--8<-- "(examples/[^":]+)(?::[\w:-]+)?"')
 FENCE = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
 # The examples the tests run (the order-3 plant in tests/test_order3.py, on the horizon
 # of its own compiles); a new example must be added here (test below).

@@ -12,6 +12,7 @@ with `python examples/order3/plant.py` (writes results/order3_example/; `--short
 
 from __future__ import annotations
 
+# --8<-- [start:plant]
 import jax.numpy as jnp
 import numpy as np
 
@@ -55,6 +56,7 @@ ORDER3 = Plant(
     # u to its bound within milliseconds: a sweep over x1_0 shows where it breaks.
     description="an order-3 example plant (examples/order3/plant.py)",
 )
+# --8<-- [end:plant]
 
 
 # --8<-- [start:run]
