@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import sys
 
-SHORT = ["simulation.t_final=0.5", "simulation.settle_time=0.25", "simulation.audit=0"]
-
 
 # --8<-- [start:main]
 def main(out="results/quickstart", short=False):
@@ -23,18 +21,19 @@ def main(out="results/quickstart", short=False):
     from iblf_jax.sweep.runner import read_rows, run_sweep
     from iblf_jax.sweep.summary import summarize
 
-    short_sets = SHORT if short else []  # --set NAME=VALUE, as on the command line
+    # --set NAME=VALUE strings, as on the command line (short: what the tests run)
+    run_sets = ["simulation.t_final=0.5", "simulation.settle_time=0.25"] if short else []
+    sweep_sets = [*run_sets, "simulation.audit=0", "sweep.samples=32"] if short else []
 
     # One closed-loop run: trajectory.parquet, metrics.json and figures.
-    paper = load_config("configs/case1_paper.toml", short_sets)
+    paper = load_config("configs/case1_paper.toml", run_sets)
     run = simulate_config(paper, f"{out}/paper", figures=not short, overwrite=True)
     print(f"status {run.metrics['status']}, tail max |z1| {run.metrics['z1_tail_max']:.4f}")
 
-    # A sweep of your own config: parquet parts, summary.md, figures.
-    mine = load_config("examples/my_sweep.toml", [*short_sets, "sweep.samples=32"] if short else [])
+    # A sweep of your own config: parquet parts, then summary.md, summary.parquet, figures/.
+    mine = load_config("examples/my_sweep.toml", sweep_sets)
     folder = run_sweep(mine, f"{out}/my_sweep", overwrite=True, quiet=True, report=False)
-    summary = summarize(folder, figures=not short)  # summary.md, summary.parquet, figures/
-    print(summary.headline)
+    print(summarize(folder, figures=not short).headline)
 
     rows = read_rows(folder)  # one row per sample, every parameter and metric
     print(rows.status.value_counts().to_string())

@@ -85,6 +85,48 @@ def test_the_readme_python_is_an_example_verbatim():
         assert block in sources, f"README block not in examples/: {block[:60]!r}"
 
 
+PATH = re.compile(
+    r"(?<![\w/.-])((?:configs|experiments|examples|benchmarks)/[\w/.-]+\.(?:toml|py))"
+)
+
+
+def test_every_file_the_pages_name_exists():
+    """A moved config or script breaks this, not a reader's command."""
+    texts = {p: p.read_text() for p in [*pages(), ROOT / "README.md"]}
+    missing = {
+        f"{p.name}: {m}"
+        for p, t in texts.items()
+        for m in PATH.findall(t)
+        if not (ROOT / m).exists()
+    }
+    assert not missing
+
+
+def test_every_study_page_names_the_command_that_reproduces_it():
+    for page in sorted((DOCS / "studies").glob("*.md")):
+        if page.name == "index.md":
+            continue
+        text = page.read_text()
+        assert "\n## Reproduce\n\n```bash\n" in text, page.name
+        block = text.split("## Reproduce\n\n```bash\n", 1)[1].split("```", 1)[0]
+        assert re.search(r"\b(iblf|python) ", block), page.name
+
+
+@pytest.mark.parametrize(
+    "path",
+    sorted([*(ROOT / "experiments").rglob("*.toml"), *(ROOT / "examples").rglob("*.toml")]),
+    ids=lambda p: str(p.relative_to(ROOT)),
+)
+def test_study_and_example_configs_load(path):
+    from iblf_jax.config import load_config
+
+    load_config(path).spec()
+
+
+def test_the_readme_is_a_front_door():
+    assert len((ROOT / "README.md").read_text().splitlines()) < 200
+
+
 # ---------------------------------------------------------------- the examples, short
 
 
