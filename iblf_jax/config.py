@@ -46,6 +46,8 @@ SENSITIVITY_OUTPUTS = ("margin_rel_min", "z1_tail_max", "u_abs_max", "failed")
 
 @dataclass(frozen=True)
 class Simulation:
+    """The `[simulation]` table: static settings of the rollout (docs/design.md §5.2)."""
+
     t_final: float = 40.0
     dt: float = 1e-3
     settle_time: float = 15.0
@@ -60,6 +62,8 @@ class Simulation:
 
 @dataclass(frozen=True)
 class Sweep:
+    """The `[sweep]` table and its `[sweep.vary]` box (docs/design.md §5.2, §5.5)."""
+
     samples: int | None = None  # None: the grid size (method "grid" only)
     method: str = "sobol"
     seed: int = 0

@@ -61,6 +61,17 @@ def test_mkdocs_build_is_strict_and_passes(tmp_path):
     assert "iblf_jax.sweep.runner.run_sweep" in html and ":::" not in html
 
 
+def test_every_api_reference_has_a_docstring():
+    """The API pages render docstrings: a referenced name without one would be a bare
+    signature (the strict build passes on it, so this checks it)."""
+    griffe = pytest.importorskip("griffe")
+    refs = [r for p in pages() for r in re.findall(r"^::: ([\w.]+)", p.read_text(), re.M)]
+    assert len(refs) > 20
+    package = griffe.GriffeLoader(search_paths=[str(ROOT)]).load("iblf_jax")
+    missing = [r for r in refs if not package[r.removeprefix("iblf_jax.")].docstring]
+    assert not missing
+
+
 def test_every_example_is_on_a_page_and_run_here():
     files = {str(p.relative_to(ROOT)) for p in (ROOT / "examples").rglob("*.py")}
     files -= {f for f in files if f.endswith("__init__.py")}

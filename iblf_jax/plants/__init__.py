@@ -14,6 +14,7 @@ def register(plant: Plant) -> Plant:
 
 
 def get_plant(name: str) -> Plant:
+    """The plant registered as `name` (`case1`, `manipulator`, or one `register`ed)."""
     try:
         return PLANTS[name]
     except KeyError:

@@ -18,6 +18,8 @@ DIRECTIONS = ("min", "max")
 
 @dataclass(frozen=True)
 class Search:
+    """The `[search]` table: what `iblf search` minimises and how (docs/guide/search.md)."""
+
     objective: str = "robustness"
     methods: tuple[str, ...] = METHODS[:4]  # subset runs only when named
     budget: int = 1024  # simulations per method and trial
