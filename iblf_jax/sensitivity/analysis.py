@@ -20,7 +20,7 @@ import pandas as pd
 
 from iblf_jax.sensitivity.design import rows_per_base
 
-# Output name -> what a sample that did not stay `ok` contributes (README: sensitivity).
+# Output name -> what a sample that did not stay `ok` contributes (docs/guide/sensitivity.md).
 OUTPUTS: dict[str, str] = {
     "margin_rel_min": "0 (the failure used up a margin)",
     "z1_tail_max": "kc1, the state bound (tracking lost)",

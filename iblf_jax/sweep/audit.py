@@ -104,8 +104,8 @@ def stiffest_ids(rows: pd.DataFrame, k: int) -> list[int]:
     """The `k` `ok` samples with the smallest filter time constant `min_i tau_i`.
 
     The step-size error is largest where the dynamics are fastest: in the dt study of the
-    main job (README) the margins that moved most belonged to samples with `tau2` near its
-    low end, not to the samples with the worst margins.
+    main job (docs/studies/step-size.md) the margins that moved most belonged to samples
+    with `tau2` near its low end, not to the samples with the worst margins.
     """
     taus = [c for c in rows.columns if c.startswith("tau") and c[3:].isdigit()]
     ok = rows[rows["status"] == "ok"]

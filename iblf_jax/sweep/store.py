@@ -8,7 +8,7 @@ A result folder `DIR` holds
     DIR/samples/part-NNNNN.parquet  one part per chunk
     DIR/summary.md, summary.parquet, summary_bins.parquet, figures/
 
-Guarantees (the README's "What the tool guarantees about result folders"):
+Guarantees (docs/guide/result-folders.md, "What the tool guarantees"):
 
 - **One owner at a time.** A writer holds an exclusive `flock` on `DIR/.lock` for as
   long as it writes; a second writer is refused with the owner's pid, host, command and
