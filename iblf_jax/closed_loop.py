@@ -6,10 +6,12 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from iblf_jax import controller as ctl
+from iblf_jax.adaptation import WeightRate, weight_rate
+from iblf_jax.controllers.base import Controller
 from iblf_jax.params import Params
 from iblf_jax.plants.base import Plant
 from iblf_jax.rbf import factors, outer
+from iblf_jax.signals import disturbance, reference
 
 
 class State(NamedTuple):
@@ -43,7 +45,7 @@ class Controls(NamedTuple):
     x: jnp.ndarray
     u: jnp.ndarray
     alpha_d: jnp.ndarray
-    weights: tuple[ctl.WeightRate, ...]  # theta_i' = c Phi_i - s theta_i
+    weights: tuple[WeightRate, ...]  # theta_i' = c Phi_i - s theta_i
 
 
 def network_factors(x, plant: Plant) -> tuple[tuple[jnp.ndarray, ...], ...]:
@@ -52,23 +54,33 @@ def network_factors(x, plant: Plant) -> tuple[tuple[jnp.ndarray, ...], ...]:
 
 
 def closed_loop(
-    t, x, u, alpha_d, fhat_learned, norm_sq, p: Params, plant: Plant, sliding, tol, law=ctl
+    t,
+    x,
+    u,
+    alpha_d,
+    fhat_learned,
+    norm_sq,
+    p: Params,
+    plant: Plant,
+    sliding,
+    tol,
+    law: Controller,
 ):
     """Plant and controller at one state, given each network's `fhat_i` and `|theta_i|^2`.
 
     Everything but the weight vectors themselves: both the reference vector field and
-    the fast rollout call this. `law` is the controller variant's module
-    (`iblf_jax.controllers`; the IBLF by default), chosen once from the static spec.
+    the fast rollout call this. `law` is the controller variant (`Spec.law`, one of
+    `iblf_jax.controllers`), chosen once from the static spec.
     """
     v = p["b_hat"] * u
-    yd, yd_dot = ctl.reference(t, p)
+    yd, yd_dot = reference(t, p)
     f_true = plant.drift(x, p)
     learned = dict(zip(plant.learned, fhat_learned, strict=True))
     fhat = jnp.stack([learned.get(i, f_true[i - 1]) for i in range(1, plant.order + 1)])
     cl = law.control_law(x, v, alpha_d, yd, yd_dot, fhat, p)
     steps = cl.steps
     weights = tuple(
-        ctl.weight_rate(
+        weight_rate(
             fhat[i - 1],
             norm_sq[k],
             cl.gain[i - 1],
@@ -82,7 +94,7 @@ def closed_loop(
     )
     b = plant.input_gain(p)
     u_plant = law.plant_input(u, p)
-    x_next = jnp.concatenate([x[1:], (b * u_plant + ctl.disturbance(t, p))[None]])
+    x_next = jnp.concatenate([x[1:], (b * u_plant + disturbance(t, p))[None]])
     rates = Controls(
         x=f_true + x_next,  # eqs. (1), (2) with x_n' = f_n + b u + d(t)
         u=cl.v_dot / p["b_hat"],  # u' = v' / b_hat (docs/design.md §1.2)
@@ -94,12 +106,14 @@ def closed_loop(
     return rates, Outputs(yd, z, steps.alpha, f_true, fhat, rates.u, modes, tuple(norm_sq))
 
 
-def vector_field(t, state: State, p: Params, plant: Plant, sliding=None, tol=0.0, law=ctl):
+def vector_field(
+    t, state: State, p: Params, plant: Plant, sliding=None, tol=0.0, *, law: Controller
+):
     """The closed-loop right-hand side and the controller's outputs at `(t, state)`.
 
     `sliding` is the projection mode per network: `None` decides it here from this state
     (pointwise (39) with `tol = 0`, or the start of a frozen step with
-    `tol = controller.sphere_tol(dtype)`); a tuple of booleans holds a mode decided
+    `tol = adaptation.sphere_tol(dtype)`); a tuple of booleans holds a mode decided
     earlier (docs/design.md §1.9, frozen projection).
     """
     phis = [outer(f) for f in network_factors(state.x, plant)]
@@ -115,14 +129,14 @@ def vector_field(t, state: State, p: Params, plant: Plant, sliding=None, tol=0.0
     return State(rates.x, rates.u, rates.alpha_d, theta_dot), out
 
 
-def initial_state(p: Params, plant: Plant, law=ctl) -> State:
+def initial_state(p: Params, plant: Plant, law: Controller) -> State:
     """`x(0)`, `u(0)` from the parameters, `theta_i(0) = 0`, filters at their targets."""
     n = plant.order
     dtype = p["uc"].dtype
     x = jnp.stack([p[f"x{i}_0"] for i in range(1, n + 1)]).astype(dtype)
     u = jnp.asarray(p["u_0"], dtype)
     theta = tuple(jnp.zeros(net.size, dtype) for net in plant.networks if net is not None)
-    yd, yd_dot = ctl.reference(jnp.zeros((), dtype), p)
+    yd, yd_dot = reference(jnp.zeros((), dtype), p)
     f_true = plant.drift(x, p)
     fhat = f_true * jnp.asarray([net is None for net in plant.networks], dtype)  # theta = 0
     cl = law.control_law(x, p["b_hat"] * u, None, yd, yd_dot, fhat, p, init=True)

@@ -1,7 +1,7 @@
 """The sweep's RK4 step, with the weight vectors carried in factored form (docs/design.md §3.5).
 
 Every stage of the adaptive law moves `theta_i` along `Phi_i` and `theta_i` only
-(`theta' = c Phi - s theta`, `controller.WeightRate`), so each RK4 stage state is
+(`theta' = c Phi - s theta`, `adaptation.WeightRate`), so each RK4 stage state is
 `theta_s = A_s theta + sum_l B_sl Phi_l` with scalar coefficients, and `Phi_l` is an
 outer product of small per-input factors. What the controller needs of a stage state,
 `fhat = theta_s . Phi_s` and `|theta_s|^2`, then follows from one contraction
@@ -18,8 +18,8 @@ import math
 
 import jax.numpy as jnp
 
-from iblf_jax import controller as ctl
 from iblf_jax import metrics as mt
+from iblf_jax.adaptation import rescale_factor
 from iblf_jax.closed_loop import State, closed_loop, network_factors
 from iblf_jax.params import Params, Spec
 from iblf_jax.rbf import outer
@@ -145,7 +145,7 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
         A, B = net.combine(tableau.b, dt)
         norm_sq = net.norm_sq(A, B)
         if frozen:  # rescale onto the ball, folded into the coefficients
-            scale = ctl.rescale_factor(norm_sq, net.c_theta)
+            scale = rescale_factor(norm_sq, net.c_theta)
             A, B, norm_sq = A * scale, [b * scale for b in B], norm_sq * scale * scale
         theta.append(expand(net.theta, A, B, net.factors))
         finite.append(jnp.isfinite(norm_sq))

@@ -8,9 +8,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from iblf_jax import controller as ctl
 from iblf_jax import metrics as mt
 from iblf_jax import rk4
+from iblf_jax.adaptation import rescale_to_ball
 from iblf_jax.closed_loop import Outputs, State, initial_state, vector_field
 from iblf_jax.fast import rk4_step_factored
 from iblf_jax.params import Params, Spec
@@ -53,7 +53,7 @@ def rk4_step(t, y: State, p: Params, spec: Spec, tableau: ButcherTableau = RK4):
     y_next = y_next._replace(alpha_d=a_d)
     if frozen:
         c_theta = [p[f"c_theta{i}"] for i in plant.learned]
-        theta = tuple(map(ctl.rescale_to_ball, y_next.theta, c_theta))
+        theta = tuple(map(rescale_to_ball, y_next.theta, c_theta))
         y_next = y_next._replace(theta=theta)
     y_next = y_next._replace(u=law.end_of_step_input(y_next.u, p))
     crossed, nonfinite = first_bad(flags, mt.violations(y_next, p, plant, t=t + dt, law=law))

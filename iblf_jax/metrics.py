@@ -10,8 +10,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from iblf_jax import controller as iblf
 from iblf_jax.closed_loop import Outputs, State
+from iblf_jax.controllers.base import Controller
 from iblf_jax.params import Params, Spec
 from iblf_jax.plants.base import Plant
 
@@ -37,7 +37,7 @@ def _error_names(n: int) -> tuple[str, ...]:
     return tuple(f"z{i}" for i in range(1, n + 2))
 
 
-def checked_mask(law, n: int) -> np.ndarray:
+def checked_mask(law: Controller, n: int) -> np.ndarray:
     """Which of `x_1..x_n, u, alpha_{1,d}..alpha_{n,d}` end a run for this controller."""
     groups = [("x", n), ("u", 1), ("alpha_d", n)]
     return np.concatenate([np.full(k, g in law.CHECKED) for g, k in groups])
@@ -66,7 +66,7 @@ def relative_margins(state: State, p: Params, plant: Plant) -> jnp.ndarray:
 
 
 def violations(
-    state: State, p: Params, plant: Plant, theta_finite=None, *, t=None, law=iblf
+    state: State, p: Params, plant: Plant, theta_finite=None, *, t=None, law: Controller
 ) -> tuple[jnp.ndarray, jnp.ndarray]:
     """`(crossed, nonfinite)`: per bounded quantity, margin <= 0; per variable, non-finite.
 
@@ -93,7 +93,7 @@ def violations(
     return crossed, nonfinite
 
 
-def no_violations(plant: Plant, law=iblf) -> tuple[jnp.ndarray, jnp.ndarray]:
+def no_violations(plant: Plant, law: Controller) -> tuple[jnp.ndarray, jnp.ndarray]:
     """All-clear `(crossed, nonfinite)` flags, shaped as `violations` returns them."""
     n = plant.order
     errors = n + 1 if law.ERROR_BOUNDED else 0

@@ -12,7 +12,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from iblf_jax import controller as ctl
+from iblf_jax.adaptation import sphere_tol
 from iblf_jax.params import Spec
 
 
@@ -133,7 +133,7 @@ def filter_state(y_alpha_d, alpha_d_rk4, stages: FilterStages | None, s: int, al
 
 def start_tol(spec: Spec) -> float:
     """The sphere tolerance of the mode decided at a step's start state."""
-    return ctl.sphere_tol(spec.jnp_dtype) if spec.projection == "frozen" else 0.0
+    return sphere_tol(spec.jnp_dtype) if spec.projection == "frozen" else 0.0
 
 
 def first_bad(flags, new_flags):

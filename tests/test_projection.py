@@ -1,6 +1,6 @@
 """The projection of the adaptive law (eq. 39) in both modes, against an independent
 numpy closed loop with the same fixed-step RK4, and the adaptive-law coefficients
-(`controller.weight_rate`) on and near the sphere.
+(`adaptation.weight_rate`) on and near the sphere.
 
 Ground truth: `NumpyLoop` below, Case 1 written from the equations alone (numpy, no
 iblf_jax code): rho by Gauss-Legendre quadrature of its integral definition, networks
@@ -33,7 +33,7 @@ import numpy as np
 import pytest
 
 import iblf_jax as ib
-from iblf_jax import controller as ctl
+from iblf_jax import adaptation
 from iblf_jax import metrics as mt
 from iblf_jax.sweep.runner import batched_rollout
 
@@ -351,13 +351,13 @@ def test_fast_rollout_follows_numpy(projection):
 # ---------------------------------------------------------------------------------------
 # The adaptive-law coefficients on and near the sphere.
 
-TOL = ctl.sphere_tol(jnp.float64)
+TOL = adaptation.sphere_tol(jnp.float64)
 
 
 def _rate_of(theta, phi, beta, z, p, c_theta, tol, sliding=None):
     """`theta' = c Phi - s theta` from `weight_rate`'s coefficients, and the mode."""
     fhat = float(theta @ phi)
-    w = ctl.weight_rate(
+    w = adaptation.weight_rate(
         jnp.float64(fhat), jnp.float64(theta @ theta), jnp.float64(beta), jnp.float64(z),
         jnp.float64(p), jnp.float64(c_theta), tol, sliding,
     )  # fmt: skip

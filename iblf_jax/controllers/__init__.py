@@ -1,8 +1,9 @@
 """Controller variants, one module each, picked by the static `Spec.controller`.
 
-Every variant is a module with the same interface (the IBLF's is `iblf_jax.controller`):
+Every variant is a module with the same interface, the `Controller` protocol of
+`iblf_jax.controllers.base` (`iblf`: the paper's design; `blf`, `quadratic`: baselines):
 
-- `control_law(x, v, alpha_d, yd, yd_dot, fhat, p, *, init=False) -> controller.Law`:
+- `control_law(x, v, alpha_d, yd, yd_dot, fhat, p, *, init=False) -> base.Law`:
   steps 1..n (virtual controls, command filters), step n+1 (the input rate `v'`) and
   the gain `g_i` of each step's adaptive law `theta_i' = Proj(p_i Phi_i g_i z_i)`;
 - `plant_input(u, p)`: the input the plant receives; `end_of_step_input(u, p)`: the input
@@ -19,16 +20,14 @@ controller's name. Equations: `docs/baselines.md`.
 
 from __future__ import annotations
 
-from types import ModuleType
+from iblf_jax.controllers import blf, iblf, quadratic
+from iblf_jax.controllers.base import Controller
 
-from iblf_jax import controller as iblf
-from iblf_jax.controllers import blf, quadratic
-
-CONTROLLERS: dict[str, ModuleType] = {"iblf": iblf, "blf": blf, "quadratic": quadratic}
+CONTROLLERS: dict[str, Controller] = {"iblf": iblf, "blf": blf, "quadratic": quadratic}
 NAMES = tuple(CONTROLLERS)
 
 
-def get_controller(name: str) -> ModuleType:
+def get_controller(name: str) -> Controller:
     try:
         return CONTROLLERS[name]
     except KeyError:
@@ -37,4 +36,4 @@ def get_controller(name: str) -> ModuleType:
         ) from None
 
 
-__all__ = ["CONTROLLERS", "NAMES", "get_controller"]
+__all__ = ["CONTROLLERS", "NAMES", "Controller", "get_controller"]

@@ -14,8 +14,9 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from iblf_jax.barrier import barrier_gain
-from iblf_jax.controller import Law, reference
+from iblf_jax.controllers.base import Law
 from iblf_jax.controllers.errors import error_backstepping
+from iblf_jax.signals import reference
 
 CHECKED = ("x", "u")  # plus the error bounds below; alpha_{i,d} is unbounded here
 ERROR_BOUNDED = True

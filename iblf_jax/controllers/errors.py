@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import jax.numpy as jnp
 
-from iblf_jax.controller import Law, Steps
+from iblf_jax.controllers.base import Law, Steps
 
 # g(z_i, i) -> the gain g_i of step i (0-based i; i = n is the input step)
 Gain = Callable[[jnp.ndarray, int], jnp.ndarray]

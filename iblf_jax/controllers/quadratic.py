@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from iblf_jax.controller import Law
+from iblf_jax.controllers.base import Law
 from iblf_jax.controllers.errors import error_backstepping
 
 CHECKED = ("x",)  # the plant's input is clipped (never crosses); no error bounds
