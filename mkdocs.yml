@@ -82,7 +82,7 @@ nav:
       - api/index.md
       - Commands: api/commands.md
       - Configs: api/config.md
-      - Plants and networks: api/plant.md
+      - Plants, networks, controllers: api/plant.md
       - Search methods: api/search.md
   - Design:
       - The design as implemented: design.md
