@@ -5,10 +5,19 @@ before JAX starts: one XLA CPU device per core, float64 on), as diffrax's tests 
 x64 in their conftest; importing the package itself changes nothing
 (`tests/test_process.py`). float32 runs ask for it through `Spec.dtype`. Horizons are
 short by default; anything over about 10 s is marked `slow`.
+
+The whole session, and every process a test starts, shares one JAX persistent
+compilation cache in a fresh temporary folder (`pytest_configure`): many tests compile
+the same rollout (the CLI tests each start a process that compiles the smoke sweep), and
+an executable read from the cache is the one XLA would have compiled, so no result
+changes. The folder is new for every session, so a run never depends on an earlier one.
 """
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 from typing import NamedTuple
 
 import iblf_jax as ib
@@ -18,6 +27,23 @@ ib.setup()  # before the first JAX computation of the session
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+
+_CACHE = {"JAX_COMPILATION_CACHE_DIR": "", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+
+
+def pytest_configure(config):
+    """One compilation cache for the session and the processes its tests start."""
+    folder = tempfile.mkdtemp(prefix="iblf-jax-test-cache-")
+    config._iblf_cache = folder
+    os.environ.update({**_CACHE, "JAX_COMPILATION_CACHE_DIR": folder})
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
+def pytest_unconfigure(config):
+    folder = getattr(config, "_iblf_cache", None)
+    if folder:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 class Run(NamedTuple):
