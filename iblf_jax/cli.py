@@ -1,8 +1,9 @@
 """The `iblf` command: a thin layer over the documented Python functions.
 
-Every error a user can cause is one line on stderr and exit code 2; Ctrl-C at any moment
-exits with code 130 (the process ends without running interpreter shutdown, during which
-XLA's threads could crash it).
+Every error a user can cause (an `iblf_jax.errors.IblfError`, or an `OSError` the checks
+could not foresee) is one line on stderr and exit code 2; any other exception is a bug and
+shows its traceback. Ctrl-C at any moment exits with code 130 (the process ends without
+running interpreter shutdown, during which XLA's threads could crash it).
 """
 
 from __future__ import annotations
@@ -85,12 +86,13 @@ def _parser() -> argparse.ArgumentParser:
 def _simulate(args) -> None:
     from iblf_jax.config import load_config
     from iblf_jax.run import simulate_config
+    from iblf_jax.status import OK_LABEL
 
     cfg = load_config(args.config, args.overrides)
     result = simulate_config(cfg, args.out, overwrite=args.overwrite)
     m = result.metrics
     print(f"{cfg.name}: status {m['status']}"
-          + (f" ({m['fail_var']} at t = {m['t_fail']:g} s)" if m["status"] != "ok" else "")
+          + (f" ({m['fail_var']} at t = {m['t_fail']:g} s)" if m["status"] != OK_LABEL else "")
           + f", max |z1| {m['z1_max']:.4g}, tail max |z1| {m['z1_tail_max']:.4g},"
           f" smallest relative margin {m['margin_rel_min']:.3g}")  # fmt: skip
     print(f"wrote {result.out}/trajectory.parquet, metrics.json and figures")
@@ -268,6 +270,8 @@ def _setup_process(console: bool) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """The `iblf` command. It owns its process: it sets it up first (`_setup_process`)."""
+    from iblf_jax.errors import IblfError
+
     _setup_process(console=argv is None)
     try:
         args = _parser().parse_args(argv)
@@ -275,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
             COMMANDS[args.command](args)
             if _INTERRUPTED:  # the interrupt was swallowed on its way up: still an interrupt
                 raise KeyboardInterrupt
-        except ValueError as err:
+        except IblfError as err:
             print(f"iblf {args.command}: error: {err}", file=sys.stderr)
             return 2
         except OSError as err:  # a filesystem error the checks could not foresee

@@ -1,6 +1,6 @@
 """Configs: TOML files parsed into frozen dataclasses, with `--set` overrides (docs/design.md §5).
 
-Every rule raises a `ValueError` at load time that names the key, the value and what is
+Every rule raises an `IblfError` at load time that names the key, the value and what is
 allowed; nothing is written before a config has passed.
 """
 
@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from iblf_jax.errors import IblfError
 from iblf_jax.params import (
     CONTROLLERS,
     DTYPES,
@@ -150,7 +151,7 @@ def _check_sign(key: str, name: str, value: float, plant: Plant) -> None:
     op, bound = rule
     ok = value > bound if op == ">" else value >= bound
     if not ok:
-        raise ValueError(f"{key} = {value!r}: {name} must be {op} {bound:g}")
+        raise IblfError(f"{key} = {value!r}: {name} must be {op} {bound:g}")
 
 
 def _bounded_pairs(plant: Plant) -> list[tuple[str, str]]:
@@ -172,7 +173,7 @@ def _check_values(params: Mapping[str, float], vary: Mapping[str, VarySpec], pla
     for name, bound in _bounded_pairs(plant):
         if not abs(params[name]) < params[bound]:
             what = "the reference amplitude" if name == "yd_amp" else "the initial state"
-            raise ValueError(
+            raise IblfError(
                 f"params.{name} = {params[name]!r}: {what} must satisfy "
                 f"|{name}| < {bound} = {params[bound]:g}"
             )
@@ -190,7 +191,7 @@ def _check_values(params: Mapping[str, float], vary: Mapping[str, VarySpec], pla
         if not abs(worst) < limit:
             what = "the reference amplitude" if name == "yd_amp" else "the initial state"
             of = f"the smallest {bound} of sweep.vary.{bound}" if bound in vary else bound
-            raise ValueError(f"{key} = {worst!r}: {what} must satisfy |{name}| < {of} = {limit:g}")
+            raise IblfError(f"{key} = {worst!r}: {what} must satisfy |{name}| < {of} = {limit:g}")
 
 
 # ---------------------------------------------------------------- parsing
@@ -199,7 +200,7 @@ def _check_values(params: Mapping[str, float], vary: Mapping[str, VarySpec], pla
 def _known(table: Mapping, allowed: Sequence[str], where: str) -> None:
     unknown = [k for k in table if k not in allowed]
     if unknown:
-        raise ValueError(
+        raise IblfError(
             f"unknown key {where}{unknown[0]!r}" + (f" (and {unknown[1:]})" if unknown[1:] else "")
             + f"; allowed: {', '.join(allowed)}"
         )  # fmt: skip
@@ -208,29 +209,29 @@ def _known(table: Mapping, allowed: Sequence[str], where: str) -> None:
 def _table(raw: Mapping, key: str) -> Mapping:
     value = raw.get(key, {})
     if not isinstance(value, Mapping):
-        raise ValueError(f"[{key}] must be a table, got {value!r}")
+        raise IblfError(f"[{key}] must be a table, got {value!r}")
     return value
 
 
 def _number(key: str, value: Any, *, positive: bool = False, nonneg: bool = False) -> float:
     if not _is_number(value) or not math.isfinite(value):
-        raise ValueError(f"{key} = {value!r}: must be a finite number")
+        raise IblfError(f"{key} = {value!r}: must be a finite number")
     if positive and not value > 0:
-        raise ValueError(f"{key} = {value!r}: must be > 0")
+        raise IblfError(f"{key} = {value!r}: must be > 0")
     if nonneg and not value >= 0:
-        raise ValueError(f"{key} = {value!r}: must be >= 0")
+        raise IblfError(f"{key} = {value!r}: must be >= 0")
     return float(value)
 
 
 def _integer(key: str, value: Any, *, minimum: int) -> int:
     if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
-        raise ValueError(f"{key} = {value!r}: must be an integer >= {minimum}")
+        raise IblfError(f"{key} = {value!r}: must be an integer >= {minimum}")
     return value
 
 
 def _choice(key: str, value: Any, allowed: Sequence[str]) -> str:
     if value not in allowed:
-        raise ValueError(f"{key} = {value!r}: allowed values are {', '.join(allowed)}")
+        raise IblfError(f"{key} = {value!r}: allowed values are {', '.join(allowed)}")
     return value
 
 
@@ -262,22 +263,22 @@ def _parse_simulation(table: Mapping) -> Simulation:
         ),
     )
     if sim.settle_time > sim.t_final:
-        raise ValueError(
+        raise IblfError(
             f"simulation.settle_time = {sim.settle_time!r}: must be <= t_final = {sim.t_final!r}"
         )
     if sim.dt > sim.t_final:
-        raise ValueError(f"simulation.dt = {sim.dt!r}: must be <= t_final = {sim.t_final!r}")
+        raise IblfError(f"simulation.dt = {sim.dt!r}: must be <= t_final = {sim.t_final!r}")
     if sim.record_dt is None:
         sim = replace(sim, record_dt=min(max(0.01, sim.dt), sim.t_final))
     if sim.record_dt < sim.dt:
-        raise ValueError(f"simulation.record_dt = {sim.record_dt!r}: must be >= dt = {sim.dt!r}")
+        raise IblfError(f"simulation.record_dt = {sim.record_dt!r}: must be >= dt = {sim.dt!r}")
     if sim.record_dt > sim.t_final:
-        raise ValueError(
+        raise IblfError(
             f"simulation.record_dt = {sim.record_dt!r}: must be <= t_final = {sim.t_final!r}"
         )
     n_steps = round(sim.t_final / sim.dt)
     if not math.isclose(n_steps * sim.dt, sim.t_final, rel_tol=1e-9):
-        raise ValueError(
+        raise IblfError(
             f"simulation.t_final = {sim.t_final!r}: must be a whole number of steps dt = {sim.dt!r}"
         )
     return sim
@@ -291,7 +292,7 @@ def _parse_sweep(table: Mapping, allowed: Sequence[str]) -> Sweep:
         samples = _integer("sweep.samples", samples, minimum=1)
     vary_raw = table.get("vary", {})
     if not isinstance(vary_raw, Mapping):
-        raise ValueError(f"[sweep.vary] must be a table, got {vary_raw!r}")
+        raise IblfError(f"[sweep.vary] must be a table, got {vary_raw!r}")
     sweep = Sweep(
         samples=samples,
         method=_choice("sweep.method", table.get("method", d.method), METHODS),
@@ -300,7 +301,7 @@ def _parse_sweep(table: Mapping, allowed: Sequence[str]) -> Sweep:
         vary=parse_vary(vary_raw, allowed=allowed, static=STATIC_KEYS),
     )
     if sweep.method != "grid" and sweep.samples is None:
-        raise ValueError(f"sweep.samples is required for method = {sweep.method!r}")
+        raise IblfError(f"sweep.samples is required for method = {sweep.method!r}")
     check_design(dict(sweep.vary), sweep.method, sweep.samples)
     return sweep
 
@@ -310,17 +311,17 @@ def _parse_sensitivity(table: Mapping) -> Sensitivity:
     d = Sensitivity()
     base = _integer("sensitivity.base", table.get("base", d.base), minimum=2)
     if base & (base - 1):
-        raise ValueError(f"sensitivity.base = {base!r}: must be a power of two (e.g. 256)")
+        raise IblfError(f"sensitivity.base = {base!r}: must be a power of two (e.g. 256)")
     outputs = table.get("outputs", list(d.outputs))
     if not isinstance(outputs, list | tuple) or not outputs:
-        raise ValueError(
+        raise IblfError(
             f"sensitivity.outputs = {outputs!r}: must be a non-empty list of "
             + ", ".join(SENSITIVITY_OUTPUTS)
         )
     for out in outputs:
         _choice("sensitivity.outputs", out, SENSITIVITY_OUTPUTS)
     if len(set(outputs)) < len(outputs):
-        raise ValueError(f"sensitivity.outputs = {outputs!r}: names must not repeat")
+        raise IblfError(f"sensitivity.outputs = {outputs!r}: names must not repeat")
     return Sensitivity(
         base=base,
         outputs=tuple(outputs),
@@ -351,10 +352,10 @@ def parse_override(item: str) -> tuple[str, Any]:
     A bare word that is not TOML (`--set simulation.dtype=float32`) is taken as a string.
     """
     if "=" not in item:
-        raise ValueError(f"--set {item!r}: expected NAME=VALUE")
+        raise IblfError(f"--set {item!r}: expected NAME=VALUE")
     name, text = (s.strip() for s in item.split("=", 1))
     if not name:
-        raise ValueError(f"--set {item!r}: empty NAME")
+        raise IblfError(f"--set {item!r}: empty NAME")
     try:
         value = tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
@@ -378,7 +379,7 @@ def apply_overrides(raw: Mapping, overrides: Sequence[str]) -> dict:
             tables = ("simulation", "sweep", "params", "sensitivity", "execution", "search",
                       "probability")  # fmt: skip
             if table not in tables:
-                raise ValueError(f"--set {name}: tables are {', '.join(tables)}")
+                raise IblfError(f"--set {name}: tables are {', '.join(tables)}")
             out.setdefault(table, {})[key] = value
         else:
             out.setdefault("params", {})[name] = value
@@ -398,7 +399,7 @@ def _check_vary_names(raw: Mapping, plant: Plant, controller: str, allowed) -> N
     vary = raw.get("sweep", {}).get("vary", {}) if isinstance(raw.get("sweep"), Mapping) else {}
     for name in vary if isinstance(vary, Mapping) else ():
         if name not in allowed and (hint := _owner_hint(name, plant, controller)):
-            raise ValueError(
+            raise IblfError(
                 f"sweep.vary.{name} is not a parameter of plant {plant.name!r} with "
                 f"simulation.controller = {controller!r}{hint}"
             )
@@ -410,14 +411,14 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
     _known(raw, TOP_KEYS, "")
     name = raw.get("name")
     if not isinstance(name, str) or not _NAME.fullmatch(name):
-        raise ValueError(
+        raise IblfError(
             f"name = {name!r}: must be a folder name of letters, digits, '_', '-' and '.', "
             "not starting with '.'"
         )
     if "plant" not in raw:
-        raise ValueError('plant: missing; e.g. plant = "case1" or plant = "manipulator"')
+        raise IblfError('plant: missing; e.g. plant = "case1" or plant = "manipulator"')
     if not isinstance(raw["plant"], str):
-        raise ValueError(f"plant = {raw['plant']!r}: must be a plant name (a string)")
+        raise IblfError(f"plant = {raw['plant']!r}: must be a plant name (a string)")
     plant = get_plant(raw["plant"])
     sim_table = _table(raw, "simulation")
     controller = _choice(
@@ -428,11 +429,11 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
     params = default_params(plant, controller)
     for key, value in given.items():
         if key in STATIC_KEYS:
-            raise ValueError(
+            raise IblfError(
                 f"params.{key} is a static setting; put it under [simulation] or [sweep]"
             )
         if key not in allowed:
-            raise ValueError(
+            raise IblfError(
                 f"params.{key} is not a parameter of plant {plant.name!r} with "
                 f"simulation.controller = {controller!r}{_owner_hint(key, plant, controller)}"
                 "; allowed: " + ", ".join(allowed)
@@ -452,7 +453,7 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
     probability = None
     if "probability" in raw:
         if sweep is None:
-            raise ValueError("[probability]: the inputs are the [sweep.vary] box; no [sweep]")
+            raise IblfError("[probability]: the inputs are the [sweep.vary] box; no [sweep]")
         probability = parse_probability(raw["probability"], sweep.vary)
     return Config(name=name, plant=plant.name, params=params, simulation=simulation, sweep=sweep,
                   sensitivity=sens, execution=execution, search=search,
@@ -463,27 +464,27 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
     """Read a TOML config file and validate it (docs/design.md §5)."""
     path = Path(path)
     if path.is_dir():
-        raise ValueError(f"config file {str(path)!r} is a folder, not a TOML file")
+        raise IblfError(f"config file {str(path)!r} is a folder, not a TOML file")
     if not path.exists():
-        raise ValueError(f"config file {str(path)!r} does not exist")
+        raise IblfError(f"config file {str(path)!r} does not exist")
     try:
         raw = tomllib.loads(path.read_bytes().decode("utf-8"))
     except OSError as err:
-        raise ValueError(f"config file {str(path)!r}: cannot read it ({err.strerror})") from None
+        raise IblfError(f"config file {str(path)!r}: cannot read it ({err.strerror})") from None
     except UnicodeDecodeError as err:
-        raise ValueError(
+        raise IblfError(
             f"config file {str(path)!r}: not UTF-8 text (byte {err.object[err.start]:#04x} "
             f"at offset {err.start})"
         ) from None
     except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{path}: not valid TOML: {err}") from None
+        raise IblfError(f"{path}: not valid TOML: {err}") from None
     return parse_config(raw, overrides)
 
 
 def with_samples(cfg: Config, samples: int) -> Config:
     """The config with `sweep.samples` replaced (the `--samples` option)."""
     if cfg.sweep is None:
-        raise ValueError("--samples needs a config with a [sweep] table")
+        raise IblfError("--samples needs a config with a [sweep] table")
     _integer("--samples", samples, minimum=1)
     check_design(dict(cfg.sweep.vary), cfg.sweep.method, samples)
     return replace(cfg, sweep=replace(cfg.sweep, samples=samples))

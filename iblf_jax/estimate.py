@@ -15,6 +15,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from iblf_jax.errors import IblfError
+
 CPU_RATE = {"float32": 0.85e6, "float64": 0.5e6}  # sample-steps per second per CPU core
 GRADIENT_COST = 4.0  # a value-and-gradient step over a forward step (float64)
 
@@ -91,7 +93,7 @@ def check(estimate: Estimate | None, limit: float, yes: bool, command: str, ask=
 
     `yes` skips the question; `ask(prompt) -> bool` asks it (the CLI passes one only when
     its standard input is a terminal); without either, a long run is refused with a
-    `ValueError` that says how to run it anyway. Returns the line to print before a long
+    `IblfError` that says how to run it anyway. Returns the line to print before a long
     run that goes ahead ('' for a run within the limit).
     """
     if estimate is None or not math.isfinite(limit) or estimate.seconds <= limit:
@@ -99,7 +101,7 @@ def check(estimate: Estimate | None, limit: float, yes: bool, command: str, ask=
     what = f"this run is estimated at {estimate.describe()}"
     if yes or (ask is not None and ask(f"{command}: {what}; run it? [y/N] ")):
         return f"{command}: {what}; running it"
-    raise ValueError(
+    raise IblfError(
         f"{what}, above execution.confirm_above_s = {limit:g} s; pass --yes (or raise "
         "execution.confirm_above_s) to run it; nothing was written"
     )

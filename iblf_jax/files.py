@@ -12,6 +12,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
+from iblf_jax.errors import IblfError
+
 
 def _temporary(path: Path) -> tuple[int, Path]:
     """A new temporary file beside `path`, created with mode 0666 so that the kernel
@@ -38,19 +40,17 @@ def _shape_problem(out: Path) -> str | None:
 
 
 def check_writable_dir(path: str | Path) -> Path:
-    """Create `path` (and its parents) or raise a one-line `ValueError` saying why not."""
+    """Create `path` (and its parents) or raise a one-line `IblfError` saying why not."""
     path = Path(path)
     problem = _shape_problem(path)
     if problem:
-        raise ValueError(problem)
+        raise IblfError(problem)
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise ValueError(
-            f"output folder {str(path)!r}: cannot create it ({err.strerror})"
-        ) from None
+        raise IblfError(f"output folder {str(path)!r}: cannot create it ({err.strerror})") from None
     if not os.access(path, os.W_OK | os.X_OK):
-        raise ValueError(f"output folder {str(path)!r}: not writable")
+        raise IblfError(f"output folder {str(path)!r}: not writable")
     return path
 
 
@@ -106,16 +106,16 @@ def check_output(out: str | Path, patterns: tuple[str, ...], overwrite: bool, cm
     out = Path(out)
     problem = _shape_problem(out)
     if problem:
-        raise ValueError(problem)
+        raise IblfError(problem)
     present = _present(out)
     if not present:
         return []
     if not overwrite:
-        raise ValueError(f"{out} is not empty; {resume_hint}use --overwrite to replace what "
+        raise IblfError(f"{out} is not empty; {resume_hint}use --overwrite to replace what "
                          f"{cmd} wrote there")  # fmt: skip
     foreign = [str(p.relative_to(out)) for p in present if not _ours(p, out, patterns)]
     if foreign:
-        raise ValueError(
+        raise IblfError(
             f"--overwrite: {out} holds files {cmd} did not write: {sorted(foreign)[:5]}; "
             "nothing was deleted"
         )

@@ -12,6 +12,7 @@ from iblf_jax import metrics as mt
 from iblf_jax import rk4
 from iblf_jax.adaptation import rescale_to_ball
 from iblf_jax.closed_loop import Outputs, State, initial_state, vector_field
+from iblf_jax.errors import IblfError
 from iblf_jax.fast import rk4_step_factored
 from iblf_jax.params import Params, Spec
 from iblf_jax.rk4 import RK4, ButcherTableau, axpy, first_bad, start_tol
@@ -163,7 +164,7 @@ def _record(carry: Carry, t, p: Params, spec: Spec) -> Record:
 def simulate_recorded(p: Params, spec: Spec, every: int):
     """`simulate`, plus the trajectory at every `every`-th step end and at `t_final`."""
     if every < 1:
-        raise ValueError(f"record every must be >= 1 step, got {every}")
+        raise IblfError(f"record every must be >= 1 step, got {every}")
     dtype = spec.jnp_dtype
     blocks, rest = divmod(spec.n_steps, every)
 

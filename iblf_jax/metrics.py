@@ -14,11 +14,12 @@ from iblf_jax.closed_loop import Outputs, State
 from iblf_jax.controllers.base import Controller
 from iblf_jax.params import Params, Spec
 from iblf_jax.plants.base import Plant
+from iblf_jax.status import LABELS, NO_VAR, StatusCode
 
-# Status codes, first match wins within a state (docs/design.md §3.3).
-STATUSES = ("ok", "state_violation", "input_violation", "infeasible", "nonfinite")
-OK, STATE_VIOLATION, INPUT_VIOLATION, INFEASIBLE, NONFINITE = range(len(STATUSES))
-NO_VAR = -1
+# The status codes as plain ints for the rollout, and their table values, from their
+# owner `iblf_jax.status` (first match wins within a state, docs/design.md §3.3).
+STATUSES = LABELS
+OK, STATE_VIOLATION, INPUT_VIOLATION, INFEASIBLE, NONFINITE = map(int, StatusCode)
 
 
 def fail_var_names(plant: Plant, controller: str = "iblf") -> tuple[str, ...]:

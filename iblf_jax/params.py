@@ -16,6 +16,7 @@ import numpy as np
 
 from iblf_jax.controllers import NAMES as CONTROLLERS
 from iblf_jax.controllers import get_controller
+from iblf_jax.errors import IblfError
 from iblf_jax.plants.base import Plant
 
 Params = dict[str, jnp.ndarray]
@@ -83,7 +84,7 @@ def default_params(plant: Plant, controller: str = "iblf") -> dict[str, float]:
             values[name] = float(given.get(name, _generic_default(name)))
     unknown = set(given) - set(param_names(plant))
     if unknown:
-        raise ValueError(f"plant {plant.name!r}: defaults for unknown names {sorted(unknown)}")
+        raise IblfError(f"plant {plant.name!r}: defaults for unknown names {sorted(unknown)}")
     if extra:
         values.update(get_controller(controller).extra_defaults(values, plant.order))
     return {name: float(values[name]) for name in param_names(plant, controller)}
@@ -104,22 +105,22 @@ class Spec:
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
-            raise ValueError(f"controller = {self.controller!r}; allowed: {CONTROLLERS}")
+            raise IblfError(f"controller = {self.controller!r}; allowed: {CONTROLLERS}")
         if self.projection not in PROJECTIONS:
-            raise ValueError(f"projection = {self.projection!r}; allowed: {PROJECTIONS}")
+            raise IblfError(f"projection = {self.projection!r}; allowed: {PROJECTIONS}")
         if self.integrator not in INTEGRATORS:
-            raise ValueError(f"integrator = {self.integrator!r}; allowed: {INTEGRATORS}")
+            raise IblfError(f"integrator = {self.integrator!r}; allowed: {INTEGRATORS}")
         if self.dtype not in DTYPES:
-            raise ValueError(f"dtype = {self.dtype!r}; allowed: {DTYPES}")
+            raise IblfError(f"dtype = {self.dtype!r}; allowed: {DTYPES}")
         if not self.dt > 0 or self.n_steps < 1:
-            raise ValueError(f"need dt > 0 and n_steps >= 1, got {self.dt}, {self.n_steps}")
+            raise IblfError(f"need dt > 0 and n_steps >= 1, got {self.dt}, {self.n_steps}")
 
     @classmethod
     def from_times(cls, plant: Plant, t_final: float, dt: float, settle_time: float, **kw):
         """Step counts from times; `t_final / dt` must be a whole number of steps."""
         n_steps = round(t_final / dt)
         if n_steps < 1 or not math.isclose(n_steps * dt, t_final, rel_tol=1e-9, abs_tol=0.0):
-            raise ValueError(
+            raise IblfError(
                 f"simulation.t_final = {t_final} is not a whole number of steps of dt = {dt}"
             )
         settle_steps = math.ceil(settle_time / dt - 1e-9)
@@ -154,5 +155,5 @@ def as_params(values: Mapping[str, float | np.ndarray], spec: Spec) -> Params:
     missing = [n for n in names if n not in values]
     extra = [n for n in values if n not in names]
     if missing or extra:
-        raise ValueError(f"parameters: missing {missing}, unknown {extra}")
+        raise IblfError(f"parameters: missing {missing}, unknown {extra}")
     return {n: jnp.asarray(values[n], dtype=spec.jnp_dtype) for n in names}

@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import os
 
+from iblf_jax.errors import IblfError
+
 DEVICES_FLAG = "xla_force_host_platform_device_count"
 
 
@@ -62,7 +64,7 @@ def require_x64(dtype: str) -> None:
     import jax
 
     if not jax.config.jax_enable_x64:
-        raise ValueError(
+        raise IblfError(
             "simulation.dtype = 'float64' needs JAX's 64-bit mode, which is off in this "
             "process: call iblf_jax.setup() (or jax.config.update('jax_enable_x64', True)) "
             "before the first JAX computation, or use simulation.dtype = 'float32'"

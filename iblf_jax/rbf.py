@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 import numpy as np
 
+from iblf_jax.errors import IblfError
+
 
 @dataclass(frozen=True)
 class RBFNetwork:
@@ -23,13 +25,13 @@ class RBFNetwork:
 
     def __post_init__(self) -> None:
         if len(self.centres) != len(self.radii):
-            raise ValueError(
+            raise IblfError(
                 f"RBFNetwork: {len(self.centres)} centre lists but {len(self.radii)} radii"
             )
         if any(len(c) == 0 for c in self.centres):
-            raise ValueError("RBFNetwork: every input needs at least one centre")
+            raise IblfError("RBFNetwork: every input needs at least one centre")
         if any(not r > 0 for r in self.radii):
-            raise ValueError(f"RBFNetwork: radii must be > 0, got {self.radii}")
+            raise IblfError(f"RBFNetwork: radii must be > 0, got {self.radii}")
 
     @classmethod
     def grid(cls, centres, radii) -> RBFNetwork:

@@ -10,6 +10,7 @@ from iblf_jax import report
 from iblf_jax.config import Config, parse_config
 from iblf_jax.files import owned_output, write_text_atomic
 from iblf_jax.run import OUTPUTS, simulate_into
+from iblf_jax.status import OK_LABEL
 
 # The plants' defaults are the paper's values, so each run only names what differs.
 PAPER_RUNS = {
@@ -61,7 +62,7 @@ class Claim:
 
 
 def _constraints(row: dict) -> tuple[str, bool]:
-    holds = row["status"] == "ok" and row["margin_rel_min"] > 0
+    holds = row["status"] == OK_LABEL and row["margin_rel_min"] > 0
     text = f"status {row['status']}, smallest relative margin {row['margin_rel_min']:.3f}"
     return text, holds
 

@@ -1,6 +1,6 @@
 """The `iblf` command's exit code on each branch of `cli.main`, in-process.
 
-0 when the command returns; 2 and one line `iblf CMD: error: ...` for a `ValueError`
+0 when the command returns; 2 and one line `iblf CMD: error: ...` for an `IblfError`
 (bad input, a busy folder) and for an `OSError` the checks could not foresee (with the
 file it names); 130 and `iblf: interrupted` for Ctrl-C, also when a library swallowed
 the KeyboardInterrupt on its way up; argparse's 2 for a malformed command line. Each
@@ -16,6 +16,7 @@ import pytest
 
 from iblf_jax import cli
 from iblf_jax.config import parse_config, to_toml
+from iblf_jax.errors import IblfError
 from iblf_jax.sweep.store import FolderBusy
 
 
@@ -24,7 +25,11 @@ def ok(args):
 
 
 def bad_value(args):
-    raise ValueError("sweep.samples = -1: must be a positive integer")
+    raise IblfError("sweep.samples = -1: must be a positive integer")
+
+
+def bug(args):  # a ValueError that is not the user's: not disguised as bad input
+    raise ValueError("operands could not be broadcast together")
 
 
 def busy(args):
@@ -64,6 +69,13 @@ def test_each_branch_of_main_has_its_exit_code(monkeypatch, capsys, command, cod
     assert cli.main(["summarize", "D"]) == code
     cap = capsys.readouterr()
     assert (cap.err, cap.out) == (err, out)
+
+
+def test_an_error_that_is_not_the_users_shows_its_traceback(monkeypatch, capsys):
+    monkeypatch.setitem(cli.COMMANDS, "summarize", bug)
+    with pytest.raises(ValueError, match="broadcast"):
+        cli.main(["summarize", "D"])
+    assert capsys.readouterr().err == ""
 
 
 def test_a_malformed_command_line_is_argparse_exit_2(capsys):

@@ -2,8 +2,8 @@
 failing chunks and a killed client (CPU only, short horizons, one LocalCluster shared by
 the module: two single-threaded worker processes).
 
-Faults are injected with the test hook file (`IBLF_TEST_HOOKS`, `chunks._test_hooks`),
-which every worker reads before each chunk.
+Faults are injected with the test hook file (`IBLF_TEST_HOOKS`), which every worker
+reads before each chunk through the task wrapper it preloads (`tests/faults.py`).
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ import logging
 import signal
 from pathlib import Path
 
+import faults
 import jax
 import numpy as np
 import pytest
@@ -50,7 +51,7 @@ def cluster(hooks):
     env = {**worker_environment(1), "IBLF_TEST_HOOKS": str(hooks)}
     kw = {"dashboard_address": None, "silence_logs": logging.ERROR}
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, env=env,
-                                  **kw) as c:  # fmt: skip
+                                  preload=[str(faults.PATH)], **kw) as c:  # fmt: skip
         yield c
 
 

@@ -1,8 +1,8 @@
 """The result folder can be trusted: one owner, verified parts, nothing mixed or lost.
 
 Concurrency, kills and Ctrl-C are exercised with real processes (`python -m iblf_jax.cli`);
-a test hook file (`IBLF_TEST_HOOKS`, read by `chunks._test_hooks`) slows chunks down so
-that a second process meets the first one mid-sweep. Ground truth is an uninterrupted
+a test hook file (`IBLF_TEST_HOOKS`, read by the task wrapper of `tests/faults.py`) slows
+chunks down so that a second process meets the first one mid-sweep. Ground truth is an uninterrupted
 in-process sweep of the same config, compared bit for bit.
 """
 
@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+import faults
 import pandas as pd
 import pytest
 from pandas.testing import assert_frame_equal
@@ -59,9 +60,11 @@ def reference(tmp_path_factory):
 
 # The `iblf` console script, with SIGINT as a terminal delivers it: a parent (a shell
 # running us in the background) may have started the test run with SIGINT ignored.
+# Its chunk tasks (and its Dask workers') carry the faults of the hook file (tests/faults.py).
 LAUNCH = (
-    "import signal, runpy, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-    "sys.argv = ['iblf', *sys.argv[1:]]; runpy.run_module('iblf_jax.cli', run_name='__main__')"
+    "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+    f"sys.path.insert(0, {str(Path(__file__).parent)!r}); import faults; faults.install_cli(); "
+    "sys.argv = ['iblf', *sys.argv[1:]]; import iblf_jax.cli; sys.exit(iblf_jax.cli.main())"
 )
 
 
@@ -70,6 +73,7 @@ def cli_proc(args, hooks: dict | None, tmp: Path, **kw) -> subprocess.Popen:
     if hooks is not None:
         (tmp / "hooks.json").write_text(json.dumps(hooks))
         env["IBLF_TEST_HOOKS"] = str(tmp / "hooks.json")
+        env.update(faults.worker_preload_env())
     pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
     return subprocess.Popen([sys.executable, "-c", LAUNCH, *args], env=env, cwd=tmp, **pipes, **kw)
 

@@ -17,8 +17,8 @@ from iblf_jax import cli
 from iblf_jax.config import SENSITIVITY_OUTPUTS, parse_config, to_toml
 from iblf_jax.sensitivity import analyse, sensitivity, sensitivity_config
 from iblf_jax.sensitivity.analysis import OUTPUTS, output_table, sobol_indices
-from iblf_jax.sensitivity.design import check_saltelli, saltelli_columns, saltelli_unit
-from iblf_jax.sweep.sampling import Choice, Range
+from iblf_jax.sweep.saltelli import check_saltelli, saltelli_unit
+from iblf_jax.sweep.sampling import Choice, Range, draw_chunk
 
 PI = math.pi
 
@@ -30,6 +30,11 @@ def ishigami_indices(a: float = 7.0, b: float = 0.1) -> dict[str, tuple[float, f
     v13 = 8 * b * b * PI**8 / 225
     v = v1 + v2 + v13
     return {"x1": (v1 / v, (v1 + v13) / v), "x2": (v2 / v, v2 / v), "x3": (0.0, v13 / v)}
+
+
+def saltelli_columns(vary: dict, samples: int, seed: int, start=0, stop=None) -> dict:
+    """Rows `start:stop` of the `"saltelli"` sweep method on the box, as a sweep draws them."""
+    return draw_chunk(vary, "saltelli", samples, seed, start, samples if stop is None else stop)
 
 
 def design_rows(vary: dict, base: int, seed: int, chunk: int) -> pd.DataFrame:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from iblf_jax.controllers import blf, iblf, quadratic
 from iblf_jax.controllers.base import Controller
+from iblf_jax.errors import IblfError
 
 CONTROLLERS: dict[str, Controller] = {"iblf": iblf, "blf": blf, "quadratic": quadratic}
 NAMES = tuple(CONTROLLERS)
@@ -31,7 +32,7 @@ def get_controller(name: str) -> Controller:
     try:
         return CONTROLLERS[name]
     except KeyError:
-        raise ValueError(
+        raise IblfError(
             f"controller = {name!r} is not a known controller; allowed: {', '.join(NAMES)}"
         ) from None
 

@@ -1,5 +1,6 @@
 """Plants: one module per plant, and a registry by name."""
 
+from iblf_jax.errors import IblfError
 from iblf_jax.plants.base import Plant
 from iblf_jax.plants.case1 import CASE1
 from iblf_jax.plants.manipulator import MANIPULATOR
@@ -18,7 +19,7 @@ def get_plant(name: str) -> Plant:
     try:
         return PLANTS[name]
     except KeyError:
-        raise ValueError(
+        raise IblfError(
             f"plant = {name!r} is not a known plant; known: {', '.join(sorted(PLANTS))}"
         ) from None
 

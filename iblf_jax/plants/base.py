@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import jax.numpy as jnp
 
+from iblf_jax.errors import IblfError
 from iblf_jax.rbf import RBFNetwork
 
 # f(x, p) -> (f_1(x_1), ..., f_n(x_1..x_n)) as one array of shape (n,).
@@ -41,14 +42,14 @@ class Plant:
 
     def __post_init__(self) -> None:
         if self.order < 1:
-            raise ValueError(f"plant {self.name!r}: order must be >= 1, got {self.order}")
+            raise IblfError(f"plant {self.name!r}: order must be >= 1, got {self.order}")
         if len(self.networks) != self.order:
-            raise ValueError(
+            raise IblfError(
                 f"plant {self.name!r}: {len(self.networks)} networks for order {self.order}"
             )
         for i, net in enumerate(self.networks, start=1):
             if net is not None and net.n_inputs != i:
-                raise ValueError(
+                raise IblfError(
                     f"plant {self.name!r}: network {i} approximates f_{i}(x_1..x_{i}) and "
                     f"needs {i} inputs, got {net.n_inputs}"
                 )

@@ -16,6 +16,8 @@ from typing import NamedTuple
 
 from scipy import special, stats
 
+from iblf_jax.errors import IblfError
+
 METHODS = ("clopper-pearson", "wilson")
 
 
@@ -29,11 +31,11 @@ class Interval(NamedTuple):
 
 def _check(k: int, n: int, level: float) -> None:
     if not (isinstance(n, int) and n >= 1):
-        raise ValueError(f"n = {n!r}: must be an integer >= 1")
+        raise IblfError(f"n = {n!r}: must be an integer >= 1")
     if not (isinstance(k, int) and 0 <= k <= n):
-        raise ValueError(f"k = {k!r}: must be an integer in [0, n = {n}]")
+        raise IblfError(f"k = {k!r}: must be an integer in [0, n = {n}]")
     if not 0.0 < level < 1.0:
-        raise ValueError(f"level = {level!r}: must be in (0, 1)")
+        raise IblfError(f"level = {level!r}: must be in (0, 1)")
 
 
 def clopper_pearson(k: int, n: int, level: float = 0.95) -> Interval:
@@ -63,7 +65,7 @@ def interval(k: int, n: int, level: float = 0.95, method: str = "clopper-pearson
         return clopper_pearson(k, n, level)
     if method == "wilson":
         return wilson(k, n, level)
-    raise ValueError(f"interval method {method!r}: allowed values are {', '.join(METHODS)}")
+    raise IblfError(f"interval method {method!r}: allowed values are {', '.join(METHODS)}")
 
 
 def describe(iv: Interval, k: int, n: int) -> str:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from iblf_jax.errors import IblfError
 from iblf_jax.probability.intervals import Interval, interval
 
 
@@ -51,7 +52,7 @@ def montecarlo(
     """`n` i.i.d. uniform points (numpy `default_rng(seed)`, drawn `batch` at a time: the
     same points whatever the batch), `g` on each batch; `progress(done, failed)`."""
     if n < 1:
-        raise ValueError(f"n = {n!r}: must be >= 1")
+        raise IblfError(f"n = {n!r}: must be >= 1")
     rng = np.random.default_rng(seed)
     pts, vals, done = [], [], 0
     while done < n:

@@ -34,6 +34,7 @@ import pandas as pd
 from scipy import special
 
 from iblf_jax.config import Config, to_toml
+from iblf_jax.errors import IblfError
 from iblf_jax.files import write_atomic, write_text_atomic
 from iblf_jax.probability.montecarlo import (
     MonteCarloResult,
@@ -64,7 +65,7 @@ def failure_event(cfg: Config) -> tuple[ob.Objective, float, Search]:
     search = cfg.search or Search()
     obj = objective_of(replace(cfg, search=search))
     if not math.isfinite(search.target):
-        raise ValueError(
+        raise IblfError(
             "search.threshold: missing; iblf probability with objective = 'metric' needs a "
             "threshold (a failure is a value at or beyond it)"
         )
@@ -119,7 +120,7 @@ class LimitState:
 def limit_state(cfg: Config) -> LimitState:
     """The batched limit state of a config's box and failure event (validates both)."""
     if cfg.sweep is None:
-        raise ValueError("iblf probability: the inputs are the [sweep.vary] box; no [sweep]")
+        raise IblfError("iblf probability: the inputs are the [sweep.vary] box; no [sweep]")
     settings = cfg.probability or Probability()
     obj, _, _ = failure_event(cfg)
     box = Box.from_vary(cfg.sweep.vary)
@@ -295,14 +296,14 @@ def _prepare(store: Store, overwrite: bool) -> None:
     if not present:
         return
     if not overwrite:
-        raise ValueError(f"{out} is not empty; use --overwrite to replace what iblf "
+        raise IblfError(f"{out} is not empty; use --overwrite to replace what iblf "
                          "probability wrote there")  # fmt: skip
     ours = set(OUTPUTS)
     foreign = [str(p.relative_to(out)) for p in present
                if not (p.parent == out and (p.name in ours or
                        (p.name.startswith(".") and p.name.endswith(".tmp"))))]  # fmt: skip
     if foreign:
-        raise ValueError(f"--overwrite: {out} holds files iblf probability did not write: "
+        raise IblfError(f"--overwrite: {out} holds files iblf probability did not write: "
                          f"{sorted(foreign)[:5]}; nothing was deleted")  # fmt: skip
     for p in present:
         p.unlink()
@@ -445,16 +446,16 @@ def from_sweep(
 
     store = Store(sweep_dir)
     if not store.config_path.is_file():
-        raise ValueError(f"{store.out}: not a sweep folder (no config.toml)")
+        raise IblfError(f"{store.out}: not a sweep folder (no config.toml)")
     text = store.read_config_text()
     cfg = parse_config(tomllib.loads(text))
     if cfg.sweep is None or cfg.sweep.method != "random":
         method_ = cfg.sweep.method if cfg.sweep else None
-        raise ValueError(f"{store.config_path}: sweep.method = {method_!r}: a binomial "
+        raise IblfError(f"{store.config_path}: sweep.method = {method_!r}: a binomial "
                          "estimate needs i.i.d. samples, sweep.method = 'random'")  # fmt: skip
     bad = [c for c in store.check_parts(list(plan(cfg)), fingerprint(text)) if c.problem]
     if bad:
-        raise ValueError(f"{store.out}: {len(bad)} part(s) do not hold what they claim "
+        raise IblfError(f"{store.out}: {len(bad)} part(s) do not hold what they claim "
                          f"({bad[0].path.name}: {bad[0].problem})")  # fmt: skip
     obj, target, _ = failure_event(cfg)
     failed, n, rows = 0, 0, []
@@ -467,7 +468,7 @@ def from_sweep(
         failed, n = failed + int(fail.sum()), n + len(part)
         rows.append(part[fail])
     if n == 0:
-        raise ValueError(f"{store.out}: no result parts under {store.samples}")
+        raise IblfError(f"{store.out}: no result parts under {store.samples}")
     p = failed / n
     iv = interval(failed, n, level, method)
     fails = pd.concat(rows, ignore_index=True)

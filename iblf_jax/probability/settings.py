@@ -1,7 +1,7 @@
 """The `[probability]` config table: a frozen dataclass and its validation (no JAX here).
 
 `iblf_jax.config.parse_config` calls `parse_probability`; every bad key or value raises a
-`ValueError` naming `probability.KEY`, the value and what is allowed.
+`IblfError` naming `probability.KEY`, the value and what is allowed.
 
 The failure event is not set here: it is the `[search]` table's objective at or below
 its threshold (`iblf_jax.probability.run`), so a failure means what `iblf search` calls
@@ -14,6 +14,8 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
+
+from iblf_jax.errors import IblfError
 
 ESTIMATORS = ("subset", "montecarlo")
 INTERVALS = ("clopper-pearson", "wilson")
@@ -42,8 +44,8 @@ class Probability:
     normal: Mapping[str, Normal] | None = None  # truncated-normal inputs (default: uniform)
 
 
-def _fail(key: str, value: Any, allowed: str) -> ValueError:
-    return ValueError(f"probability.{key} = {value!r}: {allowed}")
+def _fail(key: str, value: Any, allowed: str) -> IblfError:
+    return IblfError(f"probability.{key} = {value!r}: {allowed}")
 
 
 def _int(table: Mapping, key: str, default: int, minimum: int) -> int:
@@ -89,11 +91,11 @@ def _normal(table: Any, vary: Mapping) -> dict[str, Normal] | None:
 def parse_probability(table: Mapping, vary: Mapping) -> Probability:
     """Validate a raw `[probability]` table; `vary` is the parsed `[sweep.vary]`."""
     if not isinstance(table, Mapping):
-        raise ValueError(f"[probability] must be a table, got {table!r}")
+        raise IblfError(f"[probability] must be a table, got {table!r}")
     fields = tuple(Probability.__dataclass_fields__)
     unknown = [k for k in table if k not in fields]
     if unknown:
-        raise ValueError(f"unknown key probability.{unknown[0]}; allowed: {', '.join(fields)}")
+        raise IblfError(f"unknown key probability.{unknown[0]}; allowed: {', '.join(fields)}")
     d = Probability()
     estimator = table.get("estimator", d.estimator)
     if estimator not in ESTIMATORS:

@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import special
 
+from iblf_jax.errors import IblfError
+
 LimitState = Callable[[np.ndarray], np.ndarray]  # (m, d) unit points -> (m,) values
 
 
@@ -94,14 +96,14 @@ def metropolis_proposal(u: np.ndarray, std: float, rng: np.random.Generator) -> 
 
 def _check(n: int, p0: float, std: float, max_levels: int) -> tuple[int, int]:
     if not 0 < p0 < 1:
-        raise ValueError(f"p0 = {p0!r}: must be in (0, 1), e.g. 0.1")
+        raise IblfError(f"p0 = {p0!r}: must be in (0, 1), e.g. 0.1")
     nc = round(p0 * n)
     if nc < 1 or nc * round(1 / p0) != n or not np.isclose(nc, p0 * n):
-        raise ValueError(f"n = {n!r}: must be a multiple of 1 / p0 = {1 / p0:g} (p0 n chains)")
+        raise IblfError(f"n = {n!r}: must be a multiple of 1 / p0 = {1 / p0:g} (p0 n chains)")
     if not std > 0:
-        raise ValueError(f"proposal_std = {std!r}: must be > 0")
+        raise IblfError(f"proposal_std = {std!r}: must be > 0")
     if max_levels < 1:
-        raise ValueError(f"max_levels = {max_levels!r}: must be >= 1")
+        raise IblfError(f"max_levels = {max_levels!r}: must be >= 1")
     return nc, n // nc
 
 

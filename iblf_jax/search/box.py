@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from iblf_jax.errors import IblfError
 from iblf_jax.sweep.sampling import Choice, VarySpec
 
 
@@ -23,10 +24,10 @@ class Box:
     @classmethod
     def from_vary(cls, vary: Mapping[str, VarySpec]) -> Box:
         if not vary:
-            raise ValueError("search: [sweep.vary] is empty; the search box needs ranges")
+            raise IblfError("search: [sweep.vary] is empty; the search box needs ranges")
         for name, spec in vary.items():
             if isinstance(spec, Choice):
-                raise ValueError(
+                raise IblfError(
                     f"sweep.vary.{name} = {{ values = {list(spec.values)} }}: a search box "
                     "needs ranges { low = ..., high = ... }"
                 )

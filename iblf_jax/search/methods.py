@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from iblf_jax.errors import IblfError
 from iblf_jax.sweep.sampling import sobol_rows
 
 METHODS = ("random", "sobol", "cmaes", "gradient")  # optimisers
@@ -362,4 +363,4 @@ def make_method(name: str, dim: int, batch: int, **options):
     if name == "subset":
         return Subset(dim, **options)
     allowed = ", ".join(METHODS + FALSIFIERS)
-    raise ValueError(f"search.methods: {name!r} is not a method; allowed: {allowed}")
+    raise IblfError(f"search.methods: {name!r} is not a method; allowed: {allowed}")

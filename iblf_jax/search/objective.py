@@ -49,6 +49,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from iblf_jax.status import OK_LABEL, StatusCode
+
 OBJECTIVES = ("robustness", "tracking", "metric")
 DIRECTIONS = ("min", "max")
 FAIL_VALUE = 1e3  # a failed sample under require_ok, above any relative margin or metric
@@ -91,8 +93,8 @@ def is_ok(cols: Mapping) -> object:
     """`status == ok` for integer codes (rollout output) and for strings (decoded rows)."""
     status = cols["status"]
     if (isinstance(status, np.ndarray) and status.dtype == object) or isinstance(status, str):
-        return np.asarray(status) == "ok"
-    return status == 0
+        return np.asarray(status) == OK_LABEL
+    return status == int(StatusCode.OK)
 
 
 def bounded(controller: str, order: int) -> tuple[tuple[str, str], ...]:

@@ -38,6 +38,7 @@ import numpy as np
 import pandas as pd
 
 from iblf_jax.config import Config, Execution, to_toml
+from iblf_jax.errors import IblfError
 from iblf_jax.estimate import mem_available as _mem_available  # tests patch it here
 from iblf_jax.files import hook_pause, owned_output, write_atomic, write_text_atomic
 from iblf_jax.search import objective as ob
@@ -74,9 +75,9 @@ def _names(cfg: Config) -> tuple[str, ...]:
 def evaluator(cfg: Config) -> Evaluator:
     """The batched evaluator of a config's search box and objective."""
     if cfg.search is None:
-        raise ValueError("the config has no [search] table: nothing to search")
+        raise IblfError("the config has no [search] table: nothing to search")
     if cfg.sweep is None:
-        raise ValueError("search: the box comes from [sweep.vary]; the config has no [sweep]")
+        raise IblfError("search: the box comes from [sweep.vary]; the config has no [sweep]")
     box = Box.from_vary(cfg.sweep.vary)
     return Evaluator(cfg.spec(), dict(cfg.params), box, objective_of(cfg), cfg.search.batch,
                      smooth=cfg.search.smooth, names=_names(cfg))  # fmt: skip
@@ -330,7 +331,7 @@ def check_size(cfg: Config, peers: Mapping[str, Peer] | None = None) -> None:
     need, have = rows * ROW_BYTES, _mem_available()
     if have is not None and need > 0.8 * have:
         fits = max(int(0.8 * have) // (ROW_BYTES * s.trials * n_methods), 0)
-        raise ValueError(
+        raise IblfError(
             f"search.budget = {s.budget}: its history of budget x trials x methods = "
             f"{s.budget} x {s.trials} x {n_methods} = {rows:.3g} rows needs about "
             f"{need / 2**30:.1f} GiB of host memory, {have / 2**30:.1f} GiB available; "
@@ -365,13 +366,13 @@ def _owned(out: Path, text: str, overwrite: bool, resume: bool) -> Iterator[Path
         return
     store = Store(out)
     if not store.exists() and not (out / ".lock").exists():
-        raise ValueError(f"--resume: {out} holds no search (no config.toml); run without it")
+        raise IblfError(f"--resume: {out} holds no search (no config.toml); run without it")
     with store.lock("run a search"):
         if not store.exists():
-            raise ValueError(f"--resume: {out} holds no search (no config.toml); run without it")
+            raise IblfError(f"--resume: {out} holds no search (no config.toml); run without it")
         old = store.read_config_text()
         if old != text:
-            raise ValueError(
+            raise IblfError(
                 f"--resume: the config differs from the one in {store.config_path}: "
                 f"{_first_difference(old, text)}; resume with the same config, or use "
                 "--overwrite to start again"
@@ -418,7 +419,7 @@ def search(
     what was kept.
     """
     if resume and overwrite:
-        raise ValueError("--resume and --overwrite exclude each other")
+        raise IblfError("--resume and --overwrite exclude each other")
     ev = evaluator(cfg)  # validates before anything is written
     out = Path(out) if out is not None else Path("results") / cfg.name / "search"
     check_size(cfg, peers)

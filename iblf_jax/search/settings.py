@@ -1,7 +1,7 @@
 """The `[search]` config table: a frozen dataclass and its validation (no JAX here).
 
 `iblf_jax.config.parse_config` calls `parse_search`; every bad key or value raises a
-`ValueError` naming `search.KEY`, the value and what is allowed.
+`IblfError` naming `search.KEY`, the value and what is allowed.
 """
 
 from __future__ import annotations
@@ -10,6 +10,8 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
+
+from iblf_jax.errors import IblfError
 
 OBJECTIVES = ("robustness", "tracking", "metric")
 METHODS = ("random", "sobol", "cmaes", "gradient", "subset")  # subset: iblf_jax.probability
@@ -46,8 +48,8 @@ class Search:
         return -t if self.objective == "metric" and self.direction == "max" else t
 
 
-def _fail(key: str, value: Any, allowed: str) -> ValueError:
-    return ValueError(f"search.{key} = {value!r}: {allowed}")
+def _fail(key: str, value: Any, allowed: str) -> IblfError:
+    return IblfError(f"search.{key} = {value!r}: {allowed}")
 
 
 def _int(table: Mapping, key: str, default: int, minimum: int) -> int:
@@ -87,11 +89,11 @@ def _one_of(table: Mapping, key: str, default: str, allowed: Sequence[str]) -> s
 def parse_search(table: Mapping, metric_names: Sequence[str]) -> Search:
     """Validate a raw `[search]` table; `metric_names` are the plant's metric columns."""
     if not isinstance(table, Mapping):
-        raise ValueError(f"[search] must be a table, got {table!r}")
+        raise IblfError(f"[search] must be a table, got {table!r}")
     fields = tuple(Search.__dataclass_fields__)
     unknown = [k for k in table if k not in fields]
     if unknown:
-        raise ValueError(f"unknown key search.{unknown[0]}; allowed: {', '.join(fields)}")
+        raise IblfError(f"unknown key search.{unknown[0]}; allowed: {', '.join(fields)}")
     d = Search()
     methods = table.get("methods", list(d.methods))
     if not isinstance(methods, list | tuple) or not methods:
@@ -121,12 +123,12 @@ def parse_search(table: Mapping, metric_names: Sequence[str]) -> Search:
         smooth=_float(table, "smooth", d.smooth, nonneg=True),
     )
     if objective == "tracking" and s.z1_bound is None:
-        raise ValueError("search.z1_bound: missing; objective = 'tracking' needs it, e.g. 0.015")
+        raise IblfError("search.z1_bound: missing; objective = 'tracking' needs it, e.g. 0.015")
     if objective != "tracking" and "z1_bound" in table:
         raise _fail("z1_bound", s.z1_bound, "only used by objective = 'tracking'")
     if objective == "metric":
         if "metric" not in table:
-            raise ValueError("search.objective = 'metric' needs search.metric, one of "
+            raise IblfError("search.objective = 'metric' needs search.metric, one of "
                              + ", ".join(metric_names))  # fmt: skip
         if s.metric not in metric_names:
             raise _fail("metric", s.metric, f"allowed metric columns are {', '.join(metric_names)}")

@@ -3,8 +3,8 @@
 The estimators and their bootstrap intervals are SALib's (`SALib.analyze.sobol.analyze`:
 Saltelli's 2010 first-order and Jansen's total-effect estimators, intervals `z * std` of
 the estimates over bootstrap resamples of the base points): it reads exactly the
-row order of `iblf_jax.sensitivity.design`. No second-order indices: they need the `BA`
-rows as well, `N (2 D + 2)` runs instead of `N (D + 2)`.
+row order of the `"saltelli"` sweep method (`iblf_jax.sweep.saltelli`). No second-order
+indices: they need the `BA` rows as well, `N (2 D + 2)` runs instead of `N (D + 2)`.
 
 Failed samples are values of their own, never NaN (a NaN would turn every index NaN):
 each output gives a failed sample the worst value it can have, see `OUTPUTS`.
@@ -18,7 +18,9 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
-from iblf_jax.sensitivity.design import rows_per_base
+from iblf_jax.errors import IblfError
+from iblf_jax.status import OK_LABEL
+from iblf_jax.sweep.saltelli import rows_per_base
 
 # Output name -> what a sample that did not stay `ok` contributes (docs/guide/sensitivity.md).
 OUTPUTS: dict[str, str] = {
@@ -34,8 +36,8 @@ def output_table(rows: pd.DataFrame, outputs: Sequence[str] = tuple(OUTPUTS)) ->
     """One column per output, failed samples replaced by their documented value (no NaN)."""
     unknown = [o for o in outputs if o not in OUTPUTS]
     if unknown:
-        raise ValueError(f"sensitivity.outputs: unknown {unknown}; allowed: {list(OUTPUTS)}")
-    ok = (rows["status"] == "ok").to_numpy()
+        raise IblfError(f"sensitivity.outputs: unknown {unknown}; allowed: {list(OUTPUTS)}")
+    ok = (rows["status"] == OK_LABEL).to_numpy()
     fill = {
         "margin_rel_min": np.zeros(len(rows)),
         "z1_tail_max": rows["kc1"].to_numpy(float),
@@ -50,7 +52,7 @@ def output_table(rows: pd.DataFrame, outputs: Sequence[str] = tuple(OUTPUTS)) ->
         bad = ~np.isfinite(values)
         if bad.any():  # an ok sample always has its metrics (and a tail: settle <= t_final)
             ids = rows["sample_id"].to_numpy()[bad][:5].tolist()
-            raise ValueError(f"{name}: non-finite values for ok samples {ids}")
+            raise IblfError(f"{name}: non-finite values for ok samples {ids}")
         out[name] = values
     return pd.DataFrame(out, index=rows.index)
 
@@ -74,7 +76,7 @@ def sobol_indices(
     d = len(parameters)
     per = rows_per_base(d)
     if len(values) % per or len(values) < 2 * per:
-        raise ValueError(
+        raise IblfError(
             f"{len(values)} rows: a Saltelli design over {d} parameters has N * {per} rows"
         )
     problem = {"num_vars": d, "names": list(parameters), "bounds": [[0.0, 1.0]] * d}

@@ -1,6 +1,6 @@
 """`iblf sensitivity`: a Saltelli design run as a sweep, then its Sobol' indices.
 
-The design (`iblf_jax.sensitivity.design`) is a sweep method of its own, `"saltelli"`, so
+The design (`iblf_jax.sweep.saltelli`) is a sweep method of its own, `"saltelli"`, so
 the study is `run_sweep` of a derived config (the same parts, progress, resume,
 executors and step-size audit as `iblf sweep`) into `results/NAME/sensitivity/`, then
 the analysis of its rows: `sensitivity.parquet`, `sensitivity.md`, `sensitivity.png`.
@@ -14,10 +14,12 @@ from pathlib import Path
 import pandas as pd
 
 from iblf_jax.config import Config, Sensitivity, load_config
+from iblf_jax.errors import IblfError
 from iblf_jax.files import write_atomic, write_text_atomic
 from iblf_jax.sensitivity import report
 from iblf_jax.sensitivity.analysis import output_table, sobol_indices
-from iblf_jax.sensitivity.design import rows_per_base
+from iblf_jax.status import OK_LABEL
+from iblf_jax.sweep.saltelli import rows_per_base
 from iblf_jax.sweep.sampling import Range
 
 FILES = ("sensitivity.parquet", "sensitivity.md", "sensitivity.png")
@@ -37,7 +39,7 @@ def sensitivity_config(cfg: Config) -> Config:
     is taken as its range (`count` dropped), a list of values as a discrete input.
     """
     if cfg.sweep is None or not cfg.sweep.vary:
-        raise ValueError("iblf sensitivity needs a [sweep.vary] table: the box to analyse")
+        raise IblfError("iblf sensitivity needs a [sweep.vary] table: the box to analyse")
     sens = cfg.sensitivity or Sensitivity()
     vary = {k: replace(v, count=None) if isinstance(v, Range) else v
             for k, v in cfg.sweep.vary.items()}  # fmt: skip
@@ -52,13 +54,13 @@ def analyse(out: str | Path) -> SensitivityResult:
 
     out = Path(out)
     if not (out / "config.toml").is_file():
-        raise ValueError(f"{out}: not a sensitivity sweep folder (no config.toml)")
+        raise IblfError(f"{out}: not a sensitivity sweep folder (no config.toml)")
     cfg = load_config(out / "config.toml")
     if cfg.sweep is None or cfg.sweep.method != "saltelli" or cfg.sensitivity is None:
-        raise ValueError(f"{out}: not a sensitivity sweep (sweep.method is not 'saltelli')")
+        raise IblfError(f"{out}: not a sensitivity sweep (sweep.method is not 'saltelli')")
     rows = Store(out).read_rows()
     if len(rows) != cfg.sweep.samples:
-        raise ValueError(
+        raise IblfError(
             f"{out}: {len(rows)} of {cfg.sweep.samples} design rows on disk; finish the sweep "
             "with `iblf sensitivity CONFIG --resume` first"
         )
@@ -67,7 +69,7 @@ def analyse(out: str | Path) -> SensitivityResult:
     params = list(cfg.sweep.vary)
     indices = sobol_indices(values, params, resamples=sens.resamples, seed=sens.seed)
     failed = float(values["failed"].mean()) if "failed" in values else float(
-        (rows["status"] != "ok").mean())  # fmt: skip
+        (rows["status"] != OK_LABEL).mean())  # fmt: skip
     intro = [
         f"Saltelli design over {len(params)} parameters of `{cfg.name}` (plant `{cfg.plant}`): "
         f"N = {sens.base} base points, {len(rows)} runs of {cfg.simulation.t_final:g} s at "

@@ -27,7 +27,9 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config
+from iblf_jax.errors import IblfError
 from iblf_jax.params import Spec
+from iblf_jax.status import OK_LABEL
 
 TINY = 1e-12  # floor of a metric's own scale (a zero tail error)
 
@@ -82,7 +84,7 @@ def checked_metric(name: str) -> bool:
 
 def _worst_ids(rows: pd.DataFrame) -> dict[str, int]:
     """The sample behind the worst value of each main metric (margins: all and ok)."""
-    ok = rows[rows["status"] == "ok"]
+    ok = rows[rows["status"] == OK_LABEL]
     picks = {}
 
     def pick(label, frame, metric, smallest):
@@ -108,7 +110,7 @@ def stiffest_ids(rows: pd.DataFrame, k: int) -> list[int]:
     with `tau2` near its low end, not to the samples with the worst margins.
     """
     taus = [c for c in rows.columns if c.startswith("tau") and c[3:].isdigit()]
-    ok = rows[rows["status"] == "ok"]
+    ok = rows[rows["status"] == OK_LABEL]
     if not taus or k < 1 or not len(ok):
         return []
     fastest = ok[taus].min(axis=1).nsmallest(k).index
@@ -158,10 +160,10 @@ def compare(rows: pd.DataFrame, ref: pd.DataFrame, cfg: Config, tol: float) -> d
     n = cfg.plant_model.order
     ids = rows["sample_id"].to_numpy()
     changed = (rows["status"] != ref["status"]).to_numpy()
-    outcome = ((rows["status"] == "ok") != (ref["status"] == "ok")).to_numpy()
+    outcome = ((rows["status"] == OK_LABEL) != (ref["status"] == OK_LABEL)).to_numpy()
     var_changed = (rows["fail_var"] != ref["fail_var"]).to_numpy()
-    both_ok = ((rows["status"] == "ok") & (ref["status"] == "ok")).to_numpy()
-    both_failed = ((rows["status"] != "ok") & ~changed).to_numpy()
+    both_ok = ((rows["status"] == OK_LABEL) & (ref["status"] == OK_LABEL)).to_numpy()
+    both_failed = ((rows["status"] != OK_LABEL) & ~changed).to_numpy()
     flagged = set(ids[changed].tolist())
     diffs = []
     for metric in mt.metric_names(cfg.plant_model, cfg.spec().controller):
@@ -199,7 +201,7 @@ def run_audit(cfg: Config, rows: pd.DataFrame, n: int | None = None) -> Audit:
     sim = cfg.simulation
     n = sim.audit if n is None else n
     if n < 1:
-        raise ValueError(f"simulation.audit = {n!r}: the audit needs at least one sample")
+        raise IblfError(f"simulation.audit = {n!r}: the audit needs at least one sample")
     t0 = time.perf_counter()
     rows = rows.sort_values("sample_id").reset_index(drop=True)
     ids, worst = audit_ids(rows, min(n, len(rows)), cfg.sweep.seed if cfg.sweep else 0)

@@ -11,13 +11,10 @@ through the store. It returns a few numbers, never rows.
 from __future__ import annotations
 
 import functools
-import json
-import os
 import time
 import tomllib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -25,6 +22,7 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config, parse_config
+from iblf_jax.errors import IblfError
 from iblf_jax.integrate import simulate
 from iblf_jax.params import Spec
 from iblf_jax.sweep.sampling import check_design, draw_chunk
@@ -37,7 +35,7 @@ TRACE_COUNT = 0
 def sample_count(cfg: Config) -> int:
     """Samples in a sweep: `sweep.samples`, or the grid size for method `grid`."""
     if cfg.sweep is None:
-        raise ValueError("the config has no [sweep] table: nothing to sweep")
+        raise IblfError("the config has no [sweep] table: nothing to sweep")
     sw = cfg.sweep
     return check_design(dict(sw.vary), sw.method, sw.samples)
 
@@ -173,36 +171,6 @@ def _config_from_text(text: str) -> Config:
     return parse_config(tomllib.loads(text))
 
 
-def _test_hooks(index: int) -> None:
-    """Fault injection for the test suite only: `IBLF_TEST_HOOKS` names a JSON file.
-
-    Keys: `delay_s` (sleep before each chunk), `raise_at` (parts whose task always
-    raises), `exit_at` (parts whose first worker dies: `os._exit` once, remembered by
-    creating the file `exit_marker`), `hold_at` (parts that wait while the file `hold`
-    exists). Unset, nothing happens.
-    """
-    path = os.environ.get("IBLF_TEST_HOOKS")
-    if not path:
-        return
-    try:
-        hooks = json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return
-    if index in hooks.get("raise_at", ()):
-        raise RuntimeError(f"test hook: part {index} always raises")
-    if index in hooks.get("exit_at", ()):
-        try:  # exit once: the first worker to reach the part dies, its re-run succeeds
-            fd = os.open(hooks["exit_marker"], os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-            os.close(fd)
-            os._exit(17)
-        except FileExistsError:
-            pass
-    if index in hooks.get("hold_at", ()):
-        while os.path.exists(hooks["hold"]):
-            time.sleep(0.05)
-    time.sleep(float(hooks.get("delay_s", 0.0)))
-
-
 def execute(task: ChunkTask, devices=None) -> ChunkResult:
     """Run one chunk and write its part (on whichever process executes the task)."""
     store = Store(task.out)
@@ -212,7 +180,6 @@ def execute(task: ChunkTask, devices=None) -> ChunkResult:
     check = store.verify_part(task.index, task.start, task.stop, task.fingerprint)
     if check.problem is None:  # written already, e.g. by a worker that died after writing
         return ChunkResult(task.index, task.stop - task.start, 0.0, reused=True)
-    _test_hooks(task.index)
     cfg = _config_from_text(text)
     t0 = time.perf_counter()
     rows = run_chunk(cfg.spec(), chunk_table(cfg, task.start, task.stop), task.size, devices)
@@ -221,8 +188,3 @@ def execute(task: ChunkTask, devices=None) -> ChunkResult:
                       compute, now_iso())  # fmt: skip
     store.write_part(rows, proof)
     return ChunkResult(task.index, len(rows), compute)
-
-
-def task_for(cfg_fp: str, out: Path, part: tuple[int, int, int], size: int, inv: str) -> ChunkTask:
-    index, start, stop = part
-    return ChunkTask(str(out), cfg_fp, index, start, stop, size, inv)

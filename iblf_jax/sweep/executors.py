@@ -24,6 +24,10 @@ import traceback
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
+from iblf_jax.errors import IblfError
+
+# The task function both executors run, looked up here at each call: the package has no
+# test hook of its own; a test wraps `executors.execute` (tests/faults.py).
 from iblf_jax.sweep.chunks import ChunkResult, ChunkTask, execute
 
 
@@ -95,17 +99,17 @@ def parse_scheduler(value: str, where: str = "--scheduler") -> tuple[str, int | 
     """
     said = f"{where} {value!r}" if where.startswith("--") else f"{where} = {value!r}"
     if not isinstance(value, str) or not value.strip():
-        raise ValueError(
+        raise IblfError(
             f"{said}: expected local:N or a scheduler address like tcp://HOST:8786 "
             "(leave it out to run in this process)"
         )
     if value.startswith("local:"):
         n = value.split(":", 1)[1]
         if not n.isdigit() or int(n) < 1:
-            raise ValueError(f"{said}: local:N needs a worker count N >= 1")
+            raise IblfError(f"{said}: local:N needs a worker count N >= 1")
         return "local", int(n)
     if "://" not in value and ":" not in value:
-        raise ValueError(f"{said}: expected local:N or a scheduler address like tcp://HOST:8786")
+        raise IblfError(f"{said}: expected local:N or a scheduler address like tcp://HOST:8786")
     return "address", value
 
 
@@ -140,7 +144,7 @@ class DaskExecutor:
         try:
             import distributed
         except ImportError:
-            raise ValueError(
+            raise IblfError(
                 "--scheduler needs Dask distributed: pip install 'iblf-jax[dask]'"
             ) from None
         kind, value = parse_scheduler(scheduler, where)
@@ -158,7 +162,7 @@ class DaskExecutor:
             try:
                 self.client = distributed.Client(value, timeout=CONNECT_TIMEOUT)
             except (OSError, TimeoutError) as err:
-                raise ValueError(f"{where} {value}: cannot connect ({err})") from None
+                raise IblfError(f"{where} {value}: cannot connect ({err})") from None
         self.window = window
         self.address = self.client.scheduler.address
 

@@ -7,21 +7,22 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from iblf_jax import metrics as mt
 from iblf_jax.config import Config
 from iblf_jax.report import save, subplots
+from iblf_jax.status import OK_LABEL, StatusCode
 from iblf_jax.sweep.sampling import Range
 
-COLOURS = {"ok": "tab:green", "state_violation": "tab:red", "input_violation": "tab:orange",
-           "infeasible": "tab:purple", "nonfinite": "black"}  # fmt: skip
+COLOURS = {StatusCode.OK: "tab:green", StatusCode.STATE_VIOLATION: "tab:red",
+           StatusCode.INPUT_VIOLATION: "tab:orange", StatusCode.INFEASIBLE: "tab:purple",
+           StatusCode.NONFINITE: "black"}  # fmt: skip
 
 
 def _by_status(ax, rows, x, y, **kw):
-    for status in mt.STATUSES:
-        g = rows[rows["status"] == status]
+    for status in StatusCode:
+        g = rows[rows["status"] == status.label]
         if len(g):
             ax.scatter(g[x], g[y], s=6, alpha=0.6, color=COLOURS[status],
-                       label=f"{status} ({len(g)})", **kw)  # fmt: skip
+                       label=f"{status.label} ({len(g)})", **kw)  # fmt: skip
 
 
 def _bin_worst(ax, b: pd.DataFrame, mid, metric: str) -> None:
@@ -50,8 +51,9 @@ def worst_vs_parameter(rows: pd.DataFrame, bins: pd.DataFrame, cfg: Config, name
     ax_m.axhline(0, color="0.5", lw=0.6)
     ax_m.set(xlabel=name, ylabel="margin_rel_min (worst relative margin)")
     ax_m.legend(fontsize=7, loc="best")
-    ok = rows[rows["status"] == "ok"]
-    ax_e.scatter(ok[name], ok["z1_tail_max"], s=6, alpha=0.6, color="tab:green", label="ok")
+    ok = rows[rows["status"] == OK_LABEL]
+    green = COLOURS[StatusCode.OK]
+    ax_e.scatter(ok[name], ok["z1_tail_max"], s=6, alpha=0.6, color=green, label=OK_LABEL)
     _bin_worst(ax_e, b, mid, "z1_tail_max")
     ax_e.set(xlabel=name, ylabel="z1_tail_max (max |z1|, t >= settle)")
     if (ok["z1_tail_max"] > 0).any():
@@ -93,7 +95,7 @@ def grid_heatmap(rows: pd.DataFrame, cfg: Config, a: str, b: str):
                                                   aggfunc="first", dropna=False)  # fmt: skip
         return table.reindex(index=ys, columns=xs).to_numpy(dtype=float)
 
-    ok = grid((rows["status"] == "ok").astype(float)) > 0
+    ok = grid((rows["status"] == OK_LABEL).astype(float)) > 0
     for ax, metric in zip(axes, ("margin_rel_min", "z1_tail_max"), strict=True):
         shown = grid(rows[metric])
         if metric != "margin_rel_min":

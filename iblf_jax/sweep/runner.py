@@ -24,6 +24,7 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config, to_toml
+from iblf_jax.errors import IblfError
 from iblf_jax.estimate import mem_available as _mem_available  # tests patch it here
 from iblf_jax.process import require_x64
 from iblf_jax.sweep.chunks import (
@@ -52,7 +53,7 @@ __all__ = [
 ]
 
 
-class IncompleteSweep(ValueError):
+class IncompleteSweep(IblfError):
     """Some chunks failed on every try; the others were written and `--resume` retries."""
 
 
@@ -90,7 +91,7 @@ def check_size(cfg: Config) -> None:
                 if sw.method == "lhs"
                 else ""
             )
-        raise ValueError(
+        raise IblfError(
             f"{what}: needs about {need / 2**30:.1f} GiB of host memory ({sw.method} design, "
             f"chunk_size {sw.chunk_size}), {have / 2**30:.1f} GiB available; {advice}"
         )
@@ -100,13 +101,13 @@ def _precheck(store: Store, resume: bool, overwrite: bool) -> None:
     """The refusals `_prepare` would make, checked before the lock file is created, so a
     refused sweep leaves nothing behind (`_prepare` repeats them under the lock)."""
     if store.out.exists() and not store.out.is_dir():
-        raise ValueError(f"output folder {str(store.out)!r} is a file, not a folder")
+        raise IblfError(f"output folder {str(store.out)!r} is a file, not a folder")
     store.check_shape()
     if resume and not store.exists() and not (store.out / ".lock").exists():
-        raise ValueError(f"--resume: {store.out} holds no sweep (no config.toml); run without it")
+        raise IblfError(f"--resume: {store.out} holds no sweep (no config.toml); run without it")
     if not resume and not overwrite and not store.is_empty():
         if any(p.name != ".lock" for p in store.out.iterdir()):
-            raise ValueError(
+            raise IblfError(
                 f"{store.out} is not empty; use --resume to complete the sweep in it, "
                 "or --overwrite to replace it"
             )
@@ -117,12 +118,12 @@ def _prepare(store: Store, text: str, resume: bool, overwrite: bool) -> None:
     store.check_shape()
     if resume:
         if not store.exists():
-            raise ValueError(
+            raise IblfError(
                 f"--resume: {store.out} holds no sweep (no config.toml); run without it"
             )
         old = store.read_config_text()
         if old != text:
-            raise ValueError(
+            raise IblfError(
                 f"--resume: the config differs from the one in {store.config_path}: "
                 f"{_config_diff(old, text)}. Resume with the same config, or use --overwrite "
                 "to start again"
@@ -130,7 +131,7 @@ def _prepare(store: Store, text: str, resume: bool, overwrite: bool) -> None:
         return
     others = [p for p in store.out.iterdir() if p.name != ".lock"]
     if others and not overwrite:
-        raise ValueError(
+        raise IblfError(
             f"{store.out} is not empty; use --resume to complete the sweep in it, "
             "or --overwrite to replace it"
         )
@@ -271,9 +272,9 @@ def run_sweep(
     other part and `meta.json`) when some chunks failed on every try. Returns the folder.
     """
     if cfg.sweep is None:
-        raise ValueError("the config has no [sweep] table: nothing to sweep")
+        raise IblfError("the config has no [sweep] table: nothing to sweep")
     if resume and overwrite:
-        raise ValueError("--resume and --overwrite exclude each other")
+        raise IblfError("--resume and --overwrite exclude each other")
     out = Path(out) if out is not None else Path("results") / cfg.name
     n, size = sample_count(cfg), chunk_size(cfg)
     check_size(cfg)

@@ -19,6 +19,8 @@ import warnings
 import numpy as np
 from scipy.stats import qmc
 
+from iblf_jax.errors import IblfError
+
 __all__ = ["check_saltelli", "rows_per_base", "saltelli_unit"]
 
 
@@ -37,7 +39,7 @@ def check_saltelli(d: int, samples: object) -> int:
     ok = isinstance(samples, numbers.Integral) and not isinstance(samples, bool | np.bool_)
     base = int(samples) // per if ok else 0
     if not ok or samples % per or not _is_power_of_two(base) or base < 2:
-        raise ValueError(
+        raise IblfError(
             f"sweep.samples = {samples!r}: method 'saltelli' over {d} varied parameters needs "
             f"N * {per} rows with N a power of two >= 2 (e.g. {256 * per} for N = 256)"
         )
@@ -47,7 +49,7 @@ def check_saltelli(d: int, samples: object) -> int:
 def saltelli_unit(d: int, seed: int, start: int, stop: int) -> np.ndarray:
     """Rows `start:stop` of the design in the unit cube, shape `(stop - start, d)`."""
     if not 0 <= start <= stop:
-        raise ValueError(f"rows {start}:{stop}: need 0 <= start <= stop")
+        raise IblfError(f"rows {start}:{stop}: need 0 <= start <= stop")
     per = rows_per_base(d)
     first, last = start // per, -(-stop // per)  # base points covering the rows
     engine = qmc.Sobol(2 * d, scramble=True, seed=seed)

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import qmc
 
+from iblf_jax.errors import IblfError
 from iblf_jax.sweep.saltelli import check_saltelli, saltelli_unit
 
 __all__ = [
@@ -86,12 +87,12 @@ def _is_number(value: Any) -> bool:
 
 
 def _finite_float(value: Any, key: str) -> float:
-    """``value`` as a finite float, or a ``ValueError`` naming ``key``."""
+    """``value`` as a finite float, or an ``IblfError`` naming ``key``."""
     if not _is_number(value):
-        raise ValueError(f"{key} = {value!r}: must be a number")
+        raise IblfError(f"{key} = {value!r}: must be a number")
     out = float(value)
     if not math.isfinite(out):
-        raise ValueError(f"{key} = {value!r}: must be a finite number")
+        raise IblfError(f"{key} = {value!r}: must be a finite number")
     return out
 
 
@@ -100,9 +101,9 @@ def _parse_choice(name: str, entry: Mapping[str, Any]) -> Choice:
     key = _key(name, "values")
     raw = entry["values"]
     if not isinstance(raw, list | tuple):
-        raise ValueError(f"{key} = {raw!r}: must be a non-empty list of numbers")
+        raise IblfError(f"{key} = {raw!r}: must be a non-empty list of numbers")
     if len(raw) == 0:
-        raise ValueError(f"{key} = []: must be a non-empty list of numbers")
+        raise IblfError(f"{key} = []: must be a non-empty list of numbers")
     values = tuple(_finite_float(v, f"{key}[{i}]") for i, v in enumerate(raw))
     return Choice(values=values)
 
@@ -111,7 +112,7 @@ def _parse_count(name: str, raw: Any) -> int:
     """Validate a grid ``count``: a positive int (not a bool, not a float)."""
     ok = isinstance(raw, numbers.Integral) and not isinstance(raw, bool | np.bool_)
     if not ok or raw < 1:
-        raise ValueError(f"{_key(name, 'count')} = {raw!r}: must be a positive integer")
+        raise IblfError(f"{_key(name, 'count')} = {raw!r}: must be a positive integer")
     return int(raw)
 
 
@@ -119,20 +120,18 @@ def _parse_range(name: str, entry: Mapping[str, Any]) -> Range:
     """Validate ``{low, high, scale?, count?}`` into a :class:`Range`."""
     for field in ("low", "high"):
         if field not in entry:
-            raise ValueError(
-                f"{_key(name)}: missing '{field}'; a range needs both 'low' and 'high'"
-            )
+            raise IblfError(f"{_key(name)}: missing '{field}'; a range needs both 'low' and 'high'")
     low = _finite_float(entry["low"], _key(name, "low"))
     high = _finite_float(entry["high"], _key(name, "high"))
     if not low < high:
-        raise ValueError(
+        raise IblfError(
             f"{_key(name)}: empty or inverted range low = {low!r}, high = {high!r}; need low < high"
         )
     scale = entry.get("scale", "linear")
     if not isinstance(scale, str) or scale not in SCALES:
-        raise ValueError(f"{_key(name, 'scale')} = {scale!r}: must be one of {list(SCALES)}")
+        raise IblfError(f"{_key(name, 'scale')} = {scale!r}: must be one of {list(SCALES)}")
     if scale == "log" and low <= 0.0:
-        raise ValueError(f"{_key(name, 'low')} = {low!r}: a log-scale range needs low > 0")
+        raise IblfError(f"{_key(name, 'low')} = {low!r}: a log-scale range needs low > 0")
     count = entry.get("count")
     if count is not None:
         count = _parse_count(name, count)
@@ -142,25 +141,25 @@ def _parse_range(name: str, entry: Mapping[str, Any]) -> Range:
 def _parse_entry(name: str, entry: Any) -> VarySpec:
     """Validate one ``[sweep.vary]`` entry into a :class:`Range` or :class:`Choice`."""
     if not isinstance(entry, Mapping):
-        raise ValueError(
+        raise IblfError(
             f"{_key(name)} = {entry!r}: must be a table, "
             "{ low = ..., high = ... } or { values = [...] }"
         )
     unknown = [f for f in entry if f not in FIELDS]
     if unknown:
-        raise ValueError(
+        raise IblfError(
             f"{_key(name)}: unknown field(s) {unknown}; allowed fields are {list(FIELDS)}"
         )
     if "values" in entry:
         mixed = [f for f in _RANGE_FIELDS if f in entry]
         if mixed:
-            raise ValueError(
+            raise IblfError(
                 f"{_key(name)}: 'values' cannot be combined with {mixed}; give either "
                 "{ values = [...] } or { low = ..., high = ... }"
             )
         return _parse_choice(name, entry)
     if not any(f in entry for f in _RANGE_FIELDS):
-        raise ValueError(
+        raise IblfError(
             f"{_key(name)} = {dict(entry)!r}: give either "
             "{ low = ..., high = ... } or { values = [...] }"
         )
@@ -179,19 +178,19 @@ def parse_vary(
             message saying they cannot be varied.
 
     Raises:
-        ValueError: naming the offending key (``sweep.vary.NAME[.FIELD]``), its value and
+        IblfError: naming the offending key (``sweep.vary.NAME[.FIELD]``), its value and
             what is allowed.
     """
     if not isinstance(table, Mapping):
-        raise ValueError(f"{_PREFIX} = {table!r}: must be a table of name -> range or values")
+        raise IblfError(f"{_PREFIX} = {table!r}: must be a table of name -> range or values")
     allowed_set = frozenset(allowed)
     static_set = frozenset(static)
     out: dict[str, VarySpec] = {}
     for name, entry in table.items():
         if name in static_set:
-            raise ValueError(f"{_key(name)}: '{name}' is a static setting and cannot be varied")
+            raise IblfError(f"{_key(name)}: '{name}' is a static setting and cannot be varied")
         if name not in allowed_set:
-            raise ValueError(
+            raise IblfError(
                 f"{_key(name)}: unknown parameter '{name}'; allowed names are {sorted(allowed_set)}"
             )
         out[name] = _parse_entry(name, entry)
@@ -206,7 +205,7 @@ def _grid_count(name: str, spec: VarySpec) -> int:
     if isinstance(spec, Choice):
         return len(spec.values)
     if spec.count is None:
-        raise ValueError(
+        raise IblfError(
             f"{_key(name, 'count')}: method 'grid' needs a point count for the range "
             f"[{spec.low!r}, {spec.high!r}], e.g. count = 5"
         )
@@ -235,7 +234,7 @@ def _draw_grid(vary: dict[str, VarySpec], samples: int | None) -> dict[str, np.n
     """Cartesian product in dict order, first parameter slowest (like ``itertools.product``)."""
     size = grid_size(vary)
     if samples is not None and samples != size:
-        raise ValueError(
+        raise IblfError(
             f"sweep.samples = {samples!r} does not match the grid size {size} "
             "(the product of the vary counts); leave samples out or set it to the grid size"
         )
@@ -290,7 +289,7 @@ def _check_samples(method: str, samples: Any) -> int:
     """A sample count for the random/lhs/sobol methods: a positive int."""
     ok = isinstance(samples, numbers.Integral) and not isinstance(samples, bool | np.bool_)
     if not ok or samples < 1:
-        raise ValueError(
+        raise IblfError(
             f"sweep.samples = {samples!r}: method '{method}' needs a positive integer sample count"
         )
     return int(samples)
@@ -300,7 +299,7 @@ def _reject_counts(method: str, vary: dict[str, VarySpec]) -> None:
     """``count`` is a grid-only field; reject it under the other methods."""
     for name, spec in vary.items():
         if isinstance(spec, Range) and spec.count is not None:
-            raise ValueError(
+            raise IblfError(
                 f"{_key(name, 'count')} = {spec.count!r}: count is only used by method "
                 f"'grid', not by '{method}'; remove it or set sweep.method = 'grid'"
             )
@@ -312,7 +311,7 @@ def check_design(vary: dict[str, VarySpec], method: str, samples: int | None) ->
     The errors are those of :func:`draw_samples`, so a config fails at load time.
     """
     if method not in METHODS:
-        raise ValueError(f"sweep.method = {method!r}: must be one of {list(METHODS)}")
+        raise IblfError(f"sweep.method = {method!r}: must be one of {list(METHODS)}")
     if method == "saltelli":  # Sobol' indices' design (iblf_jax.sensitivity): N (D + 2) rows
         _reject_counts(method, vary)
         return check_saltelli(len(vary), samples)
@@ -321,7 +320,7 @@ def check_design(vary: dict[str, VarySpec], method: str, samples: int | None) ->
         return _check_samples(method, samples)
     size = grid_size(vary)
     if samples is not None and vary and samples != size:
-        raise ValueError(
+        raise IblfError(
             f"sweep.samples = {samples!r} does not match the grid size {size} "
             "(the product of the vary counts); leave samples out or set it to the grid size"
         )
@@ -345,11 +344,11 @@ def draw_samples(
         caller then runs ``N`` copies of the defaults).
 
     Raises:
-        ValueError: for an unknown method, a bad sample count, a grid range without
+        IblfError: for an unknown method, a bad sample count, a grid range without
             ``count`` or a ``count`` under a non-grid method.
     """
     if method not in METHODS:
-        raise ValueError(f"sweep.method = {method!r}: must be one of {list(METHODS)}")
+        raise IblfError(f"sweep.method = {method!r}: must be one of {list(METHODS)}")
     if method == "saltelli":
         return draw_chunk(vary, method, samples, seed, 0, check_design(vary, method, samples))
     if method != "grid":
@@ -407,7 +406,7 @@ def draw_chunk(
     """
     n = check_design(vary, method, samples)
     if not 0 <= start <= stop <= n:
-        raise ValueError(f"rows {start}:{stop} outside a design of {n} samples")
+        raise IblfError(f"rows {start}:{stop} outside a design of {n} samples")
     if not vary:
         return {}
     names, specs = list(vary), list(vary.values())

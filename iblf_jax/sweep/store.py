@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from iblf_jax.errors import IblfError
 from iblf_jax.files import check_writable_dir, write_atomic, write_text_atomic
 
 SAMPLES_DIR = "samples"
@@ -66,7 +67,7 @@ def fingerprint(config_text: str) -> str:
     return hashlib.sha256(config_text.encode()).hexdigest()
 
 
-class FolderBusy(ValueError):
+class FolderBusy(IblfError):
     """The result folder is owned by another live process."""
 
 
@@ -155,7 +156,7 @@ class Store:
         no part could be written there)."""
         for folder in (self.samples, self.figures):
             if folder.exists() and not folder.is_dir():
-                raise ValueError(
+                raise IblfError(
                     f"{folder} is a file, not the folder a sweep writes into; move it out "
                     f"of {self.out} (nothing was run), then run the command again"
                 )
@@ -242,7 +243,7 @@ class Store:
             else:
                 foreign.append(p.name)
         if foreign:
-            raise ValueError(
+            raise IblfError(
                 f"--overwrite: {self.out} holds files a sweep did not write: "
                 f"{sorted(foreign)[:5]}; nothing was deleted"
             )
@@ -342,7 +343,7 @@ class Store:
         """All rows on disk (or just `columns`), sorted by `sample_id`."""
         frames = list(self.iter_parts(columns))
         if not frames:
-            raise ValueError(f"{self.out}: no result parts under {self.samples}")
+            raise IblfError(f"{self.out}: no result parts under {self.samples}")
         rows = pd.concat(frames, ignore_index=True)
         if "sample_id" in rows:
             rows = rows.sort_values("sample_id", kind="stable").reset_index(drop=True)
@@ -354,7 +355,7 @@ class Store:
         try:
             return self.config_path.read_text()
         except OSError as err:
-            raise ValueError(f"{self.config_path}: cannot read ({err.strerror})") from None
+            raise IblfError(f"{self.config_path}: cannot read ({err.strerror})") from None
 
     def write_config(self, text: str) -> None:
         write_text_atomic(self.config_path, text)

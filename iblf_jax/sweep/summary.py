@@ -20,7 +20,9 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config, parse_config
+from iblf_jax.errors import IblfError
 from iblf_jax.files import write_atomic, write_text_atomic
+from iblf_jax.status import OK_LABEL
 from iblf_jax.sweep.chunks import plan
 from iblf_jax.sweep.sampling import Choice, Range, check_design
 from iblf_jax.sweep.store import Store, fingerprint
@@ -60,7 +62,7 @@ class WorstCases:
     best: dict = field(default_factory=dict)  # metric -> (value, row dict)
 
     def add(self, rows: pd.DataFrame) -> WorstCases:
-        ok = rows["status"] == "ok"
+        ok = rows["status"] == OK_LABEL
         for metric in self.metrics:
             pool = rows if is_margin(metric) else rows[ok]
             values = pool[metric].dropna()
@@ -80,7 +82,8 @@ class WorstCases:
     def table(self) -> pd.DataFrame:
         out = []
         for metric in self.metrics:
-            rec = {"metric": metric, "worst": np.nan, "over": "all" if is_margin(metric) else "ok"}
+            over = "all" if is_margin(metric) else OK_LABEL
+            rec = {"metric": metric, "worst": np.nan, "over": over}
             if metric in self.best:
                 value, row = self.best[metric]
                 rec.update(worst=value, **row)
@@ -124,7 +127,7 @@ class BinStats:
     stats: dict = field(default_factory=dict)  # (name, key) -> _Bin, key: bin index or value
 
     def add(self, rows: pd.DataFrame) -> BinStats:
-        ok = (rows["status"] == "ok").to_numpy()
+        ok = (rows["status"] == OK_LABEL).to_numpy()
         for name, spec in self.vary.items():
             edges = _edges(spec)
             if edges is None:
@@ -206,7 +209,7 @@ def rerun_command(out: Path, row: pd.Series, varied) -> str:
 def markdown(counts: dict, n_rows: int, cfg: Config, worst: pd.DataFrame, bins: pd.DataFrame,
              out: Path = Path("DIR"), audit: dict | None = None) -> str:  # fmt: skip
     total = check_design(dict(cfg.sweep.vary), cfg.sweep.method, cfg.sweep.samples)
-    ok = int(counts.get("ok", 0))
+    ok = int(counts.get(OK_LABEL, 0))
     lines = [f"# Sweep `{cfg.name}`: worst cases", ""]
     if audit:  # the step-size audit, from meta.json (iblf_jax.sweep.audit)
         from iblf_jax.sweep.audit import markdown as audit_markdown
@@ -265,7 +268,7 @@ def failure_line(failed: int, n: int) -> str:
 def headline(counts: dict, n_rows: int, worst: pd.DataFrame, out: Path) -> str:
     """The few lines a sweep prints when it ends: statuses, feasibility, worst cases."""
     parts = ", ".join(f"{s} {int(counts.get(s, 0))}" for s in mt.STATUSES if counts.get(s))
-    ok = int(counts.get("ok", 0))
+    ok = int(counts.get(OK_LABEL, 0))
     lines = [f"{n_rows} samples: {parts}; feasible fraction {ok / n_rows:.3f}",
              f"  failed: {failure_line(n_rows - ok, n_rows)}"]  # fmt: skip
     w = worst.set_index("metric")
@@ -288,7 +291,7 @@ def _verified(store: Store, cfg: Config, text: str) -> int:
     bad = [c for c in checks if c.problem]
     if bad:
         named = "; ".join(f"{c.path.name}: {c.problem}" for c in bad[:4])
-        raise ValueError(
+        raise IblfError(
             f"{store.out}: {len(bad)} part(s) do not hold what they claim ({named}"
             f"{'; ...' if len(bad) > 4 else ''}); `iblf sweep {store.config_path} --resume "
             f"--out {store.out}` runs them again"
@@ -313,20 +316,20 @@ def summarize(out: str | Path, figures: bool = True, store: Store | None = None)
     store = store or Store(out)
     out = store.out
     if not store.config_path.is_file():
-        raise ValueError(f"{out}: not a sweep folder (no config.toml)")
+        raise IblfError(f"{out}: not a sweep folder (no config.toml)")
     text = store.read_config_text()
     try:
         import tomllib
 
         cfg = parse_config(tomllib.loads(text))
     except (ValueError, UnicodeDecodeError) as err:
-        raise ValueError(f"{store.config_path}: {err}") from None
+        raise IblfError(f"{store.config_path}: {err}") from None
     if cfg.sweep is None:
-        raise ValueError(f"{store.config_path}: no [sweep] table: not a sweep folder")
+        raise IblfError(f"{store.config_path}: no [sweep] table: not a sweep folder")
     with store.lock("write its summary"):
         n_rows = _verified(store, cfg, text)
         if n_rows == 0:
-            raise ValueError(f"{out}: no result parts under {store.samples}")
+            raise IblfError(f"{out}: no result parts under {store.samples}")
         metrics = tuple(mt.metric_names(cfg.plant_model, cfg.spec().controller))
         worst_acc = WorstCases(metrics, tuple(cfg.sweep.vary))
         bin_acc = BinStats(dict(cfg.sweep.vary))
@@ -337,7 +340,7 @@ def summarize(out: str | Path, figures: bool = True, store: Store | None = None)
             bin_acc.add(part)
             for k, v in part["status"].value_counts().items():
                 counts[k] = counts.get(k, 0) + int(v)
-            fails.update(part.loc[part["status"] != "ok", "fail_var"].tolist())
+            fails.update(part.loc[part["status"] != OK_LABEL, "fail_var"].tolist())
         counts["_fail_vars"] = dict(fails)
         worst, bins = worst_acc.table(), bin_acc.table()
         audit = store.read_meta().get("audit")  # only a complete sweep has one

@@ -1,0 +1,91 @@
+"""Fault injection for the tests: a wrapper of the chunk task, never in the package.
+
+`IBLF_TEST_HOOKS` names a JSON file read before each chunk. Keys: `delay_s` (sleep before
+each chunk), `raise_at` (parts whose task always raises), `exit_at` (parts whose first
+worker dies: `os._exit` once, remembered by creating the file `exit_marker`), `hold_at`
+(parts that wait while the file `hold` exists). Unset, nothing happens.
+
+`install()` wraps the task function the executors run (`executors.execute`); in a CLI
+process `install_cli()` does it when a command starts (inside `cli.main`, so that a
+Ctrl-C meets the command's own handling), and a Dask worker does it through this file
+as its preload (`dask_setup`).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import time
+from pathlib import Path
+
+PATH = Path(__file__).resolve()
+
+
+def apply(index: int) -> None:
+    """The faults the hook file asks for at part `index`."""
+    path = os.environ.get("IBLF_TEST_HOOKS")
+    if not path:
+        return
+    try:
+        hooks = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return
+    if index in hooks.get("raise_at", ()):
+        raise RuntimeError(f"test hook: part {index} always raises")
+    if index in hooks.get("exit_at", ()):
+        try:  # exit once: the first worker to reach the part dies, its re-run succeeds
+            fd = os.open(hooks["exit_marker"], os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            os.close(fd)
+            os._exit(17)
+        except FileExistsError:
+            pass
+    if index in hooks.get("hold_at", ()):
+        while os.path.exists(hooks["hold"]):
+            time.sleep(0.05)
+    time.sleep(float(hooks.get("delay_s", 0.0)))
+
+
+def wrap(execute):
+    """`execute(task, ...)` with the faults of `task.index` first."""
+
+    @functools.wraps(execute)
+    def faulty(task, *args, **kwargs):
+        apply(task.index)
+        return execute(task, *args, **kwargs)
+
+    faulty.faulty = True
+    return faulty
+
+
+def install() -> None:
+    """Wrap the task function of this process's executors (once)."""
+    from iblf_jax.sweep import executors
+
+    if not getattr(executors.execute, "faulty", False):
+        executors.execute = wrap(executors.execute)
+
+
+def install_cli() -> None:
+    """Have every `iblf` command of this process `install()` first."""
+    from iblf_jax import cli
+
+    def installing(command):
+        def run(args):
+            install()
+            return command(args)
+
+        return run
+
+    for name, command in list(cli.COMMANDS.items()):
+        cli.COMMANDS[name] = installing(command)
+
+
+def dask_setup(worker) -> None:
+    """Dask's preload hook: a worker started with this file as its preload has the faults."""
+    install()
+
+
+def worker_preload_env() -> dict[str, str]:
+    """Environment that makes the Dask workers a process starts preload this file."""
+    return {"DASK_DISTRIBUTED__WORKER__PRELOAD": json.dumps([str(PATH)])}
