@@ -10,6 +10,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from iblf_jax.bounds import state_bounds
 from iblf_jax.closed_loop import Outputs, State
 from iblf_jax.controllers.base import Controller
 from iblf_jax.params import Params, Spec
@@ -40,12 +41,12 @@ def _error_names(n: int) -> tuple[str, ...]:
 
 def checked_mask(law: Controller, n: int) -> np.ndarray:
     """Which of `x_1..x_n, u, alpha_{1,d}..alpha_{n,d}` end a run for this controller."""
-    groups = [("x", n), ("u", 1), ("alpha_d", n)]
-    return np.concatenate([np.full(k, g in law.CHECKED) for g, k in groups])
+    return np.array([g in law.CHECKED for g, _, _ in state_bounds(n)])
 
 
 def margins(state: State, p: Params, plant: Plant) -> jnp.ndarray:
-    """`bound - |q|` for `x_1..x_n`, `u`, `alpha_{1,d}..alpha_{n,d}` (units of u for n)."""
+    """`bound - |q|` for `x_1..x_n`, `u`, `alpha_{1,d}..alpha_{n,d}` (units of u for n;
+    the bound of each: `bounds.state_bounds`)."""
     n = plant.order
     kc = jnp.stack([p[f"kc{i}"] for i in range(1, n + 1)])
     alpha_bounds = jnp.concatenate([kc[1:], (p["b_hat"] * p["uc"])[None]])
@@ -57,13 +58,11 @@ def margins(state: State, p: Params, plant: Plant) -> jnp.ndarray:
 
 
 def relative_margins(state: State, p: Params, plant: Plant) -> jnp.ndarray:
-    """`margins` over their bounds: `kc_i` for `x_i`, `uc` for `u`, `kc_{i+1}` for
-    `alpha_{i,d}` and `uc` for `alpha_{n,d}` (its margin is in units of `u`); 1 at the
-    centre, 0 on the bound (the objective of a worst-case search, `search/objective.py`)."""
-    n = plant.order
-    kc = [p[f"kc{i}"] for i in range(1, n + 1)]
-    bounds = jnp.stack([*kc, p["uc"], *kc[1:], p["uc"]])
-    return margins(state, p, plant) / bounds
+    """`margins` over their bounds (`bounds.state_bounds`: `kc_i` for `x_i`, `uc` for `u`
+    and for `alpha_{n,d}`, whose margin is in units of `u`, `kc_{i+1}` for `alpha_{i,d}`);
+    1 at the centre, 0 on the bound (the objective of a worst-case search)."""
+    bound = jnp.stack([p[b] for _, _, b in state_bounds(plant.order)])
+    return margins(state, p, plant) / bound
 
 
 def violations(
@@ -230,8 +229,9 @@ def finalize(run: Running, p: Params, spec: Spec) -> dict[str, jnp.ndarray]:
     def defined(value, ok=has):
         return jnp.where(ok, value, nan)
 
-    kc = jnp.stack([p[f"kc{i}"] for i in range(1, n + 1)])
-    rel = jnp.concatenate([run.margin[:n] / kc, (run.margin[n] / p["uc"])[None]])
+    # margin_rel_min: over x_1..x_n and u (the first n + 1 margins), each over its bound
+    rel_bound = jnp.stack([p[b] for g, _, b in state_bounds(n) if g in ("x", "u")])
+    rel = run.margin[: n + 1] / rel_bound
     cols = {}
     for i in range(n):
         cols[f"margin_x{i + 1}"] = defined(run.margin[i])

@@ -49,6 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from iblf_jax.bounds import checked
 from iblf_jax.status import OK_LABEL, StatusCode
 
 OBJECTIVES = ("robustness", "tracking", "metric")
@@ -99,22 +100,11 @@ def is_ok(cols: Mapping) -> object:
 
 def bounded(controller: str, order: int) -> tuple[tuple[str, str], ...]:
     """`(margin column, bound column)` of every quantity `controller` bounds, for plant
-    order `order` (the module doc; `metrics.margins` and the controllers' `error_margins`
-    define the columns)."""
+    order `order` (the module doc; each margin's bound is `iblf_jax.bounds`')."""
     from iblf_jax.controllers import get_controller
 
-    law, n = get_controller(controller), order
-    out = []
-    if "x" in law.CHECKED:
-        out += [(f"margin_x{i}", f"kc{i}") for i in range(1, n + 1)]
-    if "u" in law.CHECKED:
-        out.append(("margin_u", "uc"))
-    if "alpha_d" in law.CHECKED:
-        out += [(f"margin_alpha{i}d", f"kc{i + 1}") for i in range(1, n)]
-        out.append((f"margin_alpha{n}d", "uc"))  # in units of u (metrics.margins)
-    if law.ERROR_BOUNDED:
-        out += [(f"margin_z{i}", f"kb{i}") for i in range(1, n + 2)]  # z_{n+1} in units of u
-    return tuple(out)
+    law = get_controller(controller)
+    return checked(law.CHECKED, law.ERROR_BOUNDED, order)
 
 
 def constraint_margin(cols: Mapping, order: int, controller: str = "iblf"):

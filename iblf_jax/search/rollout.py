@@ -24,6 +24,7 @@ import numpy as np
 
 from iblf_jax import integrate
 from iblf_jax import metrics as mt
+from iblf_jax.bounds import error_bounds
 from iblf_jax.params import Spec
 from iblf_jax.search import objective as ob
 from iblf_jax.search.box import Box
@@ -162,7 +163,7 @@ def checked_relative_margins(t, state, p, spec: Spec):
     n = plant.order
     rel = mt.relative_margins(state, p, plant)[np.flatnonzero(mt.checked_mask(law, n))]
     if law.ERROR_BOUNDED:
-        kb = jnp.stack([p[f"kb{i}"] for i in range(1, n + 2)])
+        kb = jnp.stack([p[b] for _, b in error_bounds(n)])
         rel = jnp.concatenate([rel, law.error_margins(t, state, p) / kb])
     return rel
 

@@ -26,6 +26,7 @@ import numpy as np
 import pandas as pd
 
 from iblf_jax import metrics as mt
+from iblf_jax.bounds import state_bounds
 from iblf_jax.config import Config
 from iblf_jax.errors import IblfError
 from iblf_jax.params import Spec
@@ -142,13 +143,9 @@ def _scale(metric: str, rows: pd.DataFrame, ref: pd.DataFrame, n: int) -> np.nda
     """What a metric's difference is relative to (see the module docstring)."""
     if metric == "margin_rel_min":
         return np.ones(len(rows))
-    if metric.startswith("margin_x"):
-        return rows[f"kc{metric[len('margin_x') :]}"].to_numpy(float)
-    if metric == "margin_u":
-        return rows["uc"].to_numpy(float)
-    if metric.startswith("margin_alpha"):
-        i = int(metric[len("margin_alpha") : -1])
-        return rows[f"kc{i + 1}" if i < n else "uc"].to_numpy(float)
+    bound = {m: b for _, m, b in state_bounds(n)}  # a margin relative to its bound
+    if metric in bound:
+        return rows[bound[metric]].to_numpy(float)
     return np.maximum(np.abs(ref[metric].to_numpy(float)), TINY)
 
 
