@@ -102,7 +102,7 @@ PATH = re.compile(
 
 
 def test_every_file_the_pages_name_exists():
-    """A moved config or script breaks this, not a reader's command."""
+    """A moved config, script or module breaks this, not a reader's command."""
     texts = {p: p.read_text() for p in [*pages(), ROOT / "README.md"]}
     missing = {
         f"{p.name}: {m}"
