@@ -97,7 +97,7 @@ def test_the_readme_python_is_an_example_verbatim():
 
 
 PATH = re.compile(
-    r"(?<![\w/.-])((?:configs|experiments|examples|benchmarks)/[\w/.-]+\.(?:toml|py))"
+    r"(?<![\w/.-])((?:configs|experiments|examples|benchmarks|iblf_jax|tests)/[\w/.-]+\.(?:toml|py))"
 )
 
 
