@@ -13,9 +13,9 @@ from iblf_jax import rk4
 from iblf_jax.adaptation import rescale_to_ball
 from iblf_jax.closed_loop import Outputs, State, initial_state, vector_field
 from iblf_jax.errors import IblfError
-from iblf_jax.fast import rk4_step_factored
 from iblf_jax.params import Params, Spec
 from iblf_jax.rk4 import RK4, ButcherTableau, axpy, first_bad, start_tol
+from iblf_jax.rk4_factored import rk4_step_factored
 
 
 class Status(NamedTuple):
@@ -136,7 +136,7 @@ def simulate(p: Params, spec: Spec, fast: bool = False) -> dict[str, jnp.ndarray
 
     Pure and traceable: `jax.vmap(lambda q: simulate(q, spec))` is the batched rollout.
     `fast=False` steps with the plain `rk4_step`; `fast=True` with
-    `fast.rk4_step_factored`, the same step with the weights in factored form (what a
+    `rk4_factored.rk4_step_factored`, the same step with the weights in factored form (what a
     sweep runs).
     """
     carry = initial_carry(p, spec)

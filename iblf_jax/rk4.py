@@ -1,5 +1,5 @@
 """The pieces of a fixed-step RK4 step that the reference step (`integrate.rk4_step`) and
-the factored one (`fast.rk4_step_factored`) share: the Butcher table, the stage sums,
+the factored one (`rk4_factored.rk4_step_factored`) share: the Butcher table, the stage sums,
 the exponential filter stages of `integrator = "etd4"`, the sphere tolerance of a step's
 start state and the first-bad-stage rule."""
 

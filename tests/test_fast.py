@@ -1,7 +1,7 @@
 """Accuracy guard: the sweep's fast step (factored weights) against the plain reference.
 
 Both integrate the same RK4 step; they differ in how the weight vectors travel through
-the stages (`iblf_jax.fast`), so they agree to rounding. The batch mixes samples that stay
+the stages (`iblf_jax.rk4_factored`), so they agree to rounding. The batch mixes samples that stay
 `ok`, that fail mid-run (`infeasible`) and that fail at t = 0, with the projection active.
 """
 

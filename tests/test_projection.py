@@ -259,7 +259,7 @@ def jax_recorded(projection: str):
 
 
 def jax_batched(projection: str, fast: bool):
-    """The sweep's batched rollout (`fast=True`: `fast.rk4_step_factored`), the run's
+    """The sweep's batched rollout (`fast=True`: `rk4_factored.rk4_step_factored`), the run's
     parameters in every sample of the batch; the metrics of sample 0."""
     spec = ib.Spec.from_times(
         ib.CASE1, BATCHED["t_final"], DT, BATCHED["settle"], projection=projection
@@ -338,7 +338,7 @@ def test_reference_rollout_follows_numpy(projection):
 
 @pytest.mark.parametrize("projection", PROJECTIONS)
 def test_fast_rollout_follows_numpy(projection):
-    """`fast.rk4_step_factored` (what a sweep runs): every metric over 3 s against the
+    """`rk4_factored.rk4_step_factored` (what a sweep runs): every metric over 3 s against the
     numpy loop. `z1_iae`, `theta1_ratio_max` and the tail errors depend on when NN1 is
     released (at ~1.05 s) and caught again (~1.5 s)."""
     want = numpy_metrics(projection, BATCHED["t_final"], BATCHED["settle"])

@@ -36,7 +36,7 @@ def rollout(p, spec: Spec, smooth: float = 0.0, fast: bool = False, checkpoint: 
     carry = integrate.initial_carry(p, spec)
     step_fn = integrate.rk4_step
     if fast:
-        from iblf_jax.fast import rk4_step_factored as step_fn
+        from iblf_jax.rk4_factored import rk4_step_factored as step_fn
     dtype = spec.jnp_dtype
     beta = jnp.asarray(smooth if smooth > 0 else 1.0, dtype)
     lse0 = jnp.asarray(-jnp.inf, dtype)

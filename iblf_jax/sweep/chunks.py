@@ -75,7 +75,7 @@ def sample_table(cfg: Config) -> pd.DataFrame:
 def batched_rollout(spec: Spec, fast: bool = True) -> Callable:
     """The jitted `vmap` of `simulate` over a chunk: a dict of `(chunk,)` arrays in.
 
-    `fast` selects the factored-weights RK4 step (`iblf_jax.fast`); `False` runs
+    `fast` selects the factored-weights RK4 step (`iblf_jax.rk4_factored`); `False` runs
     the plain reference step, which the accuracy test compares it with.
     """
 
