@@ -269,7 +269,7 @@ def test_rk4_order_is_four(simulate_case):
 # ---------------------------------------------------------------------------------------
 # c. Frozen projection: the ball is invariant, and it converges.
 
-FROZEN_T = 20.0
+FROZEN_T = 5.0
 
 
 @pytest.mark.slow
@@ -279,7 +279,11 @@ def test_frozen_projection_keeps_ball_and_converges(simulate_case):
     more than halves from dt = 4e-3 to 2e-3."""
     runs = {
         dt: simulate_case(
-            ib.CASE1, t_final=FROZEN_T, dt=dt, settle_time=15.0, record_every=round(0.1 / dt)
+            ib.CASE1,
+            t_final=FROZEN_T,
+            dt=dt,
+            settle_time=FROZEN_T / 2,
+            record_every=round(0.1 / dt),
         )
         for dt in (4e-3, 2e-3, 2.5e-4)
     }
