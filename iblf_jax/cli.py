@@ -252,10 +252,13 @@ def _early_interrupt(signum, frame) -> None:
 
 
 def _setup_process(console: bool) -> None:
-    """The command's process: its interrupt handling (the console script only: `argv`
-    not given), then `iblf_jax.setup()` (CPU devices, float64)."""
+    """The command's process: the current folder on the import path and its interrupt
+    handling (the console script only: `argv` not given), then `iblf_jax.setup()` (CPU
+    devices, float64)."""
     from iblf_jax.process import setup
 
+    if console and os.getcwd() not in sys.path:  # a config's "pkg.mod:NAME" may live here,
+        sys.path.insert(0, os.getcwd())  # as for `python -m` (iblf_jax.references)
     handled = console and signal.getsignal(signal.SIGINT) is signal.default_int_handler
     if handled:  # not when a parent ignores SIGINT
         try:

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from iblf_jax.controllers import get_controller
 from iblf_jax.errors import IblfError
 from iblf_jax.params import (
     CONTROLLERS,
@@ -31,6 +32,7 @@ from iblf_jax.probability.settings import (
     parse_probability,
     probability_items,
 )
+from iblf_jax.references import is_reference
 from iblf_jax.search.settings import Search, parse_search, search_items
 from iblf_jax.sweep.sampling import METHODS, Choice, Range, VarySpec, check_design, parse_vary
 
@@ -235,6 +237,14 @@ def _choice(key: str, value: Any, allowed: Sequence[str]) -> str:
     return value
 
 
+def _controller(value: Any) -> str:
+    """A registered variant, or a user's `"package.module:NAME"` (imported and checked now)."""
+    if isinstance(value, str) and is_reference(value):
+        get_controller(value)
+        return value
+    return _choice("simulation.controller", value, CONTROLLERS)
+
+
 def _parse_simulation(table: Mapping) -> Simulation:
     _known(table, tuple(Simulation.__dataclass_fields__), "simulation.")
     d = Simulation()
@@ -255,9 +265,7 @@ def _parse_simulation(table: Mapping) -> Simulation:
         audit_tol=_number(
             "simulation.audit_tol", table.get("audit_tol", d.audit_tol), positive=True
         ),
-        controller=_choice(
-            "simulation.controller", table.get("controller", d.controller), CONTROLLERS
-        ),
+        controller=_controller(table.get("controller", d.controller)),
         integrator=_choice(
             "simulation.integrator", table.get("integrator", d.integrator), INTEGRATORS
         ),
@@ -421,9 +429,8 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
         raise IblfError(f"plant = {raw['plant']!r}: must be a plant name (a string)")
     plant = get_plant(raw["plant"])
     sim_table = _table(raw, "simulation")
-    controller = _choice(
-        "simulation.controller", sim_table.get("controller", "iblf"), CONTROLLERS
-    )  # first: it decides the parameter names
+    controller = _controller(sim_table.get("controller", "iblf"))  # first: it decides the
+    # parameter names
     allowed = param_names(plant, controller)
     given = _table(raw, "params")
     params = default_params(plant, controller)
@@ -455,7 +462,7 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
         if sweep is None:
             raise IblfError("[probability]: the inputs are the [sweep.vary] box; no [sweep]")
         probability = parse_probability(raw["probability"], sweep.vary)
-    return Config(name=name, plant=plant.name, params=params, simulation=simulation, sweep=sweep,
+    return Config(name=name, plant=raw["plant"], params=params, simulation=simulation, sweep=sweep,
                   sensitivity=sens, execution=execution, search=search,
                   probability=probability)  # fmt: skip
 

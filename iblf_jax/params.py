@@ -18,6 +18,7 @@ from iblf_jax.controllers import NAMES as CONTROLLERS
 from iblf_jax.controllers import get_controller
 from iblf_jax.errors import IblfError
 from iblf_jax.plants.base import Plant
+from iblf_jax.references import is_reference
 
 Params = dict[str, jnp.ndarray]
 
@@ -104,7 +105,9 @@ class Spec:
     integrator: str = "rk4"  # one of INTEGRATORS: a different compile
 
     def __post_init__(self) -> None:
-        if self.controller not in CONTROLLERS:
+        if is_reference(self.controller):
+            get_controller(self.controller)  # imported and checked against the interface
+        elif self.controller not in CONTROLLERS:
             raise IblfError(f"controller = {self.controller!r}; allowed: {CONTROLLERS}")
         if self.projection not in PROJECTIONS:
             raise IblfError(f"projection = {self.projection!r}; allowed: {PROJECTIONS}")

@@ -21,14 +21,27 @@ controller's name. Equations: `docs/baselines.md`.
 from __future__ import annotations
 
 from iblf_jax.controllers import blf, iblf, quadratic
-from iblf_jax.controllers.base import Controller
+from iblf_jax.controllers.base import MEMBERS, Controller
 from iblf_jax.errors import IblfError
+from iblf_jax.references import is_reference, load
 
 CONTROLLERS: dict[str, Controller] = {"iblf": iblf, "blf": blf, "quadratic": quadratic}
 NAMES = tuple(CONTROLLERS)
 
 
 def get_controller(name: str) -> Controller:
+    """The variant registered as `name` (`iblf`, `blf`, `quadratic`), or the object a
+    reference `"package.module:NAME"` names (a module or any object with the members of
+    the `Controller` protocol; `iblf_jax.references`)."""
+    if is_reference(name):
+        law = load(name, "simulation.controller")
+        missing = [m for m in MEMBERS if not hasattr(law, m)]
+        if missing:
+            raise IblfError(
+                f"simulation.controller = {name!r} lacks {', '.join(missing)} of the "
+                "Controller interface (iblf_jax.controllers.base)"
+            )
+        return law
     try:
         return CONTROLLERS[name]
     except KeyError:

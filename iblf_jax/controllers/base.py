@@ -74,3 +74,10 @@ class Controller(Protocol):
     def extra_defaults(self, values: dict[str, float], n: int) -> dict[str, float]:
         """Defaults of `extra_param_names(n)` from the nominal values."""
         ...
+
+
+# What a user's controller (`simulation.controller = "pkg.mod:NAME"`) must have.
+MEMBERS = (
+    *Controller.__annotations__,
+    *(name for name in vars(Controller) if not name.startswith("_")),
+)

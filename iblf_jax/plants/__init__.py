@@ -4,6 +4,7 @@ from iblf_jax.errors import IblfError
 from iblf_jax.plants.base import Plant
 from iblf_jax.plants.case1 import CASE1
 from iblf_jax.plants.manipulator import MANIPULATOR
+from iblf_jax.references import is_reference, load
 
 PLANTS: dict[str, Plant] = {CASE1.name: CASE1, MANIPULATOR.name: MANIPULATOR}
 
@@ -15,7 +16,13 @@ def register(plant: Plant) -> Plant:
 
 
 def get_plant(name: str) -> Plant:
-    """The plant registered as `name` (`case1`, `manipulator`, or one `register`ed)."""
+    """The plant registered as `name` (`case1`, `manipulator`, or one `register`ed), or
+    the `Plant` object a reference `"package.module:NAME"` names (`iblf_jax.references`)."""
+    if is_reference(name):
+        plant = load(name, "plant")
+        if not isinstance(plant, Plant):
+            raise IblfError(f"plant = {name!r} is a {type(plant).__name__}, not an iblf_jax.Plant")
+        return plant
     try:
         return PLANTS[name]
     except KeyError:
