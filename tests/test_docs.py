@@ -25,7 +25,10 @@ FENCE = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
 # The examples the tests run (the order-3 plant in tests/test_order3.py, on the horizon
 # of its own compiles); a new example must be added here (test below).
 RUN_HERE = {"examples/quickstart.py", "examples/reading_results.py", "examples/slurm.py"}
-RUN_ELSEWHERE = {"examples/order3/plant.py": "tests/test_order3.py"}
+RUN_ELSEWHERE = {
+    "examples/order3/plant.py": "tests/test_order3.py",
+    "examples/order3/controller.py": "tests/test_user_models.py",
+}
 
 
 def load_example(relpath: str):
@@ -128,9 +131,10 @@ def test_every_study_page_names_the_command_that_reproduces_it():
     sorted([*(ROOT / "experiments").rglob("*.toml"), *(ROOT / "examples").rglob("*.toml")]),
     ids=lambda p: str(p.relative_to(ROOT)),
 )
-def test_study_and_example_configs_load(path):
+def test_study_and_example_configs_load(path, monkeypatch):
     from iblf_jax.config import load_config
 
+    monkeypatch.syspath_prepend(str(ROOT))  # `examples.order3.plant:ORDER3`, as `iblf` finds it
     load_config(path).spec()
 
 

@@ -1,5 +1,6 @@
 """Users' own plant and controller named in a config (`"package.module:NAME"`): the
-order-3 example (`examples/order3/`) swept from the command line, the reference really
+order-3 example (`examples/order3/plant.py`, `examples/order3/controller.py`, its
+`examples/order3/sweep.toml`) swept from the command line, the reference really
 used (its input-rate limit holds on a recorded run, and with the limit out of reach the
 input moves faster), and a one-line error for each way a reference can be wrong."""
 
