@@ -1,5 +1,5 @@
 """Samples per second of the main job at audited accuracy: each integrator at its own
-largest passing `dt` (README, "Step size of the main job"), side by side in one process,
+largest passing `dt` (docs/studies/step-size.md), side by side in one process,
 and the saving of dropping failed lanes between segments (`sweep/segments.py`) alone.
 
 Runs the first `--samples` points of `configs/case1_robustness.toml` (40 s, float32,

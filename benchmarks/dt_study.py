@@ -1,4 +1,4 @@
-"""The main job's dt study: which step sizes pass, for each integrator (README "Step size").
+"""The main job's dt study: which step sizes pass, for each integrator (docs/studies/step-size.md).
 
 Runs the first `--samples` points of the main job's design (`configs/case1_robustness.toml`,
 40 s, float32 fast path, as the sweep runs them) at each `dt` and integrator, and

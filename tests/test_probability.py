@@ -432,3 +432,37 @@ def test_failure_event_defaults_and_refusals(tmp_path):
     with pytest.raises(ValueError, match=r"search\.threshold: missing"):
         probability(parse_config(raw), tmp_path / "never")
     assert not (tmp_path / "never").exists()
+
+
+@pytest.mark.parametrize(
+    ("settings", "converged", "estimate"),
+    [
+        pytest.param({"max_levels": 1, "per_level": 50}, False, None, id="max_levels reached"),
+        pytest.param({"per_level": 50, "threshold": 2.0}, True, 1.0, id="every sample fails"),
+    ],
+)
+def test_a_subset_run_at_its_limits_writes_its_record(tmp_path, capsys, settings, converged,
+                                                      estimate):  # fmt: skip
+    """A subset run that stops at `max_levels`, and one where every sample fails
+    (robustness <= 1 < 2 always), end with exit code 0 and a record: `meta.json` says
+    whether it converged and `probability.md` the estimate (P = 1: one sample would do)."""
+    import json
+
+    from iblf_jax.cli import main
+    from iblf_jax.config import parse_config, to_toml
+
+    threshold = settings.pop("threshold", None)
+    raw = case1_raw(**settings)
+    if threshold is not None:
+        raw["search"]["threshold"] = threshold
+    src = tmp_path / "c.toml"
+    src.write_text(to_toml(parse_config(raw)))
+    out = tmp_path / "prob"
+    assert main(["probability", str(src), "--out", str(out), "--quiet"]) == 0, capsys.readouterr()
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["converged"] is converged and meta["state"] == "complete"
+    text = (out / "probability.md").read_text()
+    assert ("not converged" in text) is (not converged)
+    if estimate is not None:
+        assert f"estimate: **{estimate:.3g}**" in text
+        assert "about 1 simulations" in text

@@ -252,7 +252,8 @@ def test_case1_indices_stable_when_the_base_count_doubles(tmp_path):
     top_small = small["ST"].groupby("output").idxmax()
     top_large = large["ST"].groupby("output").idxmax()
     assert (top_small == top_large).all()
-    # The initial error decides failure in this box (README): x1_0 leads the failure indicator.
+    # The initial error decides failure in this box (docs/studies/sensitivity.md):
+    # x1_0 leads the failure indicator.
     assert top_large["failed"] == ("failed", "x1_0")
 
 

@@ -1,7 +1,7 @@
 """The per-parameter bin tables and the worst-case table of a sweep
 (`sweep.summary.bins_table`, `worst_table`), recomputed column by column in pandas.
 
-Ground truth: the rules of the README's "The worst-case tables", written out here on
+Ground truth: the rules of "The worst-case tables" (docs/guide/results.md), written out here on
 the sample rows of small Case 1 sweeps with mixed statuses (ok, failed at t = 0, failed
 mid-run before and after `settle_time`):
 

@@ -33,7 +33,12 @@ def cov_of(p: float, n: int) -> float:
 
 
 def samples_for_cov(p: float, cov: float) -> float:
-    """Samples plain Monte Carlo needs for c.o.v. `cov` at probability `p`."""
+    """Samples plain Monte Carlo needs for c.o.v. `cov` at probability `p` (one where
+    every sample fails, `p = 1`; none reach a c.o.v. of 0 below that, nor any at `p = 0`)."""
+    if p >= 1.0:
+        return 1.0
+    if p <= 0.0 or cov <= 0.0:
+        return math.inf
     return (1.0 - p) / (p * cov * cov)
 
 

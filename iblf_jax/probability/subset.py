@@ -152,7 +152,7 @@ def subset_simulation(
             progress(level)
         product *= p
         if last:
-            converged = b <= threshold
+            converged = bool(b <= threshold)  # a Python bool: meta.json writes it
             break
         # seeds: the nc samples below b, each the first state of its chain
         seeds = order[:nc]
