@@ -60,8 +60,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from iblf_jax.config import load_config
     from iblf_jax.probability.run import failure_event, limit_state
-    from iblf_jax.probability.settings import Probability
     from iblf_jax.probability.subset import subset_simulation
+    from iblf_jax.schema.probability import Probability
 
     try:
         cfg = load_config(args.config, args.overrides)

@@ -15,6 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from iblf_jax.controllers import get_controller
+from iblf_jax.designs.sampling import METHODS, check_design
+from iblf_jax.designs.vary import Choice, Range, VarySpec, parse_vary
 from iblf_jax.errors import IblfError
 from iblf_jax.params import (
     CONTROLLERS,
@@ -26,15 +28,15 @@ from iblf_jax.params import (
     param_names,
 )
 from iblf_jax.plants import Plant, get_plant
-from iblf_jax.probability.settings import (
+from iblf_jax.references import is_reference
+from iblf_jax.schema.probability import (
     Probability,
     normal_items,
     parse_probability,
     probability_items,
 )
-from iblf_jax.references import is_reference
-from iblf_jax.search.settings import Search, parse_search, search_items
-from iblf_jax.sweep.sampling import METHODS, Choice, Range, VarySpec, check_design, parse_vary
+from iblf_jax.schema.search import Search, parse_search, search_items
+from iblf_jax.schema.values import choice, finite, integer, is_number
 
 _NAME = re.compile(r"[A-Za-z0-9_\-][A-Za-z0-9_.\-]*")
 TOP_KEYS = ("name", "plant", "params", "simulation", "sweep", "sensitivity", "execution", "search",
@@ -102,7 +104,7 @@ class Config:
     sweep: Sweep | None = None
     sensitivity: Sensitivity | None = None
     execution: Execution = Execution()
-    search: Search | None = None  # `iblf search` (iblf_jax/search/settings.py)
+    search: Search | None = None  # `iblf search` (iblf_jax/schema/search.py)
     probability: Probability | None = None  # `iblf probability` (iblf_jax/probability/)
 
     @property
@@ -128,10 +130,6 @@ class Config:
 
 
 # ---------------------------------------------------------------- value rules (docs/design.md §5.3)
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
 
 
 def _rule(name: str, plant: Plant) -> tuple[str, float] | None:
@@ -215,58 +213,36 @@ def _table(raw: Mapping, key: str) -> Mapping:
     return value
 
 
-def _number(key: str, value: Any, *, positive: bool = False, nonneg: bool = False) -> float:
-    if not _is_number(value) or not math.isfinite(value):
-        raise IblfError(f"{key} = {value!r}: must be a finite number")
-    if positive and not value > 0:
-        raise IblfError(f"{key} = {value!r}: must be > 0")
-    if nonneg and not value >= 0:
-        raise IblfError(f"{key} = {value!r}: must be >= 0")
-    return float(value)
-
-
-def _integer(key: str, value: Any, *, minimum: int) -> int:
-    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
-        raise IblfError(f"{key} = {value!r}: must be an integer >= {minimum}")
-    return value
-
-
-def _choice(key: str, value: Any, allowed: Sequence[str]) -> str:
-    if value not in allowed:
-        raise IblfError(f"{key} = {value!r}: allowed values are {', '.join(allowed)}")
-    return value
-
-
 def _controller(value: Any) -> str:
     """A registered variant, or a user's `"package.module:NAME"` (imported and checked now)."""
     if isinstance(value, str) and is_reference(value):
         get_controller(value)
         return value
-    return _choice("simulation.controller", value, CONTROLLERS)
+    return choice("simulation.controller", value, CONTROLLERS)
 
 
 def _parse_simulation(table: Mapping) -> Simulation:
     _known(table, tuple(Simulation.__dataclass_fields__), "simulation.")
     d = Simulation()
     sim = Simulation(
-        t_final=_number("simulation.t_final", table.get("t_final", d.t_final), positive=True),
-        dt=_number("simulation.dt", table.get("dt", d.dt), positive=True),
-        settle_time=_number(
+        t_final=finite("simulation.t_final", table.get("t_final", d.t_final), positive=True),
+        dt=finite("simulation.dt", table.get("dt", d.dt), positive=True),
+        settle_time=finite(
             "simulation.settle_time", table.get("settle_time", d.settle_time), nonneg=True
         ),
-        dtype=_choice("simulation.dtype", table.get("dtype", d.dtype), DTYPES),
-        projection=_choice(
+        dtype=choice("simulation.dtype", table.get("dtype", d.dtype), DTYPES),
+        projection=choice(
             "simulation.projection", table.get("projection", d.projection), PROJECTIONS
         ),
         record_dt=None
         if table.get("record_dt") is None
-        else _number("simulation.record_dt", table["record_dt"], positive=True),
-        audit=_integer("simulation.audit", table.get("audit", d.audit), minimum=0),
-        audit_tol=_number(
+        else finite("simulation.record_dt", table["record_dt"], positive=True),
+        audit=integer("simulation.audit", table.get("audit", d.audit), minimum=0),
+        audit_tol=finite(
             "simulation.audit_tol", table.get("audit_tol", d.audit_tol), positive=True
         ),
         controller=_controller(table.get("controller", d.controller)),
-        integrator=_choice(
+        integrator=choice(
             "simulation.integrator", table.get("integrator", d.integrator), INTEGRATORS
         ),
     )
@@ -297,15 +273,15 @@ def _parse_sweep(table: Mapping, allowed: Sequence[str]) -> Sweep:
     d = Sweep()
     samples = table.get("samples")
     if samples is not None:
-        samples = _integer("sweep.samples", samples, minimum=1)
+        samples = integer("sweep.samples", samples, minimum=1)
     vary_raw = table.get("vary", {})
     if not isinstance(vary_raw, Mapping):
         raise IblfError(f"[sweep.vary] must be a table, got {vary_raw!r}")
     sweep = Sweep(
         samples=samples,
-        method=_choice("sweep.method", table.get("method", d.method), METHODS),
-        seed=_integer("sweep.seed", table.get("seed", d.seed), minimum=0),
-        chunk_size=_integer("sweep.chunk_size", table.get("chunk_size", d.chunk_size), minimum=1),
+        method=choice("sweep.method", table.get("method", d.method), METHODS),
+        seed=integer("sweep.seed", table.get("seed", d.seed), minimum=0),
+        chunk_size=integer("sweep.chunk_size", table.get("chunk_size", d.chunk_size), minimum=1),
         vary=parse_vary(vary_raw, allowed=allowed, static=STATIC_KEYS),
     )
     if sweep.method != "grid" and sweep.samples is None:
@@ -317,7 +293,7 @@ def _parse_sweep(table: Mapping, allowed: Sequence[str]) -> Sweep:
 def _parse_sensitivity(table: Mapping) -> Sensitivity:
     _known(table, tuple(Sensitivity.__dataclass_fields__), "sensitivity.")
     d = Sensitivity()
-    base = _integer("sensitivity.base", table.get("base", d.base), minimum=2)
+    base = integer("sensitivity.base", table.get("base", d.base), minimum=2)
     if base & (base - 1):
         raise IblfError(f"sensitivity.base = {base!r}: must be a power of two (e.g. 256)")
     outputs = table.get("outputs", list(d.outputs))
@@ -327,16 +303,14 @@ def _parse_sensitivity(table: Mapping) -> Sensitivity:
             + ", ".join(SENSITIVITY_OUTPUTS)
         )
     for out in outputs:
-        _choice("sensitivity.outputs", out, SENSITIVITY_OUTPUTS)
+        choice("sensitivity.outputs", out, SENSITIVITY_OUTPUTS)
     if len(set(outputs)) < len(outputs):
         raise IblfError(f"sensitivity.outputs = {outputs!r}: names must not repeat")
     return Sensitivity(
         base=base,
         outputs=tuple(outputs),
-        resamples=_integer(
-            "sensitivity.resamples", table.get("resamples", d.resamples), minimum=10
-        ),
-        seed=_integer("sensitivity.seed", table.get("seed", d.seed), minimum=0),
+        resamples=integer("sensitivity.resamples", table.get("resamples", d.resamples), minimum=10),
+        seed=integer("sensitivity.seed", table.get("seed", d.seed), minimum=0),
     )
 
 
@@ -347,10 +321,10 @@ def _parse_execution(table: Mapping) -> Execution:
         from iblf_jax.sweep.executors import parse_scheduler
 
         parse_scheduler(scheduler, "execution.scheduler")
-    retries = _integer("execution.retries", table.get("retries", 2), minimum=0)
+    retries = integer("execution.retries", table.get("retries", 2), minimum=0)
     limit = table.get("confirm_above_s", Execution.confirm_above_s)
-    if not (_is_number(limit) and limit == math.inf):  # inf: never ask
-        limit = _number("execution.confirm_above_s", limit, nonneg=True)
+    if not (is_number(limit) and limit == math.inf):  # inf: never ask
+        limit = finite("execution.confirm_above_s", limit, nonneg=True)
     return Execution(scheduler=scheduler, retries=retries, confirm_above_s=float(limit))
 
 
@@ -445,7 +419,7 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
                 f"simulation.controller = {controller!r}{_owner_hint(key, plant, controller)}"
                 "; allowed: " + ", ".join(allowed)
             )
-        params[key] = _number(f"params.{key}", value)
+        params[key] = finite(f"params.{key}", value)
     simulation = _parse_simulation(_table(raw, "simulation"))
     _check_vary_names(raw, plant, controller, allowed)
     sweep = _parse_sweep(_table(raw, "sweep"), allowed) if "sweep" in raw else None
@@ -492,7 +466,7 @@ def with_samples(cfg: Config, samples: int) -> Config:
     """The config with `sweep.samples` replaced (the `--samples` option)."""
     if cfg.sweep is None:
         raise IblfError("--samples needs a config with a [sweep] table")
-    _integer("--samples", samples, minimum=1)
+    integer("--samples", samples, minimum=1)
     check_design(dict(cfg.sweep.vary), cfg.sweep.method, samples)
     return replace(cfg, sweep=replace(cfg.sweep, samples=samples))
 

@@ -21,9 +21,9 @@ from iblf_jax.config import (
     to_toml,
     with_samples,
 )
+from iblf_jax.designs.vary import Choice, Range
 from iblf_jax.params import default_params, param_names
 from iblf_jax.plants import get_plant
-from iblf_jax.sweep.sampling import Choice, Range
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((REPO / "configs").glob("*.toml"))

@@ -361,7 +361,7 @@ def test_size_guard_refuses_before_allocating(tmp_path, capsys, monkeypatch):
     # --yes: past the run-time estimate's confirmation, to the size guard
     args = ["sweep", str(cfg_path), "--out", str(tmp_path / "o"), "--samples", "1000000000",
             "--yes", "--set", "sweep.method=lhs"]  # fmt: skip
-    from iblf_jax.sweep import sampling
+    from iblf_jax.designs import sampling
 
     def never(*a, **k):  # no design row is drawn, no executor made: refused before both
         raise AssertionError("the sweep went past its size guard")

@@ -1,4 +1,4 @@
-"""Tests for ``iblf_jax.sweep.sampling``: each method's defining property, and config errors.
+"""Tests for ``iblf_jax.designs.sampling``: each method's defining property, and config errors.
 
 The properties are checked against independent ground truth (stratum counts, dyadic
 interval counts, ``itertools.product``, a Kolmogorov-Smirnov test), never against numbers
@@ -17,14 +17,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from iblf_jax.sweep.sampling import (
-    Choice,
-    Range,
-    draw_chunk,
-    draw_samples,
-    grid_size,
-    parse_vary,
-)
+from iblf_jax.designs.sampling import draw_chunk, draw_samples, grid_size
+from iblf_jax.designs.vary import Choice, Range, parse_vary
 
 ALLOWED = ("k1", "k2", "k3", "tau1", "tau2", "x1_0", "d_amp", "yd_freq")
 STATIC = ("dt", "t_final", "samples", "chunk_size")

@@ -197,8 +197,8 @@ def test_same_seed_same_result(name):
 
 
 def test_box_maps_log_ranges_in_log_space():
+    from iblf_jax.designs.vary import Range
     from iblf_jax.search.box import Box
-    from iblf_jax.sweep.sampling import Range
 
     box = Box.from_vary({"k1": Range(0.1, 10.0, "log"), "d_amp": Range(-0.5, 0.5)})
     v = box.to_values(np.array([[0.0, 0.0], [0.5, 0.25], [1.0, 1.0]]))

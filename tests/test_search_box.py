@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from iblf_jax.designs.vary import parse_vary
 from iblf_jax.search.box import Box
-from iblf_jax.sweep.sampling import parse_vary
 
 VARY = {"tau1": {"low": 0.01, "high": 0.3, "scale": "log"}, "x1_0": {"low": -0.6, "high": 0.2}}
 

@@ -15,10 +15,11 @@ import pytest
 
 from iblf_jax import cli
 from iblf_jax.config import SENSITIVITY_OUTPUTS, parse_config, to_toml
+from iblf_jax.designs.saltelli import check_saltelli, saltelli_unit
+from iblf_jax.designs.sampling import draw_chunk
+from iblf_jax.designs.vary import Choice, Range
 from iblf_jax.sensitivity import analyse, sensitivity, sensitivity_config
 from iblf_jax.sensitivity.analysis import OUTPUTS, output_table, sobol_indices
-from iblf_jax.sweep.saltelli import check_saltelli, saltelli_unit
-from iblf_jax.sweep.sampling import Choice, Range, draw_chunk
 
 PI = math.pi
 

@@ -1,9 +1,9 @@
 """How likely is failure: estimators of small failure probabilities over a unit-cube box.
 
 `intervals` (Clopper-Pearson, Wilson), `montecarlo` (plain estimate), `subset` (subset
-simulation, Au and Beck 2001), `settings` (the `[probability]` table); `run` is
-`iblf probability` over a config's box. Importing this package imports none of them
-(the config loader reads `settings` alone).
+simulation, Au and Beck 2001); `run` is `iblf probability` over a config's box. The
+`[probability]` table is `iblf_jax/schema/probability.py`. Importing this package imports
+none of them.
 """
 
 _NAMES = {

@@ -42,12 +42,12 @@ from iblf_jax.probability.montecarlo import (
     montecarlo,
     samples_for_cov,
 )
-from iblf_jax.probability.settings import Probability
 from iblf_jax.probability.subset import SubsetResult, subset_simulation
+from iblf_jax.schema.probability import Probability
+from iblf_jax.schema.search import Search
 from iblf_jax.search import objective as ob
 from iblf_jax.search.box import Box
 from iblf_jax.search.rollout import Evaluator
-from iblf_jax.search.settings import Search
 from iblf_jax.sweep.store import Store, now_iso
 
 OUTPUTS = ("config.toml", "meta.json", "levels.parquet", "failures.parquet",

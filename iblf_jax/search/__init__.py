@@ -1,8 +1,8 @@
 """Worst-case search: find where the controller breaks with few simulations (`iblf search`).
 
 `search(cfg, out)` runs the methods of the config's `[search]` table over the box of its
-`[sweep.vary]` ranges (see `iblf_jax/search/run.py`). Kept free of imports so that
-`iblf_jax.config` can read the `[search]` table (`settings.py`) without loading JAX code.
+`[sweep.vary]` ranges (see `iblf_jax/search/run.py`). The `[search]` table itself is
+`iblf_jax/schema/search.py`, which the config loader reads without loading JAX code.
 """
 
 

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from iblf_jax.designs.vary import Choice, VarySpec
 from iblf_jax.errors import IblfError
-from iblf_jax.sweep.sampling import Choice, VarySpec
 
 
 @dataclass(frozen=True)

@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from iblf_jax.designs.sampling import sobol_rows
 from iblf_jax.errors import IblfError
-from iblf_jax.sweep.sampling import sobol_rows
 
 METHODS = ("random", "sobol", "cmaes", "gradient")  # optimisers
 FALSIFIERS = ("subset",)  # walks its samples down to the threshold (subset simulation)

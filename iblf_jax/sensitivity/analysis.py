@@ -3,7 +3,7 @@
 The estimators and their bootstrap intervals are SALib's (`SALib.analyze.sobol.analyze`:
 Saltelli's 2010 first-order and Jansen's total-effect estimators, intervals `z * std` of
 the estimates over bootstrap resamples of the base points): it reads exactly the
-row order of the `"saltelli"` sweep method (`iblf_jax.sweep.saltelli`). No second-order
+row order of the `"saltelli"` sweep method (`iblf_jax.designs.saltelli`). No second-order
 indices: they need the `BA` rows as well, `N (2 D + 2)` runs instead of `N (D + 2)`.
 
 Failed samples are values of their own, never NaN (a NaN would turn every index NaN):
@@ -18,9 +18,9 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
+from iblf_jax.designs.saltelli import rows_per_base
 from iblf_jax.errors import IblfError
 from iblf_jax.status import OK_LABEL
-from iblf_jax.sweep.saltelli import rows_per_base
 
 # Output name -> what a sample that did not stay `ok` contributes (docs/guide/sensitivity.md).
 OUTPUTS: dict[str, str] = {

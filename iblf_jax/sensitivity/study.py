@@ -1,6 +1,6 @@
 """`iblf sensitivity`: a Saltelli design run as a sweep, then its Sobol' indices.
 
-The design (`iblf_jax.sweep.saltelli`) is a sweep method of its own, `"saltelli"`, so
+The design (`iblf_jax.designs.saltelli`) is a sweep method of its own, `"saltelli"`, so
 the study is `run_sweep` of a derived config (the same parts, progress, resume,
 executors and step-size audit as `iblf sweep`) into `results/NAME/sensitivity/`, then
 the analysis of its rows: `sensitivity.parquet`, `sensitivity.md`, `sensitivity.png`.
@@ -14,13 +14,13 @@ from pathlib import Path
 import pandas as pd
 
 from iblf_jax.config import Config, Sensitivity, load_config
+from iblf_jax.designs.saltelli import rows_per_base
+from iblf_jax.designs.vary import Range
 from iblf_jax.errors import IblfError
 from iblf_jax.files import write_atomic, write_text_atomic
 from iblf_jax.sensitivity import report
 from iblf_jax.sensitivity.analysis import output_table, sobol_indices
 from iblf_jax.status import OK_LABEL
-from iblf_jax.sweep.saltelli import rows_per_base
-from iblf_jax.sweep.sampling import Range
 
 FILES = ("sensitivity.parquet", "sensitivity.md", "sensitivity.png")
 

@@ -22,10 +22,10 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config, parse_config
+from iblf_jax.designs.sampling import check_design, draw_chunk
 from iblf_jax.errors import IblfError
 from iblf_jax.integrate import simulate
 from iblf_jax.params import Spec
-from iblf_jax.sweep.sampling import check_design, draw_chunk
 from iblf_jax.sweep.store import PartProof, Store, fingerprint, now_iso
 
 # Incremented each time the batched rollout is traced: a test counts recompiles with it.

@@ -8,9 +8,9 @@ import numpy as np
 import pandas as pd
 
 from iblf_jax.config import Config
+from iblf_jax.designs.vary import Range
 from iblf_jax.report import save, subplots
 from iblf_jax.status import OK_LABEL, StatusCode
-from iblf_jax.sweep.sampling import Range
 
 COLOURS = {StatusCode.OK: "tab:green", StatusCode.STATE_VIOLATION: "tab:red",
            StatusCode.INPUT_VIOLATION: "tab:orange", StatusCode.INFEASIBLE: "tab:purple",

@@ -24,6 +24,7 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config, to_toml
+from iblf_jax.designs.sampling import design_bytes
 from iblf_jax.errors import IblfError
 from iblf_jax.estimate import mem_available as _mem_available  # tests patch it here
 from iblf_jax.process import require_x64
@@ -38,7 +39,6 @@ from iblf_jax.sweep.chunks import (
     sample_table,
 )
 from iblf_jax.sweep.executors import LocalExecutor, make_executor, parse_scheduler
-from iblf_jax.sweep.sampling import design_bytes
 from iblf_jax.sweep.store import Store, fingerprint, new_invocation_id, now_iso
 
 __all__ = [

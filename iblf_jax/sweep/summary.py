@@ -20,11 +20,12 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config, parse_config
+from iblf_jax.designs.sampling import check_design
+from iblf_jax.designs.vary import Choice, Range
 from iblf_jax.errors import IblfError
 from iblf_jax.files import write_atomic, write_text_atomic
 from iblf_jax.status import OK_LABEL
 from iblf_jax.sweep.chunks import plan
-from iblf_jax.sweep.sampling import Choice, Range, check_design
 from iblf_jax.sweep.store import Store, fingerprint
 
 N_BINS = 8

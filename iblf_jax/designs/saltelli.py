@@ -13,13 +13,13 @@ ones before. Pure numpy and scipy; the analysis lives in `iblf_jax.sensitivity`.
 
 from __future__ import annotations
 
-import numbers
 import warnings
 
 import numpy as np
 from scipy.stats import qmc
 
 from iblf_jax.errors import IblfError
+from iblf_jax.schema.values import is_integer
 
 __all__ = ["check_saltelli", "rows_per_base", "saltelli_unit"]
 
@@ -36,7 +36,7 @@ def _is_power_of_two(n: int) -> bool:
 def check_saltelli(d: int, samples: object) -> int:
     """Validate a Saltelli sample count `N (D + 2)`, `N` a power of two >= 2; returns it."""
     per = rows_per_base(d)
-    ok = isinstance(samples, numbers.Integral) and not isinstance(samples, bool | np.bool_)
+    ok = is_integer(samples)
     base = int(samples) // per if ok else 0
     if not ok or samples % per or not _is_power_of_two(base) or base < 2:
         raise IblfError(

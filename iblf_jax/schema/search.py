@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from iblf_jax.errors import IblfError
+from iblf_jax.schema.values import boolean, choice, finite, integer
 
 OBJECTIVES = ("robustness", "tracking", "metric")
 METHODS = ("random", "sobol", "cmaes", "gradient", "subset")  # subset: iblf_jax.probability
@@ -53,37 +54,20 @@ def _fail(key: str, value: Any, allowed: str) -> IblfError:
 
 
 def _int(table: Mapping, key: str, default: int, minimum: int) -> int:
-    v = table.get(key, default)
-    if not isinstance(v, int) or isinstance(v, bool) or v < minimum:
-        raise _fail(key, v, f"must be an integer >= {minimum}")
-    return v
+    return integer(f"search.{key}", table.get(key, default), minimum=minimum)
 
 
 def _float(table: Mapping, key: str, default, *, positive=False, nonneg=False):
     v = table.get(key, default)
-    if v is None:
-        return None
-    if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
-        raise _fail(key, v, "must be a finite number")
-    if positive and not v > 0:
-        raise _fail(key, v, "must be > 0")
-    if nonneg and not v >= 0:
-        raise _fail(key, v, "must be >= 0")
-    return float(v)
+    return None if v is None else finite(f"search.{key}", v, positive=positive, nonneg=nonneg)
 
 
 def _bool(table: Mapping, key: str, default: bool) -> bool:
-    v = table.get(key, default)
-    if not isinstance(v, bool):
-        raise _fail(key, v, "must be true or false")
-    return v
+    return boolean(f"search.{key}", table.get(key, default))
 
 
 def _one_of(table: Mapping, key: str, default: str, allowed: Sequence[str]) -> str:
-    v = table.get(key, default)
-    if v not in allowed:
-        raise _fail(key, v, f"allowed values are {', '.join(allowed)}")
-    return v
+    return choice(f"search.{key}", table.get(key, default), allowed)
 
 
 def parse_search(table: Mapping, metric_names: Sequence[str]) -> Search:

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from iblf_jax.errors import IblfError
+from iblf_jax.schema.values import finite, integer
 
 ESTIMATORS = ("subset", "montecarlo")
 INTERVALS = ("clopper-pearson", "wilson")
@@ -49,19 +50,14 @@ def _fail(key: str, value: Any, allowed: str) -> IblfError:
 
 
 def _int(table: Mapping, key: str, default: int, minimum: int) -> int:
-    v = table.get(key, default)
-    if not isinstance(v, int) or isinstance(v, bool) or v < minimum:
-        raise _fail(key, v, f"must be an integer >= {minimum}")
-    return v
+    return integer(f"probability.{key}", table.get(key, default), minimum=minimum)
 
 
 def _number(table: Mapping, key: str, default: float, low: float, high: float) -> float:
-    v = table.get(key, default)
-    if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
-        raise _fail(key, v, "must be a finite number")
+    v = finite(f"probability.{key}", table.get(key, default))
     if not low < v < high:
-        raise _fail(key, v, f"must be in ({low:g}, {high:g})")
-    return float(v)
+        raise _fail(key, table.get(key, default), f"must be in ({low:g}, {high:g})")
+    return v
 
 
 def _normal(table: Any, vary: Mapping) -> dict[str, Normal] | None:
@@ -80,8 +76,7 @@ def _normal(table: Any, vary: Mapping) -> dict[str, Normal] | None:
             raise _fail(key, spec, "must be { mean = ..., std = ... }")
         mean, std = spec["mean"], spec["std"]
         for k, v in (("mean", mean), ("std", std)):
-            if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
-                raise _fail(f"{key}.{k}", v, "must be a finite number")
+            finite(f"probability.{key}.{k}", v)
         if not std > 0:
             raise _fail(f"{key}.std", std, "must be > 0")
         out[name] = Normal(float(mean), float(std))

@@ -1,200 +1,46 @@
-"""Sweep sampling: parse ``[sweep.vary]`` and draw parameter samples (docs/design.md §5.5).
+"""Designs over a `[sweep.vary]` box: parameter samples, whole or chunk by chunk
+(docs/design.md §5.5).
 
-Pure numpy + ``scipy.stats.qmc``; no JAX and no I/O. A config's ``[sweep.vary]`` table maps
-a flat parameter name to a range ``{low, high, scale?, count?}`` or a list ``{values}``.
-:func:`parse_vary` validates it into :class:`Range` / :class:`Choice` specs, and
-:func:`draw_samples` turns the specs into one float64 column per parameter, all of the same
-length ``N``, with one of four methods:
+Pure numpy + ``scipy.stats.qmc``; no JAX and no I/O. :func:`draw_samples` turns the specs
+of :func:`iblf_jax.designs.vary.parse_vary` into one float64 column per parameter, all of
+the same length ``N``, with one of five methods:
 
 - ``"grid"``: the Cartesian product of every parameter's points (first parameter slowest);
 - ``"random"``: i.i.d. uniform points from ``numpy.random.default_rng(seed)``;
 - ``"lhs"``: a Latin hypercube, exactly one point per stratum ``[j/N, (j+1)/N)`` per dimension;
-- ``"sobol"``: a scrambled Sobol' sequence (balanced when ``N`` is a power of two).
+- ``"sobol"``: a scrambled Sobol' sequence (balanced when ``N`` is a power of two);
+- ``"saltelli"``: the design of Sobol' indices (:mod:`iblf_jax.designs.saltelli`).
 
 Every method is deterministic given its inputs: the same call returns bitwise identical
-arrays.
+arrays; :func:`draw_chunk` returns rows of them without drawing the others.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-import numbers
 import warnings
-from collections.abc import Collection, Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from scipy.stats import qmc
 
+from iblf_jax.designs.saltelli import check_saltelli, saltelli_unit
+from iblf_jax.designs.vary import Choice, Range, VarySpec, vary_key
 from iblf_jax.errors import IblfError
-from iblf_jax.sweep.saltelli import check_saltelli, saltelli_unit
+from iblf_jax.schema.values import is_integer
 
 __all__ = [
     "METHODS",
-    "Choice",
-    "Range",
-    "VarySpec",
     "check_design",
+    "design_bytes",
     "draw_chunk",
     "draw_samples",
     "grid_size",
-    "parse_vary",
+    "sobol_rows",
 ]
 
 METHODS: tuple[str, ...] = ("grid", "random", "lhs", "sobol", "saltelli")
-SCALES: tuple[str, ...] = ("linear", "log")
-FIELDS: tuple[str, ...] = ("low", "high", "scale", "count", "values")
-_RANGE_FIELDS: tuple[str, ...] = ("low", "high", "scale", "count")
-_PREFIX = "sweep.vary"
-
-
-@dataclass(frozen=True)
-class Range:
-    """A continuous interval ``[low, high]``, uniform in ``scale`` (``"linear"`` or ``"log"``).
-
-    ``count`` is the number of grid points and is only meaningful for the ``"grid"`` method.
-    """
-
-    low: float
-    high: float
-    scale: str = "linear"
-    count: int | None = None
-
-
-@dataclass(frozen=True)
-class Choice:
-    """A finite list of values; every method draws only these."""
-
-    values: tuple[float, ...]
-
-
-VarySpec = Range | Choice
-
-
-# --------------------------------------------------------------------------- parsing
-
-
-def _key(name: str, field: str | None = None) -> str:
-    """The dotted config key of a vary entry, or of one of its fields."""
-    return f"{_PREFIX}.{name}" if field is None else f"{_PREFIX}.{name}.{field}"
-
-
-def _is_number(value: Any) -> bool:
-    """True for real numbers; bools (``True``/``False``) are not numbers here."""
-    return isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
-
-
-def _finite_float(value: Any, key: str) -> float:
-    """``value`` as a finite float, or an ``IblfError`` naming ``key``."""
-    if not _is_number(value):
-        raise IblfError(f"{key} = {value!r}: must be a number")
-    out = float(value)
-    if not math.isfinite(out):
-        raise IblfError(f"{key} = {value!r}: must be a finite number")
-    return out
-
-
-def _parse_choice(name: str, entry: Mapping[str, Any]) -> Choice:
-    """Validate ``{values = [...]}`` into a :class:`Choice`."""
-    key = _key(name, "values")
-    raw = entry["values"]
-    if not isinstance(raw, list | tuple):
-        raise IblfError(f"{key} = {raw!r}: must be a non-empty list of numbers")
-    if len(raw) == 0:
-        raise IblfError(f"{key} = []: must be a non-empty list of numbers")
-    values = tuple(_finite_float(v, f"{key}[{i}]") for i, v in enumerate(raw))
-    return Choice(values=values)
-
-
-def _parse_count(name: str, raw: Any) -> int:
-    """Validate a grid ``count``: a positive int (not a bool, not a float)."""
-    ok = isinstance(raw, numbers.Integral) and not isinstance(raw, bool | np.bool_)
-    if not ok or raw < 1:
-        raise IblfError(f"{_key(name, 'count')} = {raw!r}: must be a positive integer")
-    return int(raw)
-
-
-def _parse_range(name: str, entry: Mapping[str, Any]) -> Range:
-    """Validate ``{low, high, scale?, count?}`` into a :class:`Range`."""
-    for field in ("low", "high"):
-        if field not in entry:
-            raise IblfError(f"{_key(name)}: missing '{field}'; a range needs both 'low' and 'high'")
-    low = _finite_float(entry["low"], _key(name, "low"))
-    high = _finite_float(entry["high"], _key(name, "high"))
-    if not low < high:
-        raise IblfError(
-            f"{_key(name)}: empty or inverted range low = {low!r}, high = {high!r}; need low < high"
-        )
-    scale = entry.get("scale", "linear")
-    if not isinstance(scale, str) or scale not in SCALES:
-        raise IblfError(f"{_key(name, 'scale')} = {scale!r}: must be one of {list(SCALES)}")
-    if scale == "log" and low <= 0.0:
-        raise IblfError(f"{_key(name, 'low')} = {low!r}: a log-scale range needs low > 0")
-    count = entry.get("count")
-    if count is not None:
-        count = _parse_count(name, count)
-    return Range(low=low, high=high, scale=scale, count=count)
-
-
-def _parse_entry(name: str, entry: Any) -> VarySpec:
-    """Validate one ``[sweep.vary]`` entry into a :class:`Range` or :class:`Choice`."""
-    if not isinstance(entry, Mapping):
-        raise IblfError(
-            f"{_key(name)} = {entry!r}: must be a table, "
-            "{ low = ..., high = ... } or { values = [...] }"
-        )
-    unknown = [f for f in entry if f not in FIELDS]
-    if unknown:
-        raise IblfError(
-            f"{_key(name)}: unknown field(s) {unknown}; allowed fields are {list(FIELDS)}"
-        )
-    if "values" in entry:
-        mixed = [f for f in _RANGE_FIELDS if f in entry]
-        if mixed:
-            raise IblfError(
-                f"{_key(name)}: 'values' cannot be combined with {mixed}; give either "
-                "{ values = [...] } or { low = ..., high = ... }"
-            )
-        return _parse_choice(name, entry)
-    if not any(f in entry for f in _RANGE_FIELDS):
-        raise IblfError(
-            f"{_key(name)} = {dict(entry)!r}: give either "
-            "{ low = ..., high = ... } or { values = [...] }"
-        )
-    return _parse_range(name, entry)
-
-
-def parse_vary(
-    table: dict, allowed: Collection[str], static: Collection[str] = ()
-) -> dict[str, VarySpec]:
-    """Validate the raw TOML ``[sweep.vary]`` table into specs, in the table's key order.
-
-    Args:
-        table: flat parameter name -> ``{low, high, scale?, count?}`` or ``{values}``.
-        allowed: the sweepable parameter names (docs/design.md §5.1).
-        static: names of static settings (``dt``, ``samples``, ...), rejected with a
-            message saying they cannot be varied.
-
-    Raises:
-        IblfError: naming the offending key (``sweep.vary.NAME[.FIELD]``), its value and
-            what is allowed.
-    """
-    if not isinstance(table, Mapping):
-        raise IblfError(f"{_PREFIX} = {table!r}: must be a table of name -> range or values")
-    allowed_set = frozenset(allowed)
-    static_set = frozenset(static)
-    out: dict[str, VarySpec] = {}
-    for name, entry in table.items():
-        if name in static_set:
-            raise IblfError(f"{_key(name)}: '{name}' is a static setting and cannot be varied")
-        if name not in allowed_set:
-            raise IblfError(
-                f"{_key(name)}: unknown parameter '{name}'; allowed names are {sorted(allowed_set)}"
-            )
-        out[name] = _parse_entry(name, entry)
-    return out
 
 
 # --------------------------------------------------------------------------- grid
@@ -206,7 +52,7 @@ def _grid_count(name: str, spec: VarySpec) -> int:
         return len(spec.values)
     if spec.count is None:
         raise IblfError(
-            f"{_key(name, 'count')}: method 'grid' needs a point count for the range "
+            f"{vary_key(name, 'count')}: method 'grid' needs a point count for the range "
             f"[{spec.low!r}, {spec.high!r}], e.g. count = 5"
         )
     return spec.count
@@ -287,8 +133,7 @@ def _map_column(spec: VarySpec, u: np.ndarray) -> np.ndarray:
 
 def _check_samples(method: str, samples: Any) -> int:
     """A sample count for the random/lhs/sobol methods: a positive int."""
-    ok = isinstance(samples, numbers.Integral) and not isinstance(samples, bool | np.bool_)
-    if not ok or samples < 1:
+    if not is_integer(samples) or samples < 1:
         raise IblfError(
             f"sweep.samples = {samples!r}: method '{method}' needs a positive integer sample count"
         )
@@ -300,7 +145,7 @@ def _reject_counts(method: str, vary: dict[str, VarySpec]) -> None:
     for name, spec in vary.items():
         if isinstance(spec, Range) and spec.count is not None:
             raise IblfError(
-                f"{_key(name, 'count')} = {spec.count!r}: count is only used by method "
+                f"{vary_key(name, 'count')} = {spec.count!r}: count is only used by method "
                 f"'grid', not by '{method}'; remove it or set sweep.method = 'grid'"
             )
 
