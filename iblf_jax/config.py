@@ -29,6 +29,7 @@ from iblf_jax.params import (
 )
 from iblf_jax.plants import Plant, get_plant
 from iblf_jax.references import is_reference
+from iblf_jax.schema.execution import parse_scheduler
 from iblf_jax.schema.probability import (
     Probability,
     normal_items,
@@ -318,8 +319,6 @@ def _parse_execution(table: Mapping) -> Execution:
     _known(table, tuple(Execution.__dataclass_fields__), "execution.")
     scheduler = table.get("scheduler")
     if scheduler is not None:
-        from iblf_jax.sweep.executors import parse_scheduler
-
         parse_scheduler(scheduler, "execution.scheduler")
     retries = integer("execution.retries", table.get("retries", 2), minimum=0)
     limit = table.get("confirm_above_s", Execution.confirm_above_s)

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import contextlib
 import fnmatch
 import json
 import os
 import secrets
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
 
@@ -138,25 +137,6 @@ def prepare_output(out: str | Path, patterns: tuple[str, ...], overwrite: bool, 
     for d in sorted((p for p in out.rglob("*") if p.is_dir()), key=lambda p: -len(p.parts)):
         d.rmdir()
     return out
-
-
-@contextlib.contextmanager
-def owned_output(out: str | Path, patterns: tuple[str, ...], overwrite: bool, cmd: str,
-                 what: str, resume_hint: str = "") -> Iterator[Path]:  # fmt: skip
-    """`with owned_output(...) as out:` the folder is this process's, prepared for `cmd`.
-
-    The owner lock (`Store.lock`, refusing a second writer with a line that names the
-    owner) is taken before anything is written or deleted and held to the end of the
-    block. A folder without a lock file is checked first, so that a refused command
-    creates nothing; the checks are repeated under the lock.
-    """
-    from iblf_jax.sweep.store import Store  # store imports this module
-
-    out = Path(out)
-    if not (out / LOCK).exists():
-        check_output(out, patterns, overwrite, cmd, resume_hint)
-    with Store(out).lock(what):
-        yield prepare_output(out, patterns, overwrite, cmd, resume_hint)
 
 
 def hook_pause(key: str) -> None:

@@ -8,9 +8,10 @@ from pathlib import Path
 
 from iblf_jax import report
 from iblf_jax.config import Config, parse_config
-from iblf_jax.files import owned_output, write_text_atomic
+from iblf_jax.files import write_text_atomic
 from iblf_jax.run import OUTPUTS, simulate_into
 from iblf_jax.status import OK_LABEL
+from iblf_jax.sweep.store import owned_output
 
 # The plants' defaults are the paper's values, so each run only names what differs.
 PAPER_RUNS = {

@@ -14,9 +14,10 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config
-from iblf_jax.files import hook_pause, owned_output, write_atomic, write_text_atomic
+from iblf_jax.files import hook_pause, write_atomic, write_text_atomic
 from iblf_jax.integrate import Record, compiled_simulate
 from iblf_jax.params import as_params
+from iblf_jax.sweep.store import owned_output
 
 
 def trajectory_table(rec: Record, plant) -> pd.DataFrame:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy import special, stats
 
-from iblf_jax.probability import intervals as iv
+from iblf_jax import intervals as iv
 from iblf_jax.probability import subset as ss
 from iblf_jax.probability.montecarlo import montecarlo
 

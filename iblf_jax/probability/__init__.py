@@ -1,13 +1,12 @@
 """How likely is failure: estimators of small failure probabilities over a unit-cube box.
 
-`intervals` (Clopper-Pearson, Wilson), `montecarlo` (plain estimate), `subset` (subset
-simulation, Au and Beck 2001); `run` is `iblf probability` over a config's box. The
-`[probability]` table is `iblf_jax/schema/probability.py`. Importing this package imports
-none of them.
+`montecarlo` (plain estimate), `subset` (subset simulation, Au and Beck 2001); `run` is
+`iblf probability` over a config's box. The binomial intervals (Clopper-Pearson, Wilson)
+are `iblf_jax/intervals.py`, which the sweep's summary uses too; the `[probability]` table
+is `iblf_jax/schema/probability.py`. Importing this package imports none of them.
 """
 
 _NAMES = {
-    "Interval": "intervals", "clopper_pearson": "intervals", "wilson": "intervals",
     "MonteCarloResult": "montecarlo", "montecarlo": "montecarlo",
     "SubsetResult": "subset", "subset_simulation": "subset",
     "ProbabilityResult": "run",

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from iblf_jax.errors import IblfError
-from iblf_jax.probability.intervals import Interval, interval
+from iblf_jax.intervals import Interval, interval
 
 
 @dataclass(frozen=True)

@@ -192,7 +192,7 @@ def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
     p = result.estimate
     if isinstance(result, MonteCarloResult):
         iv = result.interval
-        from iblf_jax.probability.intervals import describe
+        from iblf_jax.intervals import describe
 
         lines += [
             f"**Estimator `montecarlo`**: {describe(iv, result.failed, result.simulations)}.",
@@ -417,7 +417,7 @@ def summary_line(r: ProbabilityResult) -> str:
     """One line for the terminal."""
     res = r.result
     if isinstance(res, MonteCarloResult):
-        from iblf_jax.probability.intervals import describe
+        from iblf_jax.intervals import describe
 
         what = describe(res.interval, res.failed, res.simulations)
     else:
@@ -440,7 +440,7 @@ def from_sweep(
     import tomllib
 
     from iblf_jax.config import parse_config
-    from iblf_jax.probability.intervals import interval
+    from iblf_jax.intervals import interval
     from iblf_jax.sweep.chunks import plan
     from iblf_jax.sweep.store import fingerprint
 

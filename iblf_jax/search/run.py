@@ -40,14 +40,14 @@ import pandas as pd
 from iblf_jax.config import Config, Execution, to_toml
 from iblf_jax.errors import IblfError
 from iblf_jax.estimate import mem_available as _mem_available  # tests patch it here
-from iblf_jax.files import hook_pause, owned_output, write_atomic, write_text_atomic
+from iblf_jax.files import hook_pause, write_atomic, write_text_atomic
 from iblf_jax.search import objective as ob
 from iblf_jax.search import trials as tf
 from iblf_jax.search.box import Box
 from iblf_jax.search.methods import make_method
 from iblf_jax.search.rollout import Evaluator
 from iblf_jax.search.trials import Planned, Trial
-from iblf_jax.sweep.store import Store, fingerprint
+from iblf_jax.sweep.store import Store, fingerprint, owned_output
 
 OUTPUTS = ("config.toml", "history.parquet", "table.md", "table.parquet",
            "worst.json", "worst.md", "best_so_far.png", tf.PATTERN)  # fmt: skip

@@ -25,6 +25,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 from iblf_jax.errors import IblfError
+from iblf_jax.schema.execution import parse_scheduler
 
 # The task function both executors run, looked up here at each call: the package has no
 # test hook of its own; a test wraps `executors.execute` (tests/faults.py).
@@ -90,27 +91,6 @@ class LocalExecutor:
 
     def close(self) -> None:
         self._stop.set()
-
-
-def parse_scheduler(value: str, where: str = "--scheduler") -> tuple[str, int | str]:
-    """`"local:N"` -> `("local", N)`; an address -> `("address", value)`.
-
-    `where` names the setting in messages: `--scheduler` or `execution.scheduler`.
-    """
-    said = f"{where} {value!r}" if where.startswith("--") else f"{where} = {value!r}"
-    if not isinstance(value, str) or not value.strip():
-        raise IblfError(
-            f"{said}: expected local:N or a scheduler address like tcp://HOST:8786 "
-            "(leave it out to run in this process)"
-        )
-    if value.startswith("local:"):
-        n = value.split(":", 1)[1]
-        if not n.isdigit() or int(n) < 1:
-            raise IblfError(f"{said}: local:N needs a worker count N >= 1")
-        return "local", int(n)
-    if "://" not in value and ":" not in value:
-        raise IblfError(f"{said}: expected local:N or a scheduler address like tcp://HOST:8786")
-    return "address", value
 
 
 def worker_environment(threads: int) -> dict[str, str]:

@@ -28,6 +28,7 @@ from iblf_jax.designs.sampling import design_bytes
 from iblf_jax.errors import IblfError
 from iblf_jax.estimate import mem_available as _mem_available  # tests patch it here
 from iblf_jax.process import require_x64
+from iblf_jax.schema.execution import parse_scheduler
 from iblf_jax.sweep.chunks import (
     ChunkTask,
     batch_sharding,
@@ -38,7 +39,7 @@ from iblf_jax.sweep.chunks import (
     sample_count,
     sample_table,
 )
-from iblf_jax.sweep.executors import LocalExecutor, make_executor, parse_scheduler
+from iblf_jax.sweep.executors import LocalExecutor, make_executor
 from iblf_jax.sweep.store import Store, fingerprint, new_invocation_id, now_iso
 
 __all__ = [

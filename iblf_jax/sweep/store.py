@@ -49,7 +49,13 @@ import numpy as np
 import pandas as pd
 
 from iblf_jax.errors import IblfError
-from iblf_jax.files import check_writable_dir, write_atomic, write_text_atomic
+from iblf_jax.files import (
+    check_output,
+    check_writable_dir,
+    prepare_output,
+    write_atomic,
+    write_text_atomic,
+)
 
 SAMPLES_DIR = "samples"
 FIGURES_DIR = "figures"
@@ -418,3 +424,20 @@ def now_iso() -> str:
 
 def new_invocation_id() -> str:
     return f"{os.getpid()}-{time.time_ns()}"
+
+
+@contextlib.contextmanager
+def owned_output(out: str | Path, patterns: tuple[str, ...], overwrite: bool, cmd: str,
+                 what: str, resume_hint: str = "") -> Iterator[Path]:  # fmt: skip
+    """`with owned_output(...) as out:` the folder is this process's, prepared for `cmd`.
+
+    The owner lock (`Store.lock`, refusing a second writer with a line that names the
+    owner) is taken before anything is written or deleted and held to the end of the
+    block. A folder without a lock file is checked first, so that a refused command
+    creates nothing; the checks are repeated under the lock.
+    """
+    out = Path(out)
+    if not (out / LOCK).exists():
+        check_output(out, patterns, overwrite, cmd, resume_hint)
+    with Store(out).lock(what):
+        yield prepare_output(out, patterns, overwrite, cmd, resume_hint)

@@ -260,8 +260,8 @@ def markdown(counts: dict, n_rows: int, cfg: Config, worst: pd.DataFrame, bins: 
 def failure_line(failed: int, n: int) -> str:
     """`failed` of `n` with its exact 95 % interval (Clopper-Pearson), or "below X at 95 %"
     when nothing failed: a sweep's failure fraction is an estimate, and "0 of 4096" is not
-    "never" (`iblf_jax.probability.intervals`)."""
-    from iblf_jax.probability.intervals import clopper_pearson, describe
+    "never" (`iblf_jax.intervals`)."""
+    from iblf_jax.intervals import clopper_pearson, describe
 
     return describe(clopper_pearson(failed, n, 0.95), failed, n)
 
