@@ -6,6 +6,7 @@ input moves faster), and a one-line error for each way a reference can be wrong.
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -45,14 +46,19 @@ def test_a_sweep_of_a_users_plant_and_controller_from_the_command_line(tmp_path)
     assert len(rows) == 4 and "du_max" in rows and "margin_x3" in rows
     config = (tmp_path / "o3/config.toml").read_text()
     assert f'plant = "{PLANT}"' in config and f'controller = "{CONTROLLER}"' in config
-    # the same reference from another folder: not importable there, refused in one line
-    done = subprocess.run([*command, *args], cwd=tmp_path, capture_output=True, text=True)
+    # the same reference from another folder (and no PYTHONPATH): not importable there,
+    # refused in one line, before the output folder is looked at
+    args[3] = str(tmp_path / "elsewhere")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    done = subprocess.run([*command, *args], cwd=tmp_path, env=env, capture_output=True,
+                          text=True)  # fmt: skip
     assert done.returncode == 2
     assert done.stderr.strip().splitlines() == [
         f"iblf sweep: error: plant = '{PLANT}': cannot import module 'examples.order3.plant' "
         "(ModuleNotFoundError: No module named 'examples'); it must be installed, on "
         "PYTHONPATH or in the current folder"
     ]
+    assert not (tmp_path / "elsewhere").exists()
 
 
 def _recorded(controller: str, **overrides):
