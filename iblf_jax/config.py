@@ -36,7 +36,7 @@ from iblf_jax.schema.probability import (
     parse_probability,
     probability_items,
 )
-from iblf_jax.schema.search import Search, parse_search, search_items
+from iblf_jax.schema.search import Search, check_box, parse_search, search_items
 from iblf_jax.schema.values import choice, finite, integer, is_number
 
 _NAME = re.compile(r"[A-Za-z0-9_\-][A-Za-z0-9_.\-]*")
@@ -435,6 +435,8 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
         if sweep is None:
             raise IblfError("[probability]: the inputs are the [sweep.vary] box; no [sweep]")
         probability = parse_probability(raw["probability"], sweep.vary)
+    if sweep is not None and (search or probability):  # their box: refused now, not at use
+        check_box(sweep.vary)
     return Config(name=name, plant=raw["plant"], params=params, simulation=simulation, sweep=sweep,
                   sensitivity=sens, execution=execution, search=search,
                   probability=probability)  # fmt: skip

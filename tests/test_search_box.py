@@ -67,3 +67,16 @@ def test_box_faces_stay_inside_under_jit():
     got = np.asarray(f(jnp.asarray([[1.0, 1.0], [0.0, 0.0], [1.0 + 1e-15, -1e-15]])))
     assert np.array_equal(got[[0, 2]], np.array([[0.3, 0.2], [0.3, -0.6]]))
     assert got[1, 1] == -0.6 and got[1, 0] == 0.01
+
+
+def test_a_list_of_values_in_the_box_is_refused_when_the_config_loads():
+    # The search box needs ranges: refused by parse_config, before `iblf search` writes anything;
+    # the same config without [search] (a sweep over the list) loads.
+    from iblf_jax.config import parse_config
+    from iblf_jax.errors import IblfError
+
+    vary = {"k1": {"values": [1.0, 2.0]}}
+    raw = {"name": "x", "plant": "case1", "sweep": {"samples": 4, "vary": vary}, "search": {}}
+    with pytest.raises(IblfError, match=r"sweep\.vary\.k1 = \{ values = \[1\.0, 2\.0\] \}"):
+        parse_config(raw)
+    parse_config({k: v for k, v in raw.items() if k != "search"})

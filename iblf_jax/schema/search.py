@@ -11,6 +11,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from iblf_jax.designs.vary import Choice
 from iblf_jax.errors import IblfError
 from iblf_jax.schema.values import boolean, choice, finite, integer
 
@@ -68,6 +69,19 @@ def _bool(table: Mapping, key: str, default: bool) -> bool:
 
 def _one_of(table: Mapping, key: str, default: str, allowed: Sequence[str]) -> str:
     return choice(f"search.{key}", table.get(key, default), allowed)
+
+
+def check_box(vary: Mapping) -> None:
+    """The search box (and the inputs of `iblf probability`) is the `[sweep.vary]` ranges:
+    an empty table or a list of values is refused, at load and again by `search.box.Box`."""
+    if not vary:
+        raise IblfError("search: [sweep.vary] is empty; the search box needs ranges")
+    for name, spec in vary.items():
+        if isinstance(spec, Choice):
+            raise IblfError(
+                f"sweep.vary.{name} = {{ values = {list(spec.values)} }}: a search box "
+                "needs ranges { low = ..., high = ... }"
+            )
 
 
 def parse_search(table: Mapping, metric_names: Sequence[str]) -> Search:

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from iblf_jax.designs.vary import Choice, VarySpec
-from iblf_jax.errors import IblfError
+from iblf_jax.designs.vary import VarySpec
+from iblf_jax.schema.search import check_box
 
 
 @dataclass(frozen=True)
@@ -23,14 +23,7 @@ class Box:
 
     @classmethod
     def from_vary(cls, vary: Mapping[str, VarySpec]) -> Box:
-        if not vary:
-            raise IblfError("search: [sweep.vary] is empty; the search box needs ranges")
-        for name, spec in vary.items():
-            if isinstance(spec, Choice):
-                raise IblfError(
-                    f"sweep.vary.{name} = {{ values = {list(spec.values)} }}: a search box "
-                    "needs ranges { low = ..., high = ... }"
-                )
+        check_box(vary)
         return cls(
             names=tuple(vary),
             low=tuple(s.low for s in vary.values()),
