@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from iblf_jax.errors import IblfError
-from iblf_jax.schema.values import finite, integer
+from iblf_jax.schema.values import check_table, finite, integer
 
 ESTIMATORS = ("subset", "montecarlo")
 INTERVALS = ("clopper-pearson", "wilson")
@@ -85,12 +85,7 @@ def _normal(table: Any, vary: Mapping) -> dict[str, Normal] | None:
 
 def parse_probability(table: Mapping, vary: Mapping) -> Probability:
     """Validate a raw `[probability]` table; `vary` is the parsed `[sweep.vary]`."""
-    if not isinstance(table, Mapping):
-        raise IblfError(f"[probability] must be a table, got {table!r}")
-    fields = tuple(Probability.__dataclass_fields__)
-    unknown = [k for k in table if k not in fields]
-    if unknown:
-        raise IblfError(f"unknown key probability.{unknown[0]}; allowed: {', '.join(fields)}")
+    check_table(table, "probability", tuple(Probability.__dataclass_fields__))
     d = Probability()
     estimator = table.get("estimator", d.estimator)
     if estimator not in ESTIMATORS:

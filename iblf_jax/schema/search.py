@@ -13,7 +13,7 @@ from typing import Any
 
 from iblf_jax.designs.vary import Choice
 from iblf_jax.errors import IblfError
-from iblf_jax.schema.values import boolean, choice, finite, integer
+from iblf_jax.schema.values import boolean, check_table, choice, finite, integer
 
 OBJECTIVES = ("robustness", "tracking", "metric")
 METHODS = ("random", "sobol", "cmaes", "gradient", "subset")  # subset: iblf_jax.probability
@@ -86,12 +86,7 @@ def check_box(vary: Mapping) -> None:
 
 def parse_search(table: Mapping, metric_names: Sequence[str]) -> Search:
     """Validate a raw `[search]` table; `metric_names` are the plant's metric columns."""
-    if not isinstance(table, Mapping):
-        raise IblfError(f"[search] must be a table, got {table!r}")
-    fields = tuple(Search.__dataclass_fields__)
-    unknown = [k for k in table if k not in fields]
-    if unknown:
-        raise IblfError(f"unknown key search.{unknown[0]}; allowed: {', '.join(fields)}")
+    check_table(table, "search", tuple(Search.__dataclass_fields__))
     d = Search()
     methods = table.get("methods", list(d.methods))
     if not isinstance(methods, list | tuple) or not methods:

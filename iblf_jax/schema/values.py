@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -58,3 +58,12 @@ def choice(key: str, value: Any, allowed: Sequence[str]) -> Any:
     if value not in allowed:
         raise IblfError(f"{key} = {value!r}: allowed values are {', '.join(allowed)}")
     return value
+
+
+def check_table(table: Any, name: str, fields: Sequence[str]) -> None:
+    """`[name]` is a table whose keys are all in `fields` (the first unknown one named)."""
+    if not isinstance(table, Mapping):
+        raise IblfError(f"[{name}] must be a table, got {table!r}")
+    unknown = [k for k in table if k not in fields]
+    if unknown:
+        raise IblfError(f"unknown key {name}.{unknown[0]}; allowed: {', '.join(fields)}")
