@@ -120,6 +120,22 @@ def test_tracking_violation_is_monotone_in_the_tail_error():
     assert np.all(np.diff(value) < 0) and value[-1] > -1
 
 
+def test_an_undefined_tail_or_margin_is_the_worst_value_never_nan():
+    """An undefined tail error (NaN) is the worst tracking violation, -1; an undefined
+    constraint margin of an `ok` sample counts as the worst failure, -1 (never NaN, never
+    a feasible value). Hand-built columns: every other margin is half its bound."""
+    assert ob.tracking_clause(np.array([np.nan, np.inf]), 0.5, np).tolist() == [-1.0, -1.0]
+    cols = {"status": np.array([mt.OK, mt.OK]), "t_fail": np.full(2, np.nan),
+            "z1_tail_max": np.array([np.nan, 0.25])}  # fmt: skip
+    for m, b in ob.bounded("iblf", 2):
+        cols[b] = np.full(2, 2.0)
+        cols[m] = np.full(2, 1.0)
+    tracking = ob.evaluate(objective("tracking", "iblf", z1_bound=0.5), cols)
+    assert tracking.tolist() == [-1.0, 0.5]  # min(0.5, r): r = -1 and r = (0.5 - 0.25) / 0.5
+    cols["margin_x1"] = np.array([np.nan, 1.0])
+    assert ob.evaluate(objective("robustness", "iblf"), cols).tolist() == [-1.0, 0.5]
+
+
 def test_require_ok_metric_ranks_failed_samples_above_every_feasible_one(sample):
     controller, cols = sample
     ok = cols["status"] == mt.OK

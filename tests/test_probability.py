@@ -7,6 +7,7 @@ law for the intervals' coverage.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -466,3 +467,53 @@ def test_a_subset_run_at_its_limits_writes_its_record(tmp_path, capsys, settings
     if estimate is not None:
         assert f"estimate: **{estimate:.3g}**" in text
         assert "about 1 simulations" in text
+
+
+# ---------------------------------------------------------------- formulas on their own
+
+
+@pytest.mark.parametrize("k,n", [(5, 4), (-1, 4), (1, 0)])
+def test_an_impossible_count_is_refused(k, n):
+    for method in iv.METHODS:
+        with pytest.raises(ValueError, match=r"must be an integer"):
+            iv.interval(k, n, 0.95, method)
+
+
+def test_cov_formulas_in_closed_form():
+    """Au-Beck eq. 28 and the plain Monte Carlo c.o.v. and sample count, by hand."""
+    from iblf_jax.probability.montecarlo import cov_of, samples_for_cov
+
+    assert ss.level_cov(0.1, 1000, 2.0) == pytest.approx(math.sqrt(0.9 / 100 * 3.0), rel=1e-14)
+    assert ss.level_cov(0.1, 1000, 0.0) == pytest.approx(math.sqrt(0.9 / 100), rel=1e-14)
+    assert cov_of(1e-3, 10**5) == pytest.approx(math.sqrt(0.999 / 100), rel=1e-14)
+    assert samples_for_cov(1e-3, 0.1) == pytest.approx(0.999 / (1e-3 * 0.01), rel=1e-14)
+    assert samples_for_cov(1e-3, cov_of(1e-3, 12345)) == pytest.approx(12345, rel=1e-12)
+
+
+def test_a_normal_input_is_scipys_truncated_normal():
+    """`[probability.normal]`: the unit coordinate w maps to the truncated normal's
+    w-quantile (scipy.stats.truncnorm), in the box's unit coordinates; uniform ones pass."""
+    from iblf_jax.designs.vary import Range
+    from iblf_jax.probability.run import input_map
+    from iblf_jax.schema.probability import Normal, Probability
+    from iblf_jax.search.box import Box
+
+    box = Box.from_vary({"a": Range(-1.0, 3.0), "b": Range(0.0, 1.0)})
+    to_box = input_map(box, Probability(normal={"a": Normal(mean=2.0, std=0.5)}))
+    w = np.array([[0.0, 0.3], [0.1, 0.5], [0.5, 0.0], [0.9, 1.0], [1.0, 0.7]])
+    lo, hi = (-1.0 - 2.0) / 0.5, (3.0 - 2.0) / 0.5
+    a = stats.truncnorm.ppf(w[:, 0], lo, hi, loc=2.0, scale=0.5)
+    got = to_box(w)
+    np.testing.assert_allclose(got[:, 0], (a + 1.0) / 4.0, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(got[:, 1], w[:, 1])
+
+
+@pytest.mark.parametrize("max_levels", [1, 2])
+def test_subset_stops_at_max_levels_with_the_threshold_as_its_last_level(max_levels):
+    """`P = 3.4e-6` cannot be reached in 1 or 2 levels of 100 samples: the last level is
+    still measured against the failure threshold, so the estimate is at most
+    `p0^(max_levels - 1)` times the (here zero) fraction below it, not `p0^max_levels`."""
+    r = ss.subset_simulation(linear(4.5, 3), 3, n=100, seed=0, max_levels=max_levels)
+    assert len(r.levels) == max_levels and not r.converged
+    assert r.levels[-1].threshold == 0.0
+    assert r.estimate == 0.0 and len(r.failures) == 0

@@ -284,3 +284,46 @@ def test_sensitivity_command_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "sensitivity.base = 3" in err[0]
     assert not (tmp_path / "b").exists()
+
+
+def _saltelli_jansen(y: np.ndarray, d: int):
+    """Saltelli's 2010 first-order and Jansen's total estimators, written out: rows per
+    base point `A, AB_1 .. AB_d, B`; variance over the `A` and `B` rows. `y` centred
+    over every row first (the first-order estimator is not shift-invariant)."""
+    per = y.reshape(-1, d + 2)
+    a, ab, b = per[:, 0], per[:, 1:-1], per[:, -1]
+    var = np.var(np.r_[a, b])
+    s1 = np.mean(b[:, None] * (ab - a[:, None]), axis=0) / var
+    st = 0.5 * np.mean((a[:, None] - ab) ** 2, axis=0) / var
+    return s1, st
+
+
+def test_indices_and_their_intervals_are_the_written_out_estimators():
+    """The indices equal the estimators written out here, parameter by parameter, and
+    each half-width is `z * std` over bootstrap resamples of the base points (an own
+    bootstrap with another generator: within 15 %, its sampling error is about 3 %)."""
+    from scipy import stats
+
+    vary = {f"x{i}": Range(-PI, PI) for i in (1, 2, 3)}
+    rows = design_rows(vary, 1024, seed=4, chunk=5120)
+    x1, x2, x3 = (rows[k].to_numpy() for k in vary)
+    f = np.sin(x1) + 7.0 * np.sin(x2) ** 2 + 0.1 * x3**4 * np.sin(x1)
+    got = sobol_indices(pd.DataFrame({"f": f}), list(vary), resamples=1000, seed=0)
+    f = f - f.mean()
+    s1, st = _saltelli_jansen(f, 3)
+    np.testing.assert_allclose(got["S1"], s1, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(got["ST"], st, rtol=1e-9, atol=1e-12)
+    per = f.reshape(-1, 5)
+    rng = np.random.default_rng(12345)
+    boot = [_saltelli_jansen(per[rng.integers(0, len(per), len(per))].ravel(), 3)
+            for _ in range(1000)]  # fmt: skip
+    z = stats.norm.ppf(0.975)
+    for k, name in enumerate(("S1", "ST")):
+        half = z * np.std([b[k] for b in boot], axis=0, ddof=1)
+        np.testing.assert_allclose(got[f"{name}_conf"], half, rtol=0.15)
+
+
+def test_derived_config_takes_the_sensitivity_seed():
+    sweep = {"samples": 8, "seed": 11, "vary": {"k1": {"low": 0.2, "high": 2.0}}}
+    raw = {"name": "s", "plant": "case1", "sensitivity": {"base": 16, "seed": 3}, "sweep": sweep}
+    assert sensitivity_config(parse_config(raw)).sweep.seed == 3
