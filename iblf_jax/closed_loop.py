@@ -37,6 +37,7 @@ class Outputs(NamedTuple):
     u_dot: jnp.ndarray
     sliding: tuple[jnp.ndarray, ...]  # the projection mode used, per network
     theta_norm_sq: tuple[jnp.ndarray, ...]  # |theta_i|^2, per network
+    push: tuple[jnp.ndarray, ...]  # theta_i . (unprojected rate), per network: > 0 outward
 
 
 class Controls(NamedTuple):
@@ -65,6 +66,7 @@ def closed_loop(
     sliding,
     tol,
     law: Controller,
+    release=None,
 ):
     """Plant and controller at one state, given each network's `fhat_i` and `|theta_i|^2`.
 
@@ -89,6 +91,7 @@ def closed_loop(
             p[f"c_theta{i}"],
             tol,
             None if sliding is None else sliding[k],
+            None if release is None else release[k],
         )
         for k, i in enumerate(plant.learned)
     )
@@ -103,11 +106,21 @@ def closed_loop(
     )
     z = jnp.concatenate([steps.z, cl.z_last[None]])
     modes = tuple(w.sliding for w in weights)
-    return rates, Outputs(yd, z, steps.alpha, f_true, fhat, rates.u, modes, tuple(norm_sq))
+    push = tuple(w.push for w in weights)
+    out = Outputs(yd, z, steps.alpha, f_true, fhat, rates.u, modes, tuple(norm_sq), push)
+    return rates, out
 
 
 def vector_field(
-    t, state: State, p: Params, plant: Plant, sliding=None, tol=0.0, *, law: Controller
+    t,
+    state: State,
+    p: Params,
+    plant: Plant,
+    sliding=None,
+    tol=0.0,
+    *,
+    law: Controller,
+    release=None,
 ):
     """The closed-loop right-hand side and the controller's outputs at `(t, state)`.
 
@@ -120,7 +133,7 @@ def vector_field(
     fhat = [jnp.dot(th, phi) for th, phi in zip(state.theta, phis, strict=True)]  # eq. (7)
     norm_sq = [jnp.dot(th, th) for th in state.theta]
     rates, out = closed_loop(
-        t, state.x, state.u, state.alpha_d, fhat, norm_sq, p, plant, sliding, tol, law
+        t, state.x, state.u, state.alpha_d, fhat, norm_sq, p, plant, sliding, tol, law, release
     )
     theta_dot = tuple(
         w.c * phi - w.s * th  # eqs. (38), (39)

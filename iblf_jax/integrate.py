@@ -13,9 +13,10 @@ from iblf_jax import rk4
 from iblf_jax.adaptation import rescale_to_ball
 from iblf_jax.closed_loop import Outputs, State, initial_state, vector_field
 from iblf_jax.errors import IblfError
+from iblf_jax.located import located_batch_step, located_step
 from iblf_jax.params import Params, Spec
-from iblf_jax.rk4 import RK4, ButcherTableau, axpy, first_bad, start_tol
-from iblf_jax.rk4_factored import rk4_step_factored
+from iblf_jax.rk4 import RK4, ButcherTableau, Step, axpy, first_bad, start_tol
+from iblf_jax.rk4_factored import factored_substep, rk4_step_factored
 
 
 class Status(NamedTuple):
@@ -30,14 +31,42 @@ def rk4_step(t, y: State, p: Params, spec: Spec, tableau: ButcherTableau = RK4):
     The domain is checked on every stage state and on the result (docs/design.md §3.2); the flags
     returned are those of the first of these states that left it. In `frozen` mode the
     projection of each network is decided at the start state and held through the
-    stages, and the weights are rescaled onto their balls afterwards (docs/design.md §1.9).
-    With `spec.integrator = "etd4"` the command filters take the exponential stages of
-    `rk4.etd4_filter_stages` (docs/design.md §3.6); the tableau is then classic RK4's.
+    stages, and the weights are rescaled onto their balls afterwards (docs/design.md §1.9);
+    `located` also finds the instant a network reaches its ball inside the step and
+    splits the step there (`located.located_step`). With `spec.integrator = "etd4"` the
+    command filters take the exponential stages of `rk4.etd4_filter_stages`
+    (docs/design.md §3.6); the tableau is then classic RK4's.
     """
-    plant, dt, law = spec.plant, spec.dt, spec.law
-    frozen = spec.projection == "frozen"
-    filters = rk4.filter_stages(spec, p)
-    k1, out = vector_field(t, y, p, plant, tol=start_tol(spec), law=law)
+    if spec.projection == "located":
+        res = located_step(reference_substep, t, y, p, spec)
+    else:
+        res = reference_substep(t, y, p, spec, tableau=tableau)
+    return res.y, res.out, res.crossed, res.nonfinite
+
+
+def reference_substep(
+    t,
+    y: State,
+    p: Params,
+    spec: Spec,
+    h=None,
+    sliding=None,
+    release=None,
+    tableau: ButcherTableau = RK4,
+) -> Step:
+    """RK4 over `[t, t + h]` (`h = spec.dt` unless given) with the weight vectors explicit.
+
+    `sliding=None` decides each network's mode at the start state (frozen; pointwise at
+    every stage), a tuple holds the modes given; `release` (a tuple of booleans) forces
+    the interior mode of a network where true (`adaptation.weight_rate`).
+    """
+    plant, law = spec.plant, spec.law
+    dt = spec.dt if h is None else h
+    frozen = spec.projection != "pointwise"
+    filters = rk4.filter_stages(spec, p, dt)
+    k1, out = vector_field(
+        t, y, p, plant, sliding=sliding, tol=start_tol(spec), law=law, release=release
+    )
     mode = out.sliding if frozen else None
     ks, alphas = [k1], [out.alpha]
     flags = mt.no_violations(plant, law)  # the start state passed as the last step's result
@@ -52,13 +81,15 @@ def rk4_step(t, y: State, p: Params, spec: Spec, tableau: ButcherTableau = RK4):
     y_next = axpy(y, dt, tableau.b, ks)
     a_d = rk4.filter_state(y.alpha_d, y_next.alpha_d, filters, len(tableau.a), alphas)
     y_next = y_next._replace(alpha_d=a_d)
+    norm_sq_end = tuple(jnp.sum(th * th) for th in y_next.theta)
     if frozen:
         c_theta = [p[f"c_theta{i}"] for i in plant.learned]
         theta = tuple(map(rescale_to_ball, y_next.theta, c_theta))
         y_next = y_next._replace(theta=theta)
     y_next = y_next._replace(u=law.end_of_step_input(y_next.u, p))
     crossed, nonfinite = first_bad(flags, mt.violations(y_next, p, plant, t=t + dt, law=law))
-    return y_next, out, crossed, nonfinite
+    inner = tuple(jnp.dot(th, k) for th, k in zip(y.theta, k1.theta, strict=True))
+    return Step(y_next, out, crossed, nonfinite, norm_sq_end, inner, out_s.push)
 
 
 # The rollout's pieces: `simulate` is `finish(scan(advance, initial_carry(p, spec)))`.
@@ -145,6 +176,31 @@ def simulate(p: Params, spec: Spec, fast: bool = False) -> dict[str, jnp.ndarray
     body = lambda c, k: (advance(c, k, p, spec, step_fn), None)  # noqa: E731
     carry, _ = jax.lax.scan(body, carry, steps)
     return finish(carry, p, spec)
+
+
+def simulate_batch(ps: Params, spec: Spec, fast: bool = False) -> dict[str, jnp.ndarray]:
+    """`simulate` over a batch (every leaf of `ps` with a leading batch axis).
+
+    `jax.vmap(simulate)`; for `projection = "located"` the scan runs over the batch, so
+    that the split step is computed only for the samples with an event in a step
+    (`located.located_batch_step`), not for all of them. A sample's row is the same
+    either way, up to rounding.
+    """
+    if spec.projection != "located":
+        return jax.vmap(lambda p: simulate(p, spec, fast))(ps)
+    substep = factored_substep if fast else reference_substep
+    dtype = spec.jnp_dtype
+
+    def body(carry, k):
+        t = k.astype(dtype) * jnp.asarray(spec.dt, dtype)
+        alive = carry.status.code == mt.OK
+        result = located_batch_step(substep, t, carry.y, ps, alive, spec)
+        given = lambda c, p, r: advance(c, k, p, spec, lambda *_: r)  # noqa: E731
+        return jax.vmap(given)(carry, ps, result), None
+
+    carry = jax.vmap(lambda p: initial_carry(p, spec))(ps)
+    carry, _ = jax.lax.scan(body, carry, jnp.arange(spec.n_steps))
+    return jax.vmap(lambda c, p: finish(c, p, spec))(carry, ps)
 
 
 class Record(NamedTuple):

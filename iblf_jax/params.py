@@ -22,7 +22,9 @@ from iblf_jax.references import is_reference
 
 Params = dict[str, jnp.ndarray]
 
-PROJECTIONS = ("frozen", "pointwise")
+# "located": frozen, with the instant a network reaches its ball located inside the step
+# (docs/design.md §1.9, iblf_jax/located.py).
+PROJECTIONS = ("frozen", "pointwise", "located")
 DTYPES = ("float32", "float64")
 # "rk4": classic RK4 on every state; "etd4": the command filters' linear part integrated
 # exactly, the rest classic RK4 (docs/design.md §3.6, iblf_jax/rk4.py).

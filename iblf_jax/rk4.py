@@ -32,6 +32,18 @@ RK4 = ButcherTableau(
 )
 
 
+class Step(NamedTuple):
+    """One (sub)step's result: the next state and what the located projection reads."""
+
+    y: object  # closed_loop.State: weights on their balls (frozen), `end_of_step_input` done
+    out: object  # closed_loop.Outputs, at the start state
+    crossed: jnp.ndarray
+    nonfinite: jnp.ndarray
+    norm_sq_end: tuple  # |theta_i|^2 at the end, before the rescale
+    inner: tuple  # theta_i . theta_i' at the start state (stage 1)
+    push_end: tuple  # theta_i . (unprojected rate) at the last stage state (`t + h`)
+
+
 def axpy(y, dt, coeffs, ks):
     """`y + dt * sum_j coeffs[j] k_j` over a pytree, skipping zero coefficients."""
     terms = [(c, k) for c, k in zip(coeffs, ks, strict=False) if c != 0.0]
@@ -109,12 +121,13 @@ def etd4_filter_stages(dt: float, tau) -> FilterStages:
     return FilterStages(exp=(e_half, e_half, e_full, e_full), gain=gain)
 
 
-def filter_stages(spec: Spec, p) -> FilterStages | None:
-    """The exponential filter coefficients of a step, or `None` for plain RK4."""
+def filter_stages(spec: Spec, p, h=None) -> FilterStages | None:
+    """The exponential filter coefficients of a step of length `h` (default `spec.dt`),
+    or `None` for plain RK4."""
     if spec.integrator == "rk4":
         return None
     tau = jnp.stack([p[f"tau{i}"] for i in range(1, spec.plant.order + 1)])
-    return etd4_filter_stages(spec.dt, tau)
+    return etd4_filter_stages(spec.dt if h is None else h, tau)
 
 
 def filter_state(y_alpha_d, alpha_d_rk4, stages: FilterStages | None, s: int, alphas):
@@ -133,7 +146,7 @@ def filter_state(y_alpha_d, alpha_d_rk4, stages: FilterStages | None, s: int, al
 
 def start_tol(spec: Spec) -> float:
     """The sphere tolerance of the mode decided at a step's start state."""
-    return sphere_tol(spec.jnp_dtype) if spec.projection == "frozen" else 0.0
+    return 0.0 if spec.projection == "pointwise" else sphere_tol(spec.jnp_dtype)
 
 
 def first_bad(flags, new_flags):

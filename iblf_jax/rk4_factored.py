@@ -21,9 +21,10 @@ import jax.numpy as jnp
 from iblf_jax import metrics as mt
 from iblf_jax.adaptation import rescale_factor
 from iblf_jax.closed_loop import State, closed_loop, network_factors
+from iblf_jax.located import located_step
 from iblf_jax.params import Params, Spec
 from iblf_jax.rbf import outer
-from iblf_jax.rk4 import RK4, axpy, filter_stages, filter_state, first_bad, start_tol
+from iblf_jax.rk4 import RK4, Step, axpy, filter_stages, filter_state, first_bad, start_tol
 
 
 def contract(theta: jnp.ndarray, factor_list: tuple[jnp.ndarray, ...]) -> jnp.ndarray:
@@ -100,27 +101,42 @@ class _Net:
 
 def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
     """`integrate.rk4_step` with the weights in factored form; same returns and checks
-    (and the same exponential filter stages for `spec.integrator = "etd4"`)."""
+    (and the same exponential filter stages for `spec.integrator = "etd4"`, the same
+    located projection for `spec.projection = "located"`)."""
+    if spec.projection == "located":
+        res = located_step(factored_substep, t, y, p, spec)
+    else:
+        res = factored_substep(t, y, p, spec, tableau=tableau)
+    return res.y, res.out, res.crossed, res.nonfinite
+
+
+def factored_substep(
+    t, y: State, p: Params, spec: Spec, h=None, sliding=None, release=None, tableau=None
+):
+    """`integrate.reference_substep` with the weights in factored form."""
     tableau = tableau or RK4
-    plant, dt, law = spec.plant, spec.dt, spec.law
-    frozen = spec.projection == "frozen"
+    plant, law = spec.plant, spec.law
+    dt = spec.dt if h is None else h
+    frozen = spec.projection != "pointwise"
     nets = [_Net(th, p[f"c_theta{i}"]) for th, i in zip(y.theta, plant.learned, strict=True)]
 
-    def evaluate(t_s, x, u, a_d, coeffs, sliding, tol):
+    def evaluate(t_s, x, u, a_d, coeffs, sliding, tol, release=None):
         factor_sets = network_factors(x, plant)
         fhat, norm_sq = [], []
         for net, (A, B), fl in zip(nets, coeffs, factor_sets, strict=True):
             f, n2 = net.stage(A, B, fl)
             fhat.append(f)
             norm_sq.append(n2)
-        rates, out = closed_loop(t_s, x, u, a_d, fhat, norm_sq, p, plant, sliding, tol, law)
+        rates, out = closed_loop(
+            t_s, x, u, a_d, fhat, norm_sq, p, plant, sliding, tol, law, release
+        )
         for net, w in zip(nets, rates.weights, strict=True):
             net.rates.append(w)
         return rates, out, norm_sq
 
-    filters = filter_stages(spec, p)
+    filters = filter_stages(spec, p, dt)
     start = [(1.0, [])] * len(nets)
-    r1, out, _ = evaluate(t, y.x, y.u, y.alpha_d, start, None, start_tol(spec))
+    r1, out, _ = evaluate(t, y.x, y.u, y.alpha_d, start, sliding, start_tol(spec), release)
     mode = out.sliding if frozen else None
     rates, alphas = [r1], [out.alpha]
     flags = mt.no_violations(plant, law)  # the start state passed as the last step's result
@@ -140,10 +156,11 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
     u = axpy(y.u, dt, tableau.b, [r.u for r in rates])
     a_d = axpy(y.alpha_d, dt, tableau.b, [r.alpha_d for r in rates])
     a_d = filter_state(y.alpha_d, a_d, filters, len(tableau.a), alphas)
-    theta, finite = [], []
+    theta, finite, norm_sq_end = [], [], []
     for net in nets:
         A, B = net.combine(tableau.b, dt)
         norm_sq = net.norm_sq(A, B)
+        norm_sq_end.append(norm_sq)
         if frozen:  # rescale onto the ball, folded into the coefficients
             scale = rescale_factor(norm_sq, net.c_theta)
             A, B, norm_sq = A * scale, [b * scale for b in B], norm_sq * scale * scale
@@ -153,4 +170,9 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
     crossed, nonfinite = first_bad(
         flags, mt.violations(y_next, p, plant, finite, t=t + dt, law=law)
     )
-    return y_next, out, crossed, nonfinite
+    # theta . theta' at the start: c fhat - s |theta|^2 (adaptation.WeightRate)
+    inner = tuple(
+        w.c * out.fhat[i - 1] - w.s * n0
+        for w, i, n0 in zip(r1.weights, plant.learned, out.theta_norm_sq, strict=True)
+    )
+    return Step(y_next, out, crossed, nonfinite, tuple(norm_sq_end), inner, out_s.push)

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.integrate import solve_ivp
 
 import iblf_jax as ib
 from iblf_jax import adaptation
@@ -442,3 +443,89 @@ def test_weight_rate_at_zero_weights():
     got, sliding = _rate_of(np.zeros(9), phi, 1.2, 0.1, 10.0, 1e-3, 1.0)
     assert not sliding
     np.testing.assert_allclose(got, 10.0 * phi * 1.2 * 0.1, rtol=1e-15)
+
+
+# ---------------------------------------------------------------------------------------
+# The located projection against the continuous switching loop.
+#
+# Ground truth: the numpy loop above integrated by scipy's DOP853 (rtol = atol = 1e-12)
+# between mode switches, each switch found by solve_ivp as an event: a network inside
+# its ball switches to sliding when `|theta|^2 = c_theta^2` (its weights are then put on
+# the sphere exactly), a sliding one is released when its unprojected rate turns inward,
+# `theta . y = 0`. That is (39) in continuous time, with no step.
+
+
+def switching_reference(P, t_eval):
+    """The states at `t_eval` and the switches `(t, network, sliding)`."""
+    t, y, modes = 0.0, initial_state(P), [False, False]
+    rows, switches = np.empty((len(t_eval), len(y))), []
+    while True:
+        events = []
+        for k, s in enumerate(SLICES):
+            c = P[f"c_theta{k + 1}"]
+            if modes[k]:
+                ev = lambda t, y, k=k, s=s: float(y[s] @ controller(t, y, P)["y"][k])  # noqa: E731
+                ev.direction = -1
+            else:
+                ev = lambda t, y, s=s, c=c: float(y[s] @ y[s]) - c * c  # noqa: E731
+                ev.direction = 1
+            ev.terminal = True
+            events.append(ev)
+        hold = tuple(modes)
+        sol = solve_ivp(lambda t, y, h=hold: rhs(t, y, P, 0.0, h)[0], (t, float(t_eval[-1])), y,
+                        method="DOP853", rtol=1e-12, atol=1e-12, events=events,
+                        dense_output=True)  # fmt: skip
+        assert sol.success, sol.message
+        inside = (t_eval >= t) & (t_eval <= sol.t[-1])
+        rows[inside] = sol.sol(t_eval[inside]).T
+        if sol.status == 0:
+            return rows, switches
+        k = next(i for i, e in enumerate(sol.t_events) if len(e))
+        t, y = float(sol.t[-1]), sol.y[:, -1].copy()
+        modes[k] = not modes[k]
+        switches.append((t, k, modes[k]))
+        if modes[k]:
+            y[SLICES[k]] *= P[f"c_theta{k + 1}"] / np.linalg.norm(y[SLICES[k]])
+
+
+SWITCHING_T = 2.0
+
+
+@functools.cache
+def switching_truth():
+    t_eval = np.round(np.arange(round(SWITCHING_T / 0.01) + 1) * 0.01, 12)
+    return switching_reference(_values(), t_eval)
+
+
+def recorded_error(projection: str, dt: float) -> np.ndarray:
+    """Largest |error| per state component over the record (every 0.01 s) against the
+    switching reference."""
+    spec = ib.Spec.from_times(ib.CASE1, SWITCHING_T, dt, 1.0, projection=projection)
+    _, rec = ib.compiled_simulate(spec, record_every=round(0.01 / dt))(
+        ib.as_params(_values(), spec)
+    )
+    truth, _ = switching_truth()
+    return np.abs(_flat(jax.tree.map(np.asarray, rec.state)) - truth).max(axis=0)
+
+
+def test_switching_reference_enters_and_leaves_the_sphere():
+    """The reference itself: NN1 is caught (~0.046 s), released (~1.04 s) and caught again
+    (~1.50 s), as the fixed-step loop above sees it."""
+    _, switches = switching_truth()
+    assert [(k, on) for _, k, on in switches[:3]] == [(0, True), (0, False), (0, True)]
+    assert 0.02 < switches[0][0] < 0.1 and 0.9 < switches[1][0] < 1.2
+    assert 1.3 < switches[2][0] < 1.7
+
+
+def test_located_projection_keeps_rk4_order_through_the_switches():
+    """`projection = "located"` against the switching reference: fourth order through
+    the catch and release events, where the frozen step is not. Measured (u, the state
+    that carries the error): located 1.7e-7 at dt = 2e-3, 1.0e-8 at 1e-3 (16x); frozen
+    4.0e-4 and 7.5e-5."""
+    loc_2, loc_1 = recorded_error("located", 2e-3), recorded_error("located", 1e-3)
+    frozen = recorded_error("frozen", 2e-3)
+    print(f"u error: located {loc_2[2]:.2e} (2e-3), {loc_1[2]:.2e} (1e-3); frozen {frozen[2]:.2e}")
+    assert frozen[2] > 1e-5  # the reference sees the frozen step's switching error
+    assert loc_2.max() < frozen.max() / 100
+    assert loc_2[2] / loc_1[2] > 10  # order about 4 (16 measured)
+    assert loc_1.max() < 1e-7

@@ -24,7 +24,7 @@ from iblf_jax import metrics as mt
 from iblf_jax.config import Config, parse_config
 from iblf_jax.designs.sampling import check_design, draw_chunk
 from iblf_jax.errors import IblfError
-from iblf_jax.integrate import simulate
+from iblf_jax.integrate import simulate_batch
 from iblf_jax.params import Spec
 from iblf_jax.sweep.store import PartProof, Store, fingerprint, now_iso
 
@@ -72,17 +72,24 @@ def sample_table(cfg: Config) -> pd.DataFrame:
 
 
 @functools.lru_cache(maxsize=16)
-def batched_rollout(spec: Spec, fast: bool = True) -> Callable:
+def batched_rollout(spec: Spec, fast: bool = True, mesh=None) -> Callable:
     """The jitted `vmap` of `simulate` over a chunk: a dict of `(chunk,)` arrays in.
 
     `fast` selects the factored-weights RK4 step (`iblf_jax.rk4_factored`); `False` runs
-    the plain reference step, which the accuracy test compares it with.
+    the plain reference step, which the accuracy test compares it with. For
+    `projection = "located"` (`integrate.simulate_batch`) and a `mesh` (the batch's, from
+    `batch_sharding`), each device runs its own share (`jax.shard_map`), so that which
+    samples take the split step is decided per device, without communication.
     """
 
     def run(params):
         global TRACE_COUNT
         TRACE_COUNT += 1
-        return jax.vmap(lambda p: simulate(p, spec, fast))(params)
+        batch = lambda q: simulate_batch(q, spec, fast)  # noqa: E731
+        if spec.projection == "located" and mesh is not None:
+            axis = jax.sharding.PartitionSpec("batch")
+            batch = jax.shard_map(batch, mesh=mesh, in_specs=axis, out_specs=axis, check_vma=False)
+        return batch(params)
 
     return jax.jit(run)
 
@@ -124,7 +131,7 @@ def run_chunk(spec: Spec, chunk: pd.DataFrame, size: int, devices=None) -> pd.Da
     dtype = spec.jnp_dtype
     params = {n: np.asarray(chunk[n].to_numpy()[pad], dtype=dtype) for n in names}
     params = jax.device_put(params, sharding)
-    cols = jax.device_get(batched_rollout(spec)(params))
+    cols = jax.device_get(batched_rollout(spec, mesh=sharding.mesh)(params))
     decoded = mt.decode({k: np.asarray(v)[:m] for k, v in cols.items()}, spec.plant)
     rows = chunk.reset_index(drop=True).copy()
     for key in ("status", "t_fail", "fail_var", *mt.metric_names(spec.plant, spec.controller)):

@@ -1,0 +1,153 @@
+"""`projection = "located"` (iblf_jax/located.py): the event instants, the batched step
+against single runs, and against the frozen step where nothing switches.
+
+Its accuracy against the continuous switching loop is in `test_projection.py`.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import brentq
+
+import iblf_jax as ib
+from iblf_jax import located
+from iblf_jax import metrics as mt
+from iblf_jax.status import OK_LABEL
+from iblf_jax.sweep.chunks import batched_rollout
+
+T_FINAL = 2.0
+
+
+def _batch(n=32, seed=3):
+    """Case 1 samples whose networks reach and leave their balls early (small
+    `c_theta`), with some that fail (large `x1_0`) and fast filters."""
+    rng = np.random.default_rng(seed)
+    values = {k: np.full(n, v) for k, v in ib.default_params(ib.CASE1).items()}
+    values["c_theta1"] = rng.uniform(0.05, 0.6, n)
+    values["c_theta2"] = rng.uniform(0.3, 3.0, n)
+    values["p1"] = rng.uniform(5.0, 40.0, n)
+    values["tau2"] = rng.uniform(0.005, 0.05, n)
+    values["x1_0"] = rng.uniform(-0.65, 0.65, n)
+    return values
+
+
+def _spec(projection="located", dtype="float64"):
+    return ib.Spec.from_times(ib.CASE1, T_FINAL, 1e-3, 1.0, projection=projection, dtype=dtype)
+
+
+def _rows(spec, values, fast=True):
+    cols = jax.device_get(batched_rollout(spec, fast=fast)(values))
+    return mt.decode({k: np.asarray(v) for k, v in cols.items()}, spec.plant)
+
+
+# ---------------------------------------------------------------------------------------
+# The instant a network reaches its ball.
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    n0=st.floats(0.0, 0.99),
+    slope=st.floats(-2.0, 4.0),
+    curve=st.floats(-3.0, 3.0),
+)
+def test_crossing_fraction_is_the_first_root_in_the_step(n0, slope, curve):
+    """Against scipy's brentq on the first sign change of the same quadratic
+    `q(s) = n0 + a s + b s^2 - 1` (`c_sq = 1`, `h = 1`, `inner = a / 2`) on a fine grid
+    of `[0, 1]`, whenever `q(1) > 0` (a crossing)."""
+    n1 = n0 + slope + curve
+    if n1 <= 1.0 + 1e-6:
+        return  # no crossing inside the step
+    got = float(located.crossing_fraction(n0, 0.5 * slope, n1, 1.0, 1.0))
+    q = lambda s: n0 + slope * s + curve * s * s - 1.0  # noqa: E731
+    grid = np.linspace(0.0, 1.0, 10_001)
+    first = int(np.flatnonzero(q(grid) >= 0)[0])
+    want = brentq(q, grid[first - 1], grid[first], xtol=1e-14)
+    assert got == pytest.approx(want, abs=1e-9)
+
+
+def test_leaving_fraction_is_the_zero_of_the_line():
+    assert float(located.leaving_fraction(3.0, -1.0)) == 0.75
+    assert float(located.leaving_fraction(1.0, 0.0)) == 1.0
+
+
+# ---------------------------------------------------------------------------------------
+# The batched step: only the samples with an event take the split step.
+
+
+def test_the_batch_has_events_of_both_kinds():
+    """The batch below exercises what it is for: networks caught and released."""
+    spec = _spec()
+    rows = _rows(spec, _batch())
+    ok = rows["status"] == OK_LABEL
+    assert 5 <= ok.sum() < len(ok)  # some fail
+    assert np.sum(rows["theta1_ratio_max"][ok] >= 1 - 1e-9) >= 5  # caught
+
+
+def test_batched_rows_equal_single_runs():
+    """`integrate.simulate_batch` (the split step gathered 16 samples at a time) against
+    each sample run alone through `located.located_step` (the split step computed for
+    every step): the same step, so rows agree to rounding."""
+    spec = _spec()
+    values = _batch()
+    batched = _rows(spec, values)
+    run = jax.jit(lambda p: ib.simulate(p, spec, fast=True))
+    for i in range(len(values["k1"])):
+        one = run({k: v[i] for k, v in values.items()})
+        one = mt.decode({k: np.asarray(v)[None] for k, v in one.items()}, spec.plant)
+        assert one["status"][0] == batched["status"][i], i
+        for name in mt.metric_names(spec.plant):
+            want = float(one[name][0])
+            assert batched[name][i] == pytest.approx(want, rel=1e-9, abs=1e-12, nan_ok=True), (
+                i,
+                name,
+            )
+
+
+def test_a_row_does_not_depend_on_its_neighbours():
+    """The batch reversed: every sample meets other samples in its split passes."""
+    spec = _spec()
+    values = _batch()
+    rows = _rows(spec, values)
+    flipped = _rows(spec, {k: v[::-1].copy() for k, v in values.items()})
+    for name in ("status", *mt.metric_names(spec.plant)):
+        np.testing.assert_array_equal(rows[name], flipped[name][::-1], err_msg=name)
+
+
+def test_located_equals_frozen_where_no_network_reaches_its_ball():
+    """With balls too large to reach there is no event: the trial step is the frozen
+    step, and the rows are the frozen rollout's to rounding (the scan over the batch
+    compiles apart from `vmap` of the scan; one ulp measured)."""
+    values = _batch()
+    values["c_theta1"] = np.full(32, 1e3)
+    values["c_theta2"] = np.full(32, 1e3)
+    frozen, loc = _rows(_spec("frozen"), values), _rows(_spec("located"), values)
+    np.testing.assert_array_equal(loc["status"], frozen["status"])
+    for name in mt.metric_names(ib.CASE1):
+        np.testing.assert_allclose(loc[name], frozen[name], rtol=1e-13, atol=1e-15, err_msg=name)
+
+
+def test_fast_located_equals_reference_located():
+    """The factored step and the plain one split at the same instants."""
+    spec = _spec()
+    values = _batch()
+    fast, ref = _rows(spec, values, fast=True), _rows(spec, values, fast=False)
+    np.testing.assert_array_equal(fast["status"], ref["status"])
+    ok = fast["status"] == OK_LABEL
+    for name in mt.metric_names(spec.plant):
+        np.testing.assert_allclose(fast[name][ok], ref[name][ok], rtol=1e-8, atol=1e-11)
+
+
+def test_float32_follows_float64():
+    """The main job's dtype: margins within 1e-4 of float64 on the samples ok in both."""
+    values = _batch()
+    f64 = _rows(_spec(), values)
+    f32 = _rows(_spec(dtype="float32"), {k: v.astype(np.float32) for k, v in values.items()})
+    ok = (f64["status"] == OK_LABEL) & (f32["status"] == OK_LABEL)
+    assert ok.sum() >= 5
+    assert np.mean(f64["status"] == f32["status"]) >= 0.9
+    for name in ("margin_x1", "margin_x2", "margin_u"):
+        np.testing.assert_allclose(f32[name][ok], f64[name][ok], atol=1e-4, err_msg=name)
