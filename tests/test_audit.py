@@ -222,3 +222,25 @@ def test_compare_shifts_t_fail_over_the_samples_failed_in_both_runs():
     assert got["t_fail_max_shift"] == pytest.approx(0.06, rel=1e-12)
     assert got["changed_ids"] == (8, 11) and got["status_changed"] == pytest.approx(2 / 20)
     assert got["outcome_changed"] == pytest.approx(1 / 20)  # 11 only: 8 failed in both
+
+
+def test_a_failure_kind_tie_is_reported_not_flagged():
+    """Two bounds crossed within `TIE_STEPS` steps of each other: which goes first is
+    below the step's resolution, so a change of kind with `t_fail` within that is a tie
+    (listed, not flagged); beyond it, or between ok and failed, the sample is flagged."""
+    cfg = parse_config(STIFF)
+    dt = cfg.simulation.dt
+    rows = _rows()
+    ref = rows.copy()
+    for frame, k, status, var, t in [
+        (rows, 2, "input_violation", "u", 0.30), (ref, 2, "infeasible", "alpha2d", 0.30 - dt),
+        (rows, 4, "input_violation", "u", 0.30), (ref, 4, "infeasible", "alpha2d", 0.30 + 2 * dt),
+        (rows, 6, "input_violation", "u", 0.30), (ref, 6, "infeasible", "alpha2d", 0.30 + 3 * dt),
+        (rows, 9, "state_violation", "x1", 0.30), (ref, 9, "state_violation", "x2", 0.30),
+        (ref, 12, "input_violation", "u", 0.30 + dt),  # ok at dt: an outcome change
+    ]:  # fmt: skip
+        frame.loc[k, ["status", "fail_var", "t_fail"]] = [status, var, t]
+    got = compare(rows, ref, cfg, 1e-3)
+    assert got["tie_ids"] == (2, 4, 9)
+    assert got["flagged_ids"] == (6, 12)
+    assert got["changed_ids"] == (2, 4, 6, 9, 12)

@@ -6,8 +6,12 @@ the stiffest `ok` samples, then a seeded random draw of the others) with the sam
 at half the step in float64, and reports, per metric, the largest absolute and relative
 difference from the sweep's rows, and the fraction of samples whose `status` or
 `fail_var` changed. The sweep is flagged when a margin or the tail tracking error
-`z1_tail_max` moves by more than `simulation.audit_tol` (relative), or when any status
-changes. Tables in, a small record out; no files here.
+`z1_tail_max` moves by more than `simulation.audit_tol` (relative), when a sample moves
+between `ok` and failed, or when a failed sample changes its failure kind (`status` or
+`fail_var`) and its `t_fail` moves by more than `TIE_STEPS` steps of the sweep. A change
+of kind within that is a *tie*: two bounds crossed within a step or two of each other,
+which of them goes first is below the step's resolution at any `dt`; ties are reported
+(`tie_ids`), not flagged. Tables in, a small record out; no files here.
 
 Relative differences: a margin (`margin_x{i}`, `margin_u`, `margin_alpha{i}d`) is
 measured against its bound (`kc_i`, `uc`, `kc_{i+1}` or `uc` for `alpha_{n,d}`), the
@@ -33,6 +37,10 @@ from iblf_jax.params import Spec
 from iblf_jax.status import OK_LABEL
 
 TINY = 1e-12  # floor of a metric's own scale (a zero tail error)
+# A failure kind that changes while `t_fail` moves by at most this many steps of the
+# sweep is a tie (module docstring). Measured on the main job: ties between `u` and
+# `alpha_{2,d}` moved `t_fail` by 0.5-1.4 ms at dt = 1e-3..2e-3, at every dt.
+TIE_STEPS = 2
 
 
 @dataclass(frozen=True)
@@ -59,10 +67,11 @@ class Audit:
     fail_var_changed: float
     t_fail_max_shift: float | None  # over samples that fail in both runs
     changed_ids: tuple[int, ...]  # status or fail_var changed
-    flagged_ids: tuple[int, ...]  # a checked metric beyond tol, or a status change
+    flagged_ids: tuple[int, ...]  # a checked metric beyond tol, or a status change (not a tie)
     flagged: bool
     wall_time_s: float
     worst: dict = field(default_factory=dict)  # metric -> sample_id of the worst rows picked
+    tie_ids: tuple[int, ...] = ()  # failure kind changed within TIE_STEPS steps
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -161,7 +170,10 @@ def compare(rows: pd.DataFrame, ref: pd.DataFrame, cfg: Config, tol: float) -> d
     var_changed = (rows["fail_var"] != ref["fail_var"]).to_numpy()
     both_ok = ((rows["status"] == OK_LABEL) & (ref["status"] == OK_LABEL)).to_numpy()
     both_failed = ((rows["status"] != OK_LABEL) & ~changed).to_numpy()
-    flagged = set(ids[changed].tolist())
+    moved = np.abs(rows["t_fail"].to_numpy(float) - ref["t_fail"].to_numpy(float))
+    kind = (changed | var_changed) & ~outcome  # failed in both, another kind
+    tie = kind & (moved <= TIE_STEPS * cfg.simulation.dt * (1 + 1e-9))
+    flagged = set(ids[outcome | (kind & ~tie)].tolist())
     diffs = []
     for metric in mt.metric_names(cfg.plant_model, cfg.spec().controller):
         a, b = rows[metric].to_numpy(float), ref[metric].to_numpy(float)
@@ -185,6 +197,7 @@ def compare(rows: pd.DataFrame, ref: pd.DataFrame, cfg: Config, tol: float) -> d
         "t_fail_max_shift": float(shift.max()) if len(shift) else None,
         "changed_ids": tuple(int(i) for i in ids[changed | var_changed]),
         "flagged_ids": tuple(sorted(int(i) for i in flagged)),
+        "tie_ids": tuple(int(i) for i in ids[tie]),
     }
 
 
@@ -218,6 +231,11 @@ def _g(v) -> str:
     return "—" if v is None else f"{v:.3g}"
 
 
+def _ties(a: dict) -> str:
+    n = len(a.get("tie_ids", ()))
+    return f"; {n} failure-kind tie{'s' if n != 1 else ''} within {TIE_STEPS} steps" if n else ""
+
+
 def verdict(audit: Audit | dict) -> str:
     """One line: passed, or flagged with the samples involved."""
     a = audit if isinstance(audit, dict) else audit.to_dict()
@@ -228,7 +246,8 @@ def verdict(audit: Audit | dict) -> str:
     head = (f"step-size audit ({a['samples']} samples at dt = {a['dt_ref']:g} in "
             f"{a['dtype_ref']} against the sweep's dt = {a['dt']:g}, {a['dtype']}): {biggest}, "
             f"status changed for {a['status_changed']:.0%} "
-            f"(ok <-> failed for {a.get('outcome_changed', 0.0):.0%})")  # fmt: skip
+            f"(ok <-> failed for {a.get('outcome_changed', 0.0):.0%}"
+            f"{_ties(a)})")  # fmt: skip
     if not a["flagged"]:
         return f"{head}: passed (tolerance {a['tol']:g})"
     ids = a["flagged_ids"]
