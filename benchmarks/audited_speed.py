@@ -1,13 +1,15 @@
-"""Samples per second of the main job at audited accuracy: each integrator at its own
+"""Samples per second of the main job at audited accuracy: each step at its own
 largest passing `dt` (docs/studies/step-size.md), side by side in one process,
-and the saving of dropping failed lanes between segments (`sweep/segments.py`) alone.
+and (`--segments`) the saving of dropping failed lanes between segments
+(`sweep/segments.py`, frozen projection only) alone.
 
-Runs the first `--samples` points of `configs/case1_robustness.toml` (40 s, float32,
-factored fast path, one batch sharded over the CPU devices, as a sweep chunk runs),
-each timed after a warm-up compile, and prints the figures:
+Runs the first `--samples` points of `configs/case1_robustness.toml` (40 s, factored
+fast path, one batch sharded over the CPU devices, as a sweep chunk runs), each timed
+after a warm-up compile, and prints the figures. A run is
+`INTEGRATOR[/PROJECTION][@DTYPE]:DT` (defaults: the main job's):
 
     nice -n 10 python benchmarks/audited_speed.py [--samples 1024] \\
-        [--runs rk4:1e-3,etd4:1e-3] [--repeats 1]
+        [--runs rk4/frozen@float64:5e-4,rk4/located@float64:1e-3] [--repeats 1] [--segments]
 
 Not a test: the numbers depend on the machine and its load (print `uptime` with them).
 """
@@ -39,7 +41,7 @@ def timed(fn, repeats: int) -> tuple[float, dict]:
 
 
 def _one_scan(spec, params, sharding):
-    rollout = batched_rollout(spec)
+    rollout = batched_rollout(spec, mesh=sharding.mesh)
     return lambda: jax.device_get(rollout(jax.device_put(params, sharding)))
 
 
@@ -55,32 +57,36 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=1024)
     ap.add_argument("--runs", default="rk4:1e-3,etd4:1e-3")
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--segments", action="store_true", help="also time sweep/segments.py")
     a = ap.parse_args()
     cfg = with_samples(load_config(CONFIG), a.samples)
     rows = sample_table(cfg)
     sharding, size = batch_sharding(a.samples)
     print(
-        f"{a.samples} samples of {CONFIG} (40 s, {cfg.simulation.dtype}, fast path), "
+        f"{a.samples} samples of {CONFIG} (40 s, fast path), "
         f"{len(jax.local_devices())} CPU devices; best of {a.repeats} after a warm-up\n"
     )
-    print("| integrator | dt | rollout | s | samples/s | failed samples |")
-    print("|---|---|---|---|---|---|")
+    print("| step | dtype | dt | rollout | s | samples/s | failed samples |")
+    print("|---|---|---|---|---|---|---|")
     for run in a.runs.split(","):
-        integrator, dt = run.split(":")
-        sim = dataclasses.replace(cfg.simulation, dt=float(dt), integrator=integrator)
+        step, dt = run.split(":")
+        step, _, dtype = step.partition("@")
+        integrator, _, projection = step.partition("/")
+        sim = dataclasses.replace(cfg.simulation, dt=float(dt), integrator=integrator,
+                                  dtype=dtype or cfg.simulation.dtype,
+                                  projection=projection or cfg.simulation.projection)  # fmt: skip
         spec = dataclasses.replace(cfg, simulation=sim).spec()
         pad = np.concatenate([np.arange(len(rows)), np.full(size - len(rows), len(rows) - 1)])
         params = {n: np.asarray(rows[n].to_numpy()[pad], spec.jnp_dtype)
                   for n in spec.param_names}  # fmt: skip
-        ways = {
-            "one scan": _one_scan(spec, params, sharding),
-            "segments, failed lanes dropped": _segmented(spec, params),
-        }
+        ways = {"one scan": _one_scan(spec, params, sharding)}
+        if a.segments and spec.projection != "located":
+            ways["segments, failed lanes dropped"] = _segmented(spec, params)
         for label, fn in ways.items():
             seconds, cols = timed(fn, a.repeats)
             failed = int(np.sum(np.asarray(cols["status"])[: len(rows)] != 0))
             print(
-                f"| {integrator} | {float(dt):g} | {label} | {seconds:.1f} | "
+                f"| {step} | {spec.dtype} | {float(dt):g} | {label} | {seconds:.1f} | "
                 f"{len(rows) / seconds:.1f} | {failed} |",
                 flush=True,
             )

@@ -9,7 +9,10 @@ differs by more than `simulation.audit_tol` (relative to its bound, or to its va
 no status changes, against both. Prints a markdown table:
 
     nice -n 10 python benchmarks/dt_study.py [--samples 256] [--ref-dt 2.5e-4] \\
-        [--runs rk4:1e-3,rk4:8e-4,rk4:5e-4,etd4:2e-3,etd4:1e-3,etd4:5e-4] [--cache DIR]
+        [--runs rk4:1e-3,rk4/located:1.6e-3,rk4/located@float64:1e-3,...] [--cache DIR]
+
+A run is `INTEGRATOR[/PROJECTION][@DTYPE]:DT` (default projection and dtype: the main
+job's); `--cache` keeps each run's rows as `INTEGRATOR_DT_PROJECTION_DTYPE.parquet`.
 """
 
 from __future__ import annotations
@@ -30,19 +33,21 @@ from iblf_jax.sweep.chunks import batch_sharding, batched_rollout, run_chunk, sa
 CONFIG = "configs/case1_robustness.toml"
 
 
-def with_step(cfg, dt: float, integrator: str, dtype: str | None = None):
+def with_step(cfg, dt: float, integrator: str, dtype: str | None = None, projection=None):
     sim = dataclasses.replace(cfg.simulation, dt=dt, integrator=integrator,
-                              dtype=dtype or cfg.simulation.dtype)  # fmt: skip
+                              dtype=dtype or cfg.simulation.dtype,
+                              projection=projection or cfg.simulation.projection)  # fmt: skip
     return dataclasses.replace(cfg, simulation=sim)
 
 
-def reference_rows(cfg, rows: pd.DataFrame, dt: float) -> pd.DataFrame:
+def reference_rows(cfg, rows: pd.DataFrame, dt: float, projection: str) -> pd.DataFrame:
     """The plain reference RK4 step (not the factored one), float64, at `dt`."""
-    spec = with_step(cfg, dt, "rk4", "float64").spec()
+    spec = with_step(cfg, dt, "rk4", "float64", projection).spec()
     sharding, size = batch_sharding(len(rows))
     pad = np.concatenate([np.arange(len(rows)), np.full(size - len(rows), len(rows) - 1)])
     params = {n: np.asarray(rows[n].to_numpy()[pad], np.float64) for n in spec.param_names}
-    cols = jax.device_get(batched_rollout(spec, fast=False)(jax.device_put(params, sharding)))
+    rollout = batched_rollout(spec, fast=False, mesh=sharding.mesh)
+    cols = jax.device_get(rollout(jax.device_put(params, sharding)))
     decoded = mt.decode({k: np.asarray(v)[: len(rows)] for k, v in cols.items()}, spec.plant)
     out = rows.reset_index(drop=True).copy()
     for key in ("status", "t_fail", "fail_var", *mt.metric_names(spec.plant, spec.controller)):
@@ -73,34 +78,44 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=256)
     ap.add_argument("--ref-dt", type=float, default=2.5e-4)
-    ap.add_argument("--runs", default="rk4:1e-3,rk4:8e-4,rk4:5e-4,etd4:2e-3,etd4:1e-3,etd4:5e-4")
+    ap.add_argument("--ref-projection", default="frozen", help="the fine reference's projection")
+    ap.add_argument(
+        "--runs",
+        default="rk4/frozen@float32:1e-3,rk4/frozen@float64:8e-4,rk4/located@float64:1.6e-3",
+    )
     ap.add_argument("--cache", type=Path, default=None, help="keep each run's rows here")
     a = ap.parse_args()
     cfg = with_samples(load_config(CONFIG), a.samples)
     rows = sample_table(cfg)
     tol = cfg.simulation.audit_tol
     key = lambda name: None if a.cache is None else a.cache / f"{name}.parquet"  # noqa: E731
-    ref = cached(key(f"ref_{a.ref_dt:g}"), lambda: reference_rows(cfg, rows, a.ref_dt))
+    suffix = "" if a.ref_projection == "frozen" else f"_{a.ref_projection}"
+    ref_name = f"ref_{a.ref_dt:g}{suffix}"
+    ref = cached(key(ref_name), lambda: reference_rows(cfg, rows, a.ref_dt, a.ref_projection))
     print(
         f"{a.samples} samples of {CONFIG}, 40 s, {cfg.simulation.dtype} fast path; fine "
-        f"reference: plain RK4 step, float64, dt = {a.ref_dt:g}; tolerance {tol:g}\n"
+        f"reference: plain RK4 step, {a.ref_projection} projection, float64, "
+        f"dt = {a.ref_dt:g}; tolerance {tol:g}\n"
     )
     print(
-        "| integrator | dt | largest difference against the fine reference | samples "
+        "| step | dtype | dt | largest difference against the fine reference | samples "
         "flagged | status changed (ok <-> failed) | the 32-sample audit | passes |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for run in a.runs.split(","):
-        integrator, dt = run.split(":")
-        c = with_step(cfg, float(dt), integrator)
-        got = cached(key(f"{integrator}_{float(dt):g}"),
+        step, dt = run.split(":")
+        step, _, dtype = step.partition("@")
+        integrator, _, projection = step.partition("/")
+        c = with_step(cfg, float(dt), integrator, dtype or None, projection or None)
+        label = f"{integrator}_{float(dt):g}_{c.simulation.projection}_{c.simulation.dtype}"
+        got = cached(key(label),
                      lambda c=c: run_chunk(c.spec(), rows, len(rows)))  # fmt: skip
         fine = compare(got, ref, c, tol)
         audit = run_audit(c, got)
         passes = not fine["flagged_ids"] and not audit.flagged
         verdict = "**flagged**" if audit.flagged else "passes"
         changed = f"{100 * fine['status_changed']:.1f} % ({100 * fine['outcome_changed']:.1f} %)"
-        print(f"| {integrator} | {float(dt):g} | {largest(fine['metrics'])} | "
+        print(f"| {step} | {c.simulation.dtype} | {float(dt):g} | {largest(fine['metrics'])} | "
               f"{len(fine['flagged_ids'])} | {changed} | {verdict}: {largest(audit.metrics)} | "
               f"{'**yes**' if passes else 'no'} |", flush=True)  # fmt: skip
 

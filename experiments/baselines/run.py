@@ -73,12 +73,17 @@ def _simulation(raw: dict, controller: str, **extra) -> dict:
     return sim
 
 
+# The step this study was measured with (docs/studies/baselines.md), kept when the main
+# job's own step changed (docs/studies/step-size.md).
+STUDY_STEP = dict(dt=1e-3, dtype="float32", projection="frozen", integrator="rk4")
+
+
 def robustness_config(plant: str, variant: tuple, samples: int) -> Config:
     label, controller, overrides = variant
     raw = tomllib.loads((ROOT / "configs" / PLANTS[plant]).read_text())
     raw["name"] = f"{plant}_robustness_{label}"
     raw["params"] = _params(raw, plant, overrides)
-    raw["simulation"] = _simulation(raw, controller)
+    raw["simulation"] = _simulation(raw, controller, **STUDY_STEP)
     raw["sweep"] = dict(raw["sweep"], samples=samples, chunk_size=samples)
     return parse_config(raw)
 
