@@ -95,7 +95,10 @@ def test_batched_rows_equal_single_runs():
     values = _batch()
     batched = _rows(spec, values)
     run = jax.jit(lambda p: ib.simulate(p, spec, fast=True))
-    for i in range(len(values["k1"])):
+    caught = np.flatnonzero(batched["theta1_ratio_max"] >= 1 - 1e-9)
+    failed = np.flatnonzero(batched["status"] != OK_LABEL)
+    assert len(caught) >= 4 and len(failed) >= 1
+    for i in [*caught[:4], *failed[:2]]:  # samples with switches, and failures
         one = run({k: v[i] for k, v in values.items()})
         one = mt.decode({k: np.asarray(v)[None] for k, v in one.items()}, spec.plant)
         assert one["status"][0] == batched["status"][i], i

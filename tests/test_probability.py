@@ -388,6 +388,22 @@ def test_from_sweep_counts_the_search_failure_event(tmp_path):
     assert 0 < res.failed < 48 and len(fails) == res.failed
     assert res.interval.low <= res.estimate <= res.interval.high
 
+    # "at or below": the same rows (the threshold is not part of the rollout) with the
+    # threshold exactly one row's objective count that row as failed
+    from iblf_jax.probability.run import failure_event
+    from iblf_jax.search import objective as ob
+
+    obj, _, _ = failure_event(cfg)
+    cols = {c: rows[c].to_numpy() for c in rows.columns}
+    cols = {c: v if v.dtype == object else v.astype(np.float64) for c, v in cols.items()}
+    own = np.asarray(ob.evaluate(obj, cols), np.float64)
+    at = float(np.sort(own)[len(own) // 2])  # a middle row's value, exactly
+    raw["search"]["threshold"] = at
+    assert failure_event(parse_config(raw))[1] == at  # robustness: threshold as it is
+    run_sweep(parse_config(raw), tmp_path / "at", quiet=True, report=False)
+    res_at, _ = from_sweep(tmp_path / "at")
+    assert res_at.failed == int((own <= at).sum()) == len(own) // 2 + 1
+
 
 def test_subset_search_levels_and_chains():
     """Driven by hand: each level holds `chains / p0` samples; the next threshold is the
