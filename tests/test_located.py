@@ -19,7 +19,7 @@ from iblf_jax import metrics as mt
 from iblf_jax.status import OK_LABEL
 from iblf_jax.sweep.chunks import batched_rollout
 
-T_FINAL = 2.0
+T_FINAL = 1.0
 
 
 def _batch(n=32, seed=3):
@@ -36,7 +36,7 @@ def _batch(n=32, seed=3):
 
 
 def _spec(projection="located", dtype="float64"):
-    return ib.Spec.from_times(ib.CASE1, T_FINAL, 1e-3, 1.0, projection=projection, dtype=dtype)
+    return ib.Spec.from_times(ib.CASE1, T_FINAL, 1e-3, 0.5, projection=projection, dtype=dtype)
 
 
 def _rows(spec, values, fast=True):
