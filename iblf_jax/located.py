@@ -1,20 +1,22 @@
-"""The frozen projection with the instant a network reaches its ball located inside the
-step: `simulation.projection = "located"` (docs/design.md §1.9).
+"""The frozen projection with its switches located inside the step:
+`simulation.projection = "located"` (docs/design.md §1.9).
 
-The frozen step decides each network's mode at the step's start and holds it. A network
-that starts inside its ball and ends outside it has reached the sphere at some instant
-`t + s h` inside the step: from there the projection (39) removes the outward part of its
-rate, but the frozen step integrates the rest of the step with the interior law and only
-rescales afterwards. That one step is where the main job's step error is made
-(docs/design.md §3.6). The located step takes the frozen step as a trial; where a network
-crossed, it estimates `s` from the trial, integrates `[t, t + s h]` with the start's
-modes, puts the network that reached its ball first onto it, and integrates
-`[t + s h, t + h]` with the modes decided there. Lanes that crossed nothing keep the
-trial step as it is. Every lane computes all three (a batch is one program), so the
-step costs about three frozen steps.
+The frozen step decides each network's mode of (39) at the step's start and holds it.
+A network that reaches its sphere inside the step is integrated with the interior law
+to the step's end (and rescaled after), one that should be released keeps sliding: an
+error of first order in `dt` at every switch, which the filter chain amplifies
+(docs/design.md §3.6). The located step takes the frozen step as a trial, finds the
+first switch in it (`events`: a network caught at the root of a quadratic in
+`|theta|^2`, or released at the zero of its outward push), and where there is one
+integrates `[t, t + s h]` with the start's modes, puts a caught network onto its
+sphere, and integrates `[t + s h, t + h]` with the modes decided there, a released
+network forced interior (`split_step`). Samples without a switch keep the trial.
 
-`substep(t, y, p, spec, h=None, sliding=None) -> integrate.Step` is the rollout's own RK4
-step (the reference one or the factored one), so both paths locate the same way.
+`located_step` does this for one sample, computing the split step every step and
+selecting it; `located_batch_step` runs the split only for the samples of a batch that
+need it, `GROUP` at a time. `substep(t, y, p, spec, h=None, sliding=None, release=None)
+-> rk4.Step` is the rollout's own RK4 step (`integrate.reference_substep` or
+`rk4_factored.factored_substep`), so both paths locate the same way.
 """
 
 from __future__ import annotations
