@@ -183,3 +183,29 @@ def test_the_worst_case_is_the_lowest_value_over_every_trial(tmp_path):
     w = worst_case(trials, _Rerun(), ob.Objective("robustness"), tmp_path / "search")
     assert (w["method"], w["trial"], w["objective"]) == ("sobol", 0, -0.5)
     assert w["params"] == {"x1_0": 0.7, "k1": 1.0} and "--set x1_0=0.7" in w["command"]
+
+
+def test_the_soft_margin_reaches_the_final_state():
+    """The search's soft minimum over time (`search.rollout.rollout`, `smooth = beta`)
+    covers every step end up to `t_final`, as the metrics do: on a short run whose
+    smallest margin is at `t_final` (x1 heading for its bound), it lies within
+    `[hard - log(terms) / beta, hard]` of the hard minimum taken over the recorded
+    states at every step end."""
+    import jax
+
+    import iblf_jax as ib
+    from iblf_jax import integrate
+    from iblf_jax.search.rollout import checked_relative_margins, rollout
+
+    beta = 1e4
+    spec = ib.Spec.from_times(ib.CASE1, 0.02, 1e-3, 0.01)
+    p = ib.as_params(dict(ib.default_params(ib.CASE1), x1_0=0.5, x2_0=1.5), spec)
+    soft = float(jax.jit(lambda q: rollout(q, spec, smooth=beta)["soft_margin"])(p))
+    _, rec = jax.jit(lambda q: integrate.simulate_recorded(q, spec, 1))(p)
+    margins = np.asarray(
+        jax.vmap(lambda t, y: checked_relative_margins(t, y, p, spec))(rec.t, rec.state)
+    )
+    per_time = margins.min(axis=1)
+    assert np.all(rec.alive) and int(np.argmin(per_time)) == len(per_time) - 1  # at t_final
+    hard = float(per_time.min())
+    assert hard - math.log(margins.size) / beta <= soft <= hard + 1e-12
