@@ -13,7 +13,7 @@ from iblf_jax import rk4
 from iblf_jax.adaptation import rescale_to_ball
 from iblf_jax.closed_loop import Outputs, State, initial_state, vector_field
 from iblf_jax.errors import IblfError
-from iblf_jax.located import located_batch_step, located_step
+from iblf_jax.located import dispatch, located_batch_step
 from iblf_jax.params import Params, Spec
 from iblf_jax.rk4 import RK4, ButcherTableau, Step, axpy, first_bad, start_tol
 from iblf_jax.rk4_factored import factored_substep, rk4_step_factored
@@ -37,11 +37,7 @@ def rk4_step(t, y: State, p: Params, spec: Spec, tableau: ButcherTableau = RK4):
     command filters take the exponential stages of `rk4.etd4_filter_stages`
     (docs/design.md §3.6); the tableau is then classic RK4's.
     """
-    if spec.projection == "located":
-        res = located_step(reference_substep, t, y, p, spec)
-    else:
-        res = reference_substep(t, y, p, spec, tableau=tableau)
-    return res.y, res.out, res.crossed, res.nonfinite
+    return dispatch(reference_substep, t, y, p, spec, tableau=tableau)
 
 
 def reference_substep(

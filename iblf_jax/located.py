@@ -169,3 +169,13 @@ def located_batch_step(substep, t, ys, ps, alive, spec, group: int = GROUP):
     start = (trial.y, trial.crossed, trial.nonfinite, ev.any & alive)
     y_next, crossed, nonfinite, _ = jax.lax.while_loop(lambda st: jnp.any(st[3]), one_pass, start)
     return y_next, trial.out, crossed, nonfinite
+
+
+def dispatch(substep, t, y, p, spec, tableau=None):
+    """The step a rollout takes for its spec: `(y_next, outputs, crossed, nonfinite)`,
+    located for `projection = "located"`, else the substep itself."""
+    if spec.projection == "located":
+        res = located_step(substep, t, y, p, spec)
+    else:
+        res = substep(t, y, p, spec, tableau=tableau)
+    return res.y, res.out, res.crossed, res.nonfinite

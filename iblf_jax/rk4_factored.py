@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from iblf_jax import metrics as mt
 from iblf_jax.adaptation import rescale_factor
 from iblf_jax.closed_loop import State, closed_loop, network_factors
-from iblf_jax.located import located_step
+from iblf_jax.located import dispatch
 from iblf_jax.params import Params, Spec
 from iblf_jax.rbf import outer
 from iblf_jax.rk4 import RK4, Step, axpy, filter_stages, filter_state, first_bad, start_tol
@@ -103,11 +103,7 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
     """`integrate.rk4_step` with the weights in factored form; same returns and checks
     (and the same exponential filter stages for `spec.integrator = "etd4"`, the same
     located projection for `spec.projection = "located"`)."""
-    if spec.projection == "located":
-        res = located_step(factored_substep, t, y, p, spec)
-    else:
-        res = factored_substep(t, y, p, spec, tableau=tableau)
-    return res.y, res.out, res.crossed, res.nonfinite
+    return dispatch(factored_substep, t, y, p, spec, tableau=tableau)
 
 
 def factored_substep(
