@@ -1,4 +1,5 @@
-"""OpenTURNS `SubsetSampling` beside `iblf probability`'s subset simulation, same event.
+"""OpenTURNS beside `iblf probability`, same event: `SubsetSampling` beside our `subset`,
+`StandardSpaceCrossEntropyImportanceSampling` beside our `ce` (`[probability] estimator`).
 
     python benchmarks/probability_peer.py CONFIG [--set NAME=VALUE ...] [--runs R]
         [--out DIR] [--analytic BETA]
@@ -10,10 +11,13 @@ unit cube of the config's `[sweep.vary]` box (OpenTURNS maps it to standard norm
 itself), and the model is our batched rollout (`iblf_jax.probability.run.limit_state`,
 the config's `[search]` objective), which OpenTURNS calls on whole blocks of `batch`
 points (`setBlockSize`). Each row: estimator, run, estimate, its stated c.o.v., the
-simulations it ran and its wall time; the last rows, per estimator, the mean, the
-spread over runs and the mean simulations. `--analytic BETA` replaces the rollout by
-`g(x) = BETA - sum Phi^-1(x_k) / sqrt(d)` (`P = Phi(-BETA)`), a check of the wrapper
-that takes seconds. Needs `pip install -e '.[bench]'` (openturns).
+simulations it ran and its wall time. For `ce`, both fit a diagonal Gaussian in standard
+normal space with the elite fraction `p0` and `per_level` samples per level; OpenTURNS
+estimates from its last level's samples, ours from a fresh `final_samples` sample of a
+defensive mixture (see `iblf_jax/probability/crossentropy.py`). The last rows, per
+estimator, the mean, the spread over runs and the mean simulations. `--analytic BETA`
+replaces the rollout by `g(x) = BETA - sum Phi^-1(x_k) / sqrt(d)` (`P = Phi(-BETA)`), a
+check of the wrapper that takes seconds. Needs `pip install -e '.[bench]'` (openturns).
 """
 
 from __future__ import annotations
@@ -45,6 +49,23 @@ def openturns_subset(g, dim: int, n: int, p0: float, threshold: float, seed: int
     return float(r.getProbabilityEstimate()), float(r.getCoefficientOfVariation()), algo
 
 
+def openturns_ce(g, dim: int, n: int, rho: float, threshold: float, seed: int, block: int):
+    """OpenTURNS's standard-space cross-entropy importance sampling of the same event."""
+    import openturns as ot
+
+    ot.RandomGenerator.SetSeed(seed)
+    model = ot.PythonFunction(dim, 1, func_sample=lambda xs: np.asarray(g(np.array(xs)))[:, None])
+    inputs = ot.RandomVector(ot.JointDistribution([ot.Uniform(0.0, 1.0)] * dim))
+    event = ot.ThresholdEvent(ot.CompositeRandomVector(model, inputs), ot.LessOrEqual(),
+                              threshold)  # fmt: skip
+    algo = ot.StandardSpaceCrossEntropyImportanceSampling(event, rho)
+    algo.setBlockSize(block)
+    algo.setMaximumOuterSampling(n // block)
+    algo.run()
+    r = algo.getResult()
+    return float(r.getProbabilityEstimate()), float(r.getCoefficientOfVariation()), algo
+
+
 def main(argv: list[str] | None = None) -> int:
     import iblf_jax
 
@@ -59,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from iblf_jax.config import load_config
+    from iblf_jax.probability.crossentropy import cross_entropy
     from iblf_jax.probability.run import failure_event, limit_state
     from iblf_jax.probability.subset import subset_simulation
     from iblf_jax.schema.probability import Probability
@@ -89,7 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for r in range(args.runs):
         seed = s.seed + r
-        for name in ("iblf subset", "openturns SubsetSampling"):
+        names = (("iblf ce", "openturns CrossEntropy") if s.estimator == "ce"
+                 else ("iblf subset", "openturns SubsetSampling"))  # fmt: skip
+        for name in names:
             if args.only and not name.startswith(args.only):
                 continue
             before, t0 = lim.simulations, time.perf_counter()
@@ -98,6 +122,15 @@ def main(argv: list[str] | None = None) -> int:
                                         seed=seed, proposal_std=s.proposal_std,
                                         max_levels=s.max_levels)  # fmt: skip
                 est, cov, levels = res.estimate, res.cov, len(res.levels)
+            elif name == "iblf ce":
+                res = cross_entropy(lim, dim, threshold=target, n=s.per_level, rho=s.p0,
+                                    final=s.final_samples, defensive=s.defensive, seed=seed,
+                                    max_levels=s.max_levels)  # fmt: skip
+                est, cov, levels = res.estimate, res.cov, len(res.levels) - 1
+            elif name == "openturns CrossEntropy":
+                est, cov, algo = openturns_ce(lim, dim, s.per_level, s.p0, target, seed,
+                                              min(s.batch, s.per_level))  # fmt: skip
+                levels = int(algo.getStepsNumber())
             else:
                 est, cov, algo = openturns_subset(lim, dim, s.per_level, s.p0, target, seed,
                                                   min(s.batch, s.per_level))  # fmt: skip

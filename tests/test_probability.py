@@ -15,6 +15,7 @@ import pytest
 from scipy import special, stats
 
 from iblf_jax import intervals as iv
+from iblf_jax.probability import crossentropy as ce
 from iblf_jax.probability import subset as ss
 from iblf_jax.probability.montecarlo import montecarlo
 
@@ -184,6 +185,110 @@ def test_failure_is_at_or_below_the_threshold():
     assert abs(s.estimate - truth) < 4 * np.sqrt(truth * (1 - truth) / 100)
 
 
+# ---------------------------------------------------------------- cross-entropy sampling
+
+
+@pytest.mark.parametrize("beta", [2.0, 3.0, 4.5])
+def test_ce_linear_limit_state(beta):
+    """Mean of 40 independent runs within 3 standard errors (by its stated c.o.v.) of
+    Phi(-beta), down to 3.4e-6; the stated c.o.v. within a factor 1.6 of the spread over
+    runs; the stated c.o.v. falls below subset simulation's at the same budget."""
+    dim, runs = 7, 40
+    truth = special.ndtr(-beta)
+    res = [ce.cross_entropy(linear(beta, dim), dim, n=500, final=1000, seed=s)
+           for s in range(runs)]  # fmt: skip
+    est = np.array([r.estimate for r in res])
+    stated = float(np.mean([r.cov for r in res]))
+    assert all(r.converged for r in res)
+    assert abs(est.mean() / truth - 1) < 3 * stated / np.sqrt(runs)
+    spread = est.std(ddof=1) / truth
+    assert stated / 1.6 < spread < 1.6 * stated
+    assert stated < 0.2  # subset at these budgets states 0.15-0.46 (test above)
+
+
+def test_ce_interval_covers_the_truth_at_about_its_rate():
+    """`estimate +- 1.96 c.o.v. estimate` covers Phi(-3) in about 95 % of 100 runs."""
+    truth = special.ndtr(-3.0)
+    res = [ce.cross_entropy(linear(3.0, 4), 4, n=300, final=600, seed=s) for s in range(100)]
+    hits = [abs(r.estimate - truth) <= 1.96 * r.cov * r.estimate for r in res]
+    assert 0.88 <= np.mean(hits) <= 1.0
+
+
+def test_ce_two_regions():
+    """Two half-planes (`P = 2 Phi(-3)`): the diagonal Gaussian spans both and the mean
+    over runs is unbiased; the failures found lie in both regions."""
+    truth = 2 * special.ndtr(-3.0)
+    res = [ce.cross_entropy(two_region(3.0), 4, n=500, final=1000, seed=s) for s in range(40)]
+    est = np.array([r.estimate for r in res])
+    stated = float(np.mean([r.cov for r in res]))
+    assert abs(est.mean() / truth - 1) < 3 * est.std(ddof=1) / truth / np.sqrt(len(res))
+    assert abs(est.mean() / truth - 1) < stated
+    s = special.ndtri(res[0].failures[:, :2]).sum(axis=1)
+    assert (s > 0).any() and (s < 0).any()
+
+
+def test_ce_weight_is_the_likelihood_ratio_of_the_mixture():
+    """`log(phi / q)` against scipy's densities of the two mixture parts, by hand."""
+    rng = np.random.default_rng(0)
+    mean, var = np.array([1.0, -0.5, 2.0]), np.array([0.3, 1.7, 0.05])
+    q = ce.Proposal(mean, var, 0.2)
+    u = rng.normal(size=(50, 3)) * 2
+    phi = stats.multivariate_normal(np.zeros(3), np.eye(3)).pdf(u)
+    gauss = stats.multivariate_normal(mean, np.diag(var)).pdf(u)
+    np.testing.assert_allclose(q.log_weight(u), np.log(phi / (0.2 * phi + 0.8 * gauss)),
+                               rtol=1e-10)  # fmt: skip
+    # the sample is the mixture: 80 % within 4 std of `mean` in the narrow coordinate,
+    # and N(0, I)'s share of that window from the other 20 %
+    x = q.sample(20000, rng)
+    window = (np.abs(x[:, 2] - 2.0) < 0.9).mean()
+    assert abs(window - (0.8 + 0.2 * (stats.norm.cdf(2.9) - stats.norm.cdf(1.1)))) < 0.015
+
+
+def test_ce_fit_is_the_weighted_moments():
+    rng = np.random.default_rng(1)
+    u, lw = rng.normal(size=(40, 3)), rng.normal(size=40)
+    w = np.exp(lw) / np.exp(lw).sum()
+    q = ce.fit(u, lw, 0.1)
+    np.testing.assert_allclose(q.mean, (w[:, None] * u).sum(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(q.var, (w[:, None] * (u - q.mean) ** 2).sum(axis=0),
+                               rtol=0, atol=ce.RIDGE * 1.01)  # fmt: skip
+
+
+def test_ce_same_seed_same_estimate_and_points_in_the_box():
+    seen = []
+
+    def g(x):
+        seen.append(x.copy())
+        return linear(3.0, 5)(x)
+
+    a, b = (ce.cross_entropy(g, 5, n=200, final=300, seed=4) for _ in range(2))
+    c = ce.cross_entropy(g, 5, n=200, final=300, seed=5)
+    assert a.estimate == b.estimate and np.array_equal(a.failures, b.failures)
+    assert c.estimate != a.estimate
+    pts = np.concatenate(seen)
+    assert pts.min() >= 0.0 and pts.max() <= 1.0
+    assert a.simulations == 200 * (len(a.levels) - 1) + 300
+    np.testing.assert_allclose(linear(3.0, 5)(a.failures), a.failure_values, atol=1e-9)
+    assert (a.failure_values <= 0).all()
+
+
+def test_ce_not_converged_is_said_and_still_an_estimate():
+    """One level of 100 points cannot reach P = 3.4e-6: the run says so; the estimate
+    from that level's proposal is still an importance-sampling estimate (finite or 0)."""
+    r = ce.cross_entropy(linear(4.5, 3), 3, n=100, final=200, seed=0, max_levels=1)
+    assert not r.converged and len(r.levels) == 2
+    assert r.levels[-1].threshold == 0.0 and r.estimate >= 0.0
+
+
+def test_ce_bad_settings():
+    with pytest.raises(ValueError, match=r"rho = 1\.5"):
+        ce.cross_entropy(linear(2, 2), 2, rho=1.5)
+    with pytest.raises(ValueError, match="defensive = 1"):
+        ce.cross_entropy(linear(2, 2), 2, defensive=1)
+    with pytest.raises(ValueError, match="elite"):
+        ce.cross_entropy(linear(2, 2), 2, n=10, rho=0.1)
+
+
 # ---------------------------------------------------------------- on the rollout (Case 1)
 
 
@@ -273,10 +378,38 @@ def test_iblf_probability_folder_and_rerun(tmp_path, capsys):
     assert "not empty" in capsys.readouterr().err
 
 
+def test_iblf_probability_ce_folder(tmp_path):
+    """`estimator = "ce"` from the command line: its levels end with the estimate stage at
+    the failure threshold, the record says what it cost, every failure row fails."""
+    import json
+
+    import pandas as pd
+
+    from iblf_jax.cli import main
+    from iblf_jax.config import parse_config, to_toml
+
+    cfg = parse_config(case1_raw(estimator="ce", per_level=100, final_samples=200))
+    src = tmp_path / "c.toml"
+    src.write_text(to_toml(cfg))
+    out = tmp_path / "prob"
+    assert main(["probability", str(src), "--out", str(out), "--quiet"]) == 0
+    levels = pd.read_parquet(out / "levels.parquet")
+    meta = json.loads((out / "meta.json").read_text())
+    assert levels["threshold"].iloc[-1] == 0.31 and levels["samples"].iloc[-1] == 200
+    assert meta["simulations"] == 100 * (len(levels) - 1) + 200 == levels["simulations"].sum()
+    assert meta["levels"] == len(levels) - 1 and meta["state"] == "complete"
+    text = (out / "probability.md").read_text()
+    assert "**Estimator `ce`**" in text and f"estimate: **{meta['estimate']:.3g}**" in text
+    fails = pd.read_parquet(out / "failures.parquet")
+    assert len(fails) > 0 and (fails["objective"] <= 0.31).all()
+
+
 @pytest.mark.parametrize("key,value,match", [
     ("p0", 0.3, "probability.p0 = 0.3: must be 1 / an integer"),
     ("per_level", 105, "probability.per_level = 105: must be a multiple of 1 / p0 = 10"),
-    ("estimator", "ce", "probability.estimator = 'ce': allowed values are subset, montecarlo"),
+    ("estimator", "is", "probability.estimator = 'is': allowed values are subset, ce, montecarlo"),
+    ("defensive", 1.0, r"probability.defensive = 1.0: must be in \[0, 1\)"),
+    ("final_samples", 1, "probability.final_samples = 1: must be an integer >= 2"),
     ("bogus", 1, "unknown key probability.bogus"),
     ("normal", {"k1": {"mean": 0, "std": 1}}, "probability.normal.k1 = .*not a parameter"),
     ("normal", {"a1": {"mean": 0.6, "std": 0}}, r"probability.normal.a1.std = 0: must be > 0"),

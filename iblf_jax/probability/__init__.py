@@ -1,6 +1,7 @@
 """How likely is failure: estimators of small failure probabilities over a unit-cube box.
 
-`montecarlo` (plain estimate), `subset` (subset simulation, Au and Beck 2001); `run` is
+`montecarlo` (plain estimate), `subset` (subset simulation, Au and Beck 2001), `ce`
+(cross-entropy importance sampling, `crossentropy`); `run` is
 `iblf probability` over a config's box. The binomial intervals (Clopper-Pearson, Wilson)
 are `iblf_jax/intervals.py`, which the sweep's summary uses too; the `[probability]` table
 is `iblf_jax/schema/probability.py`. Importing this package imports none of them.
@@ -9,6 +10,7 @@ is `iblf_jax/schema/probability.py`. Importing this package imports none of them
 _NAMES = {
     "MonteCarloResult": "montecarlo", "montecarlo": "montecarlo",
     "SubsetResult": "subset", "subset_simulation": "subset",
+    "CrossEntropyResult": "crossentropy", "cross_entropy": "crossentropy",
     "ProbabilityResult": "run",
 }  # fmt: skip
 

@@ -8,7 +8,7 @@ objective is `robustness` at threshold 0: a failure is a sample that crosses a b
 
 The inputs are uniform on the `[sweep.vary]` box (log-uniform on log ranges); a
 parameter named in `[probability.normal]` is normal with that mean and standard
-deviation, truncated to its range. The estimators see the unit cube (`subset`,
+deviation, truncated to its range. The estimators see the unit cube (`subset`, `ce`,
 `montecarlo`); `limit_state` maps it to parameters and runs the rollout in batches of
 `[probability] batch`.
 
@@ -36,6 +36,7 @@ from scipy import special
 from iblf_jax.config import Config, to_toml
 from iblf_jax.errors import IblfError
 from iblf_jax.files import write_atomic, write_text_atomic
+from iblf_jax.probability.crossentropy import CrossEntropyResult, cross_entropy
 from iblf_jax.probability.montecarlo import (
     MonteCarloResult,
     cov_of,
@@ -133,7 +134,7 @@ def limit_state(cfg: Config) -> LimitState:
 
 
 def levels_table(result) -> pd.DataFrame:
-    if isinstance(result, SubsetResult):
+    if isinstance(result, SubsetResult | CrossEntropyResult):
         rows = [{"level": j, **lv.__dict__} for j, lv in enumerate(result.levels)]
         frame = pd.DataFrame(rows)
         frame["cumulative_simulations"] = frame["simulations"].cumsum()
@@ -201,6 +202,35 @@ def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
             f"- {100 * iv.level:g} % interval ({iv.method}): [{iv.low:.3g}, {iv.high:.3g}]",
             f"- simulations: {result.simulations} ({wall_s:.0f} s)",
         ]
+    elif isinstance(result, CrossEntropyResult):
+        brute = samples_for_cov(p, result.cov) if p > 0 else math.inf
+        lines += [
+            f"**Estimator `ce`** (cross-entropy importance sampling, diagonal Gaussian "
+            f"proposal with a defensive share {s.defensive:g} of the input law; elite "
+            f"fraction {s.p0:g}, {s.per_level} samples per level, {s.final_samples} for the "
+            f"estimate, seed {s.seed}):",
+            "",
+            f"- estimate: **{p:.3g}**, c.o.v. **{result.cov:.3g}** (the sample c.o.v. of "
+            f"the {s.final_samples} importance-sampling terms; effective failure samples "
+            f"{result.effective_samples:.0f})",
+            f"- levels: {len(result.levels) - 1} and the estimate, simulations: "
+            f"**{result.simulations}** ({wall_s:.0f} s)",
+            f"- plain Monte Carlo would need about {brute:.3g} simulations for the same "
+            f"c.o.v. ({brute / result.simulations:.3g} times as many)",
+        ]
+        if not result.converged:
+            lines += [f"- **not converged**: {s.max_levels} levels did not bring the "
+                      "proposal's quantile to the threshold; the estimate is still "
+                      "unbiased but its c.o.v. may be unreliable (raise "
+                      "probability.max_levels)"]  # fmt: skip
+        lines += ["", "| level | threshold | fraction below | simulations | c.o.v. |",
+                  "|---|---|---|---|---|"]  # fmt: skip
+        last = len(levels) - 1
+        for _, r in levels.iterrows():
+            name = "estimate" if int(r.level) == last else str(int(r.level))
+            cov = f"{r['cov']:.3g}" if math.isfinite(r["cov"]) else ""
+            lines.append(f"| {name} | {r.threshold:.4g} | {r.probability:.3g} | "
+                         f"{int(r.simulations)} | {cov} |")  # fmt: skip
     else:
         brute = samples_for_cov(p, result.cov) if p > 0 else math.inf
         lines += [
@@ -266,7 +296,7 @@ def figure(levels: pd.DataFrame, fails: pd.DataFrame, lim: LimitState, target: f
     ax.axhline(target, color="k", linestyle=":", linewidth=1, label="failure threshold")
     ax.set_xlabel("simulations")
     ax.set_ylabel("level threshold (objective)")
-    ax.set_title("subset levels" if len(levels) > 1 else "montecarlo")
+    ax.set_title("levels" if len(levels) > 1 else "montecarlo")
     ax.legend(fontsize=8)
     names = lim.ev.box.names
     if len(fails) and len(names) >= 2:
@@ -328,6 +358,9 @@ def _meta(cfg: Config, started: str, wall_s: float, result, lim: LimitState) -> 
             "interval_method": result.interval.method,
             "level": result.interval.level,
         }
+    elif isinstance(result, CrossEntropyResult):
+        meta |= {"levels": len(result.levels) - 1, "converged": result.converged,
+                 "effective_samples": result.effective_samples}  # fmt: skip
     else:
         meta |= {"levels": len(result.levels), "converged": result.converged}
     return meta
@@ -339,14 +372,15 @@ class ProbabilityResult:
     estimate: float
     cov: float
     simulations: int
-    result: object  # SubsetResult or MonteCarloResult
+    result: object  # SubsetResult, CrossEntropyResult or MonteCarloResult
     levels: pd.DataFrame
     failures: pd.DataFrame
     markdown: str
 
 
 def estimate(cfg: Config, lim: LimitState, quiet: bool = True):
-    """Run the config's estimator on `lim`; the `SubsetResult` or `MonteCarloResult`."""
+    """Run the config's estimator on `lim`: a `SubsetResult`, `CrossEntropyResult` or
+    `MonteCarloResult`."""
     s = cfg.probability or Probability()
     _, target, _ = failure_event(cfg)
     dim = lim.ev.box.dim
@@ -362,12 +396,23 @@ def estimate(cfg: Config, lim: LimitState, quiet: bool = True):
         return montecarlo(lim, dim, s.samples, threshold=target, seed=s.seed, batch=s.batch,
                           level=s.level, method=s.interval, progress=progress)  # fmt: skip
 
+    def ce_line(lv):
+        if not quiet:
+            what = "estimate" if math.isfinite(lv.cov) else f"level threshold {lv.threshold:.4g}"
+            print(f"probability ce: {what}, fraction below {lv.probability:.3g}, "
+                  f"{lim.simulations} simulations ({time.perf_counter() - t0:.0f} s)",
+                  flush=True)  # fmt: skip
+
     def level_line(lv):
         if not quiet:
             print(f"probability subset: level threshold {lv.threshold:.4g}, p {lv.probability:.3g},"
                   f" acceptance {lv.acceptance:.2f}, {lim.simulations} simulations "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
 
+    if s.estimator == "ce":
+        return cross_entropy(lim, dim, threshold=target, n=s.per_level, rho=s.p0,
+                             final=s.final_samples, defensive=s.defensive, seed=s.seed,
+                             max_levels=s.max_levels, progress=ce_line)  # fmt: skip
     return subset_simulation(lim, dim, threshold=target, n=s.per_level, p0=s.p0, seed=s.seed,
                              proposal_std=s.proposal_std, max_levels=s.max_levels,
                              progress=level_line)  # fmt: skip
@@ -421,7 +466,8 @@ def summary_line(r: ProbabilityResult) -> str:
 
         what = describe(res.interval, res.failed, res.simulations)
     else:
-        what = (f"P = {r.estimate:.3g}, c.o.v. {r.cov:.3g}, {len(res.levels)} levels, "
+        n_levels = len(res.levels) - isinstance(res, CrossEntropyResult)
+        what = (f"P = {r.estimate:.3g}, c.o.v. {r.cov:.3g}, {n_levels} levels, "
                 f"{r.simulations} simulations")  # fmt: skip
     return f"probability of failure: {what}; wrote {r.out}/probability.md"
 

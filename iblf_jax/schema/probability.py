@@ -18,7 +18,7 @@ from typing import Any
 from iblf_jax.errors import IblfError
 from iblf_jax.schema.values import check_table, finite, integer
 
-ESTIMATORS = ("subset", "montecarlo")
+ESTIMATORS = ("subset", "ce", "montecarlo")
 INTERVALS = ("clopper-pearson", "wilson")
 
 
@@ -34,9 +34,11 @@ class Normal:
 class Probability:
     estimator: str = "subset"
     samples: int = 10000  # montecarlo: i.i.d. samples
-    per_level: int = 1000  # subset: samples per level (N)
-    p0: float = 0.1  # subset: conditional probability of a level
-    max_levels: int = 16  # subset: at most this many levels (the estimate is then a bound)
+    per_level: int = 1000  # subset, ce: samples per level (N)
+    p0: float = 0.1  # subset: conditional probability of a level; ce: the elite fraction
+    max_levels: int = 16  # subset, ce: at most this many levels
+    final_samples: int = 1000  # ce: samples of the importance-sampling estimate
+    defensive: float = 0.1  # ce: weight of the input law in the proposal mixture
     proposal_std: float = 1.0  # subset: componentwise Metropolis step in normal space
     seed: int = 0
     batch: int = 100  # rollouts per vmapped call
@@ -57,6 +59,13 @@ def _number(table: Mapping, key: str, default: float, low: float, high: float) -
     v = finite(f"probability.{key}", table.get(key, default))
     if not low < v < high:
         raise _fail(key, table.get(key, default), f"must be in ({low:g}, {high:g})")
+    return v
+
+
+def _defensive(table: Mapping, default: float) -> float:
+    v = finite("probability.defensive", table.get("defensive", default))
+    if not 0 <= v < 1:
+        raise _fail("defensive", table.get("defensive", default), "must be in [0, 1), e.g. 0.1")
     return v
 
 
@@ -99,6 +108,8 @@ def parse_probability(table: Mapping, vary: Mapping) -> Probability:
         per_level=_int(table, "per_level", d.per_level, 2),
         p0=_number(table, "p0", d.p0, 0.0, 1.0),
         max_levels=_int(table, "max_levels", d.max_levels, 1),
+        final_samples=_int(table, "final_samples", d.final_samples, 2),
+        defensive=_defensive(table, d.defensive),
         proposal_std=_number(table, "proposal_std", d.proposal_std, 0.0, math.inf),
         seed=_int(table, "seed", d.seed, 0),
         batch=_int(table, "batch", d.batch, 2),
