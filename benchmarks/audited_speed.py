@@ -23,8 +23,9 @@ import time
 import jax
 import numpy as np
 
+from iblf_jax.batching import batch_sharding, batched_rollout
 from iblf_jax.config import load_config, with_samples
-from iblf_jax.sweep.chunks import batch_sharding, batched_rollout, sample_table
+from iblf_jax.sweep.chunks import sample_table
 from iblf_jax.sweep.segments import segmented_rollout
 
 CONFIG = "configs/case1_robustness.toml"

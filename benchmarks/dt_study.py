@@ -26,9 +26,10 @@ import numpy as np
 import pandas as pd
 
 from iblf_jax import metrics as mt
+from iblf_jax.batching import batch_sharding, batched_rollout
 from iblf_jax.config import load_config, with_samples
 from iblf_jax.sweep.audit import compare, run_audit
-from iblf_jax.sweep.chunks import batch_sharding, batched_rollout, run_chunk, sample_table
+from iblf_jax.sweep.chunks import run_chunk, sample_table
 
 CONFIG = "configs/case1_robustness.toml"
 

@@ -236,7 +236,7 @@ def _run_iblf(fast: bool, dtype: str, batch: int, steps: int, min_time: float, s
     import iblf_jax
 
     iblf_jax.setup()  # the CPU device count (before any backend starts), float64
-    from iblf_jax.sweep.runner import batch_sharding, batched_rollout
+    from iblf_jax.batching import batch_sharding, batched_rollout
 
     names = iblf_jax.param_names(iblf_jax.CASE1)
     notes = []

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 
 from iblf_jax.rk4 import first_bad
 
-# Samples per pass of the split step in a batch: one SIMD block (sweep/chunks.LANES), so
+# Samples per pass of the split step in a batch: one SIMD block (batching.LANES), so
 # the small batch never runs XLA:CPU's scalar remainder loop.
 GROUP = 16
 

@@ -250,8 +250,8 @@ def test_segmented_rollout_equals_unsegmented_row_for_row(monkeypatch):
     `t_fail` are equal and the metrics to float32 rounding: in another slot XLA:CPU may
     round a sample differently by an ulp (measured: one `z1_tail_rms` of 64), as the
     unsegmented rollout does (`test_sweep.py`, "other slots: equal to rounding")."""
+    from iblf_jax.batching import batch_sharding, batched_rollout
     from iblf_jax.sweep import segments
-    from iblf_jax.sweep.chunks import batch_sharding, batched_rollout
 
     spec = ib.Spec.from_times(ib.CASE1, 0.4, 1e-3, 0.2, dtype="float32")
     base = ib.default_params(ib.CASE1)

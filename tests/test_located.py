@@ -16,8 +16,8 @@ from scipy.optimize import brentq
 import iblf_jax as ib
 from iblf_jax import located
 from iblf_jax import metrics as mt
+from iblf_jax.batching import batched_rollout
 from iblf_jax.status import OK_LABEL
-from iblf_jax.sweep.chunks import batched_rollout
 
 T_FINAL = 1.0
 

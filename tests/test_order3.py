@@ -11,7 +11,7 @@ import pytest
 
 import iblf_jax as ib
 from iblf_jax import metrics as mt
-from iblf_jax.sweep.runner import batched_rollout
+from iblf_jax.batching import batched_rollout
 
 
 def load_example(relpath: str):

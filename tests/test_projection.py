@@ -36,7 +36,7 @@ from scipy.integrate import solve_ivp
 import iblf_jax as ib
 from iblf_jax import adaptation
 from iblf_jax import metrics as mt
-from iblf_jax.sweep.runner import batched_rollout
+from iblf_jax.batching import batched_rollout
 
 # ---------------------------------------------------------------------------------------
 # Independent numpy closed loop of Case 1 with the projection.

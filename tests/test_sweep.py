@@ -22,16 +22,18 @@ import pandas as pd
 import pytest
 from pandas.testing import assert_frame_equal
 
+import iblf_jax.batching as batching
 import iblf_jax.sweep.chunks as chunks
 import iblf_jax.sweep.store as store_mod
 from iblf_jax import cli, files
 from iblf_jax import metrics as mt
+from iblf_jax.batching import batched_rollout
 from iblf_jax.config import load_config, parse_config
 from iblf_jax.integrate import compiled_simulate
 from iblf_jax.params import as_params, param_names
 from iblf_jax.plants import CASE1
 from iblf_jax.sweep import figures
-from iblf_jax.sweep.runner import batched_rollout, read_rows, run_chunk, run_sweep, sample_table
+from iblf_jax.sweep.runner import read_rows, run_chunk, run_sweep, sample_table
 from iblf_jax.sweep.summary import summarize
 
 REPO = Path(__file__).resolve().parents[1]
@@ -93,15 +95,15 @@ def is_png(path: Path) -> bool:
 
 def test_one_trace_per_spec_and_chunk_size(tmp_path):
     batched_rollout.cache_clear()
-    before = chunks.TRACE_COUNT
+    before = batching.TRACE_COUNT
     cfg = config(samples=14)  # 4 chunks, the last one padded
     sweep(cfg, tmp_path / "a")
     assert len(read_rows(tmp_path / "a")) == 14
-    assert chunks.TRACE_COUNT - before == 1
+    assert batching.TRACE_COUNT - before == 1
     # new values of the varied parameters, other varied names, new fixed values: no trace
     sweep(config(samples=14, seed=5), tmp_path / "b")
     sweep(config(GOOD, samples=10, params={"k2": 3.0, "d_amp": 0.1}), tmp_path / "c")
-    assert chunks.TRACE_COUNT - before == 1
+    assert batching.TRACE_COUNT - before == 1
     assert not read_rows(tmp_path / "a")["k1"].equals(read_rows(tmp_path / "b")["k1"])
 
 

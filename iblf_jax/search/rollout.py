@@ -1,7 +1,8 @@
 """Batched evaluation of search points: one vmapped, jitted rollout per spec and batch size.
 
 `Evaluator.values` maps unit-cube points to objective values with the sweep's rollout
-(`integrate.simulate`, fast step, the config's dtype). `Evaluator.value_and_grad`
+(`batching.run_padded`: the fast step, the config's dtype, padded and sharded as a sweep
+chunk). `Evaluator.value_and_grad`
 differentiates the objective through the whole RK4 rollout in float64 (`jax.grad`
 through `lax.scan`, each step under `jax.checkpoint` so memory grows with the carry, not
 with the step's intermediates). With `smooth = beta > 0` the constraint margin is
@@ -24,6 +25,7 @@ import numpy as np
 
 from iblf_jax import integrate
 from iblf_jax import metrics as mt
+from iblf_jax.batching import run_padded
 from iblf_jax.bounds import error_bounds
 from iblf_jax.params import Spec
 from iblf_jax.search import objective as ob
@@ -86,14 +88,13 @@ class Evaluator:
         return [{n: float(p[n][i]) for n in self.names} for i in range(len(p[self.names[0]]))]
 
     def values(self, unit: np.ndarray) -> tuple[np.ndarray, dict]:
-        """`(objective (m,), decoded metric columns)` of `m` points, padded to the batch."""
+        """`(objective (m,), decoded metric columns)` of `m` points, run as the sweep runs
+        a chunk (`batching.run_padded`: padded to the batch and to whole SIMD blocks per
+        device, so a point's value does not depend on its slot or on `m`)."""
         unit = np.atleast_2d(np.asarray(unit, dtype=np.float64))
         m = unit.shape[0]
-        size = 1 if m == 1 else max(m, self.batch)
-        fn, padded = _forward(self.spec, size)
-        pad = np.concatenate([np.arange(m), np.full(padded - m, m - 1)])
-        p = self._params(unit[pad], np, np.dtype(self.spec.dtype))
-        cols = {k: np.asarray(v)[:m] for k, v in jax.device_get(fn(p)).items()}
+        p = self._params(unit, np, np.dtype(self.spec.dtype))
+        cols = run_padded(self.spec, p, max(m, self.batch))
         self.simulations += m
         # the objective in float64 numpy, on the same columns and parameters as the rollout
         given = {k: np.asarray(v[:m], dtype=np.float64) for k, v in p.items()}
@@ -109,24 +110,6 @@ class Evaluator:
         value, grad = jax.device_get(fn(jnp.asarray(unit)))
         self.simulations += unit.shape[0]
         return np.asarray(value, dtype=np.float64), np.asarray(grad, dtype=np.float64)
-
-
-@functools.lru_cache(maxsize=32)
-def _forward(spec: Spec, size: int):
-    """The jitted `vmap` of the sweep's rollout for batches of `size` (sharded if > 1)."""
-    batched = jax.vmap(lambda p: integrate.simulate(p, spec, True))
-    if size == 1:
-        return jax.jit(batched), 1
-    sharding, padded = _batch_sharding(size)
-    return jax.jit(batched, in_shardings=(sharding,)), padded
-
-
-def _batch_sharding(size: int):
-    """Shard a batch over every local device; `(sharding, size rounded up)`."""
-    devices = jax.local_devices()
-    mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
-    padded = -(-size // len(devices)) * len(devices)
-    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")), padded
 
 
 @functools.lru_cache(maxsize=32)

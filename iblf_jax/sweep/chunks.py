@@ -13,23 +13,19 @@ from __future__ import annotations
 import functools
 import time
 import tomllib
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 
-import jax
 import numpy as np
 import pandas as pd
 
 from iblf_jax import metrics as mt
+from iblf_jax.batching import run_padded
 from iblf_jax.config import Config, parse_config
 from iblf_jax.designs.sampling import check_design, draw_chunk
 from iblf_jax.errors import IblfError
-from iblf_jax.integrate import simulate_batch
 from iblf_jax.params import Spec
 from iblf_jax.sweep.store import PartProof, Store, fingerprint, now_iso
-
-# Incremented each time the batched rollout is traced: a test counts recompiles with it.
-TRACE_COUNT = 0
 
 
 def sample_count(cfg: Config) -> int:
@@ -71,68 +67,13 @@ def sample_table(cfg: Config) -> pd.DataFrame:
     return chunk_table(cfg, 0, sample_count(cfg))
 
 
-@functools.lru_cache(maxsize=16)
-def batched_rollout(spec: Spec, fast: bool = True, mesh=None) -> Callable:
-    """The jitted `vmap` of `simulate` over a chunk: a dict of `(chunk,)` arrays in.
-
-    `fast` selects the factored-weights RK4 step (`iblf_jax.rk4_factored`); `False` runs
-    the plain reference step, which the accuracy test compares it with. For
-    `projection = "located"` (`integrate.simulate_batch`) and a `mesh` (the batch's, from
-    `batch_sharding`), each device runs its own share (`jax.shard_map`), so that which
-    samples take the split step is decided per device, without communication.
-    """
-
-    def run(params):
-        global TRACE_COUNT
-        TRACE_COUNT += 1
-        batch = lambda q: simulate_batch(q, spec, fast)  # noqa: E731
-        if spec.projection == "located" and mesh is not None:
-            axis = jax.sharding.PartitionSpec("batch")
-            batch = jax.shard_map(batch, mesh=mesh, in_specs=axis, out_specs=axis, check_vma=False)
-        return batch(params)
-
-    return jax.jit(run)
-
-
-# Each device's share of a batch is a multiple of this many samples. XLA:CPU runs a
-# batch in SIMD vectors (up to 16 float32 lanes with AVX-512) plus a scalar remainder
-# loop, whose sin/cos/log1p round differently in the last bit; with no remainder a
-# sample's result does not depend on its slot, on the batch size or on the number of
-# devices, so an in-process sweep, a Dask worker with one device and a resumed sweep give
-# the same rows bit for bit.
-LANES = 16
-
-
-def batch_sharding(size: int, devices=None):
-    """Shard a batch of `size` across `devices` (default: every local device).
-
-    Returns `(sharding, padded size)`: the size rounded up so that every device gets a
-    multiple of `LANES` samples.
-    """
-    devices = list(devices) if devices is not None else jax.local_devices()
-    mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
-    block = len(devices) * LANES
-    padded = -(-size // block) * block
-    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")), padded
-
-
 def run_chunk(spec: Spec, chunk: pd.DataFrame, size: int, devices=None) -> pd.DataFrame:
-    """Run one chunk of samples padded to `size`; the rows of the real samples only.
-
-    The padding repeats the last sample (so it fails or not like a real one) and is
-    dropped before anything is returned.
-    """
-    names = spec.param_names
+    """Run one chunk of samples padded to `size` (`batching.run_padded`); its rows."""
     m = len(chunk)
     if m > size:
         raise ValueError(f"chunk of {m} rows exceeds chunk_size {size}")
-    sharding, size = batch_sharding(size, devices)
-    pad = np.concatenate([np.arange(m), np.full(size - m, m - 1)])
-    dtype = spec.jnp_dtype
-    params = {n: np.asarray(chunk[n].to_numpy()[pad], dtype=dtype) for n in names}
-    params = jax.device_put(params, sharding)
-    cols = jax.device_get(batched_rollout(spec, mesh=sharding.mesh)(params))
-    decoded = mt.decode({k: np.asarray(v)[:m] for k, v in cols.items()}, spec.plant)
+    params = {n: chunk[n].to_numpy() for n in spec.param_names}
+    decoded = mt.decode(run_padded(spec, params, size, devices), spec.plant)
     rows = chunk.reset_index(drop=True).copy()
     for key in ("status", "t_fail", "fail_var", *mt.metric_names(spec.plant, spec.controller)):
         rows[key] = decoded[key]

@@ -31,8 +31,6 @@ from iblf_jax.process import require_x64
 from iblf_jax.schema.execution import parse_scheduler
 from iblf_jax.sweep.chunks import (
     ChunkTask,
-    batch_sharding,
-    batched_rollout,
     chunk_size,
     plan,
     run_chunk,
@@ -44,8 +42,6 @@ from iblf_jax.sweep.store import Store, fingerprint, new_invocation_id, now_iso
 
 __all__ = [
     "IncompleteSweep",
-    "batch_sharding",
-    "batched_rollout",
     "read_rows",
     "run_chunk",
     "run_sweep",

@@ -76,7 +76,7 @@ def segmented_rollout(
     """The metric columns of `jax.vmap(simulate)` over `params` (host arrays, one row
     per lane, a whole number of lane blocks), with failed lanes dropped between segments.
 
-    `shard(size)` returns `(sharding, padded size)` for a batch (`chunks.batch_sharding`);
+    `shard(size)` returns `(sharding, padded size)` for a batch (`batching.batch_sharding`);
     `padded size - size` is the block granularity it rounds to.
     """
     full = len(next(iter(params.values())))

@@ -1,0 +1,91 @@
+"""How a batch of rollouts is padded, sharded and run: one owner for the sweep, the audit,
+the search, the probability estimators and the benchmarks.
+
+- `batch_sharding(size)`: a batch is split over the local devices (a 1-D mesh, axis
+  `"batch"`), each device's share a multiple of `LANES` samples.
+- `batched_rollout(spec, fast)`: the jitted rollout of a dict of `(batch,)` parameter
+  arrays (`integrate.simulate_batch`, per device under `jax.shard_map` for the located
+  projection).
+- `run_padded(spec, params, size)`: numpy parameters of `m <= size` samples in, padded
+  with repeats of the last sample, run, and the `m` real rows of raw output columns out.
+
+Why `LANES`: XLA:CPU runs a batch in SIMD vectors (up to 16 float32 lanes with AVX-512)
+plus a scalar remainder loop, whose sin/cos/log1p round differently in the last bit;
+with no remainder a sample's result does not depend on its slot, on the batch size or on
+the number of devices, so an in-process sweep, a Dask worker with one device, a resumed
+sweep, a search batch and its batch-of-one re-run give the same numbers bit for bit.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+import jax
+import numpy as np
+
+from iblf_jax.integrate import simulate_batch
+from iblf_jax.params import Spec
+
+LANES = 16
+
+# Incremented each time the batched rollout is traced: a test counts recompiles with it.
+TRACE_COUNT = 0
+
+
+def batch_sharding(size: int, devices=None):
+    """Shard a batch of `size` across `devices` (default: every local device).
+
+    Returns `(sharding, padded size)`: the size rounded up so that every device gets a
+    multiple of `LANES` samples.
+    """
+    devices = list(devices) if devices is not None else jax.local_devices()
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
+    block = len(devices) * LANES
+    padded = -(-size // block) * block
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")), padded
+
+
+@functools.lru_cache(maxsize=16)
+def batched_rollout(spec: Spec, fast: bool = True, mesh=None) -> Callable:
+    """The jitted `vmap` of `simulate` over a batch: a dict of `(batch,)` arrays in.
+
+    `fast` selects the factored-weights RK4 step (`iblf_jax.rk4_factored`); `False` runs
+    the plain reference step, which the accuracy test compares it with. For
+    `projection = "located"` (`integrate.simulate_batch`) and a `mesh` (the batch's, from
+    `batch_sharding`), each device runs its own share (`jax.shard_map`), so that which
+    samples take the split step is decided per device, without communication.
+    """
+
+    def run(params):
+        global TRACE_COUNT
+        TRACE_COUNT += 1
+        batch = lambda q: simulate_batch(q, spec, fast)  # noqa: E731
+        if spec.projection == "located" and mesh is not None:
+            axis = jax.sharding.PartitionSpec("batch")
+            batch = jax.shard_map(batch, mesh=mesh, in_specs=axis, out_specs=axis, check_vma=False)
+        return batch(params)
+
+    return jax.jit(run)
+
+
+def pad_index(m: int, size: int) -> np.ndarray:
+    """Rows `0..m-1`, then the last row repeated up to `size` (padding that fails or not
+    like a real sample, and is dropped before anything is returned)."""
+    if not 0 < m <= size:
+        raise ValueError(f"{m} rows do not fit a batch of {size}")
+    return np.concatenate([np.arange(m), np.full(size - m, m - 1)])
+
+
+def run_padded(spec: Spec, params: dict, size: int, devices=None) -> dict[str, np.ndarray]:
+    """Run `m <= size` samples (`params`: name -> `(m,)` array, cast to the spec's dtype)
+    padded to `size` and to whole `LANES` per device; the raw output columns of the `m`
+    real samples, as numpy arrays."""
+    m = len(next(iter(params.values())))
+    sharding, padded = batch_sharding(size, devices)
+    pad = pad_index(m, padded)
+    dtype = spec.jnp_dtype
+    batch = {n: np.asarray(np.asarray(v)[pad], dtype=dtype) for n, v in params.items()}
+    batch = jax.device_put(batch, sharding)
+    cols = jax.device_get(batched_rollout(spec, mesh=sharding.mesh)(batch))
+    return {k: np.asarray(v)[:m] for k, v in cols.items()}
