@@ -47,7 +47,7 @@ def reference_rows(cfg, rows: pd.DataFrame, dt: float, projection: str) -> pd.Da
     sharding, size = batch_sharding(len(rows))
     pad = np.concatenate([np.arange(len(rows)), np.full(size - len(rows), len(rows) - 1)])
     params = {n: np.asarray(rows[n].to_numpy()[pad], np.float64) for n in spec.param_names}
-    rollout = batched_rollout(spec, fast=False, mesh=sharding.mesh)
+    rollout = batched_rollout(dataclasses.replace(spec, step="reference"), mesh=sharding.mesh)
     cols = jax.device_get(rollout(jax.device_put(params, sharding)))
     decoded = mt.decode({k: np.asarray(v)[: len(rows)] for k, v in cols.items()}, spec.plant)
     out = rows.reset_index(drop=True).copy()

@@ -260,8 +260,9 @@ def _run_iblf(fast: bool, dtype: str, batch: int, steps: int, min_time: float, s
         settle_steps=steps // 2,
         projection="frozen",
         dtype=dtype,
+        step="factored" if fast else "reference",
     )
-    rollout = batched_rollout(spec, fast=fast)
+    rollout = batched_rollout(spec)
     first, steady, calls, out = _time_steady(
         lambda: jax.block_until_ready(rollout(params)), min_time
     )
@@ -399,7 +400,7 @@ def build_table(results: list[dict], cpu: dict, peer_batch: int) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     names = {
         "iblf-fast": "iblf_jax (fast)",
-        "iblf-ref": "iblf_jax (reference, fast=False)",
+        "iblf-ref": "iblf_jax (reference step)",
         "numpy": "NumPy RK4, vectorised",
         "scipy": "scipy solve_ivp DOP853, loop",
         "diffrax": "diffrax RK4, vmap",

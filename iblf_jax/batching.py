@@ -3,7 +3,7 @@ the search, the probability estimators and the benchmarks.
 
 - `batch_sharding(size)`: a batch is split over the local devices (a 1-D mesh, axis
   `"batch"`), each device's share a multiple of `LANES` samples.
-- `batched_rollout(spec, fast)`: the jitted rollout of a dict of `(batch,)` parameter
+- `batched_rollout(spec)`: the jitted rollout of a dict of `(batch,)` parameter
   arrays (`integrate.simulate_batch`, per device under `jax.shard_map` for the located
   projection).
 - `run_padded(spec, params, size)`: numpy parameters of `m <= size` samples in, padded
@@ -47,11 +47,11 @@ def batch_sharding(size: int, devices=None):
 
 
 @functools.lru_cache(maxsize=16)
-def batched_rollout(spec: Spec, fast: bool = True, mesh=None) -> Callable:
+def batched_rollout(spec: Spec, mesh=None) -> Callable:
     """The jitted `vmap` of `simulate` over a batch: a dict of `(batch,)` arrays in.
 
-    `fast` selects the factored-weights RK4 step (`iblf_jax.rk4_factored`); `False` runs
-    the plain reference step, which the accuracy test compares it with. For
+    `spec.step` picks the RK4 step (`"factored"`, what `Config.spec` gives, or the plain
+    `"reference"`, which the accuracy tests compare it with). For
     `projection = "located"` (`integrate.simulate_batch`) and a `mesh` (the batch's, from
     `batch_sharding`), each device runs its own share (`jax.shard_map`), so that which
     samples take the split step is decided per device, without communication.
@@ -60,7 +60,7 @@ def batched_rollout(spec: Spec, fast: bool = True, mesh=None) -> Callable:
     def run(params):
         global TRACE_COUNT
         TRACE_COUNT += 1
-        batch = lambda q: simulate_batch(q, spec, fast)  # noqa: E731
+        batch = lambda q: simulate_batch(q, spec)  # noqa: E731
         if spec.projection == "located" and mesh is not None:
             axis = jax.sharding.PartitionSpec("batch")
             batch = jax.shard_map(batch, mesh=mesh, in_specs=axis, out_specs=axis, check_vma=False)

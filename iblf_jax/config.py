@@ -117,7 +117,7 @@ class Config:
         return Spec.from_times(
             self.plant_model, s.t_final, s.dt, s.settle_time,
             projection=s.projection, dtype=s.dtype, controller=s.controller,
-            integrator=s.integrator,
+            integrator=s.integrator, step="factored",
         )  # fmt: skip
 
     @property

@@ -148,33 +148,38 @@ def finish(carry: Carry, p: Params, spec: Spec):
     return cols
 
 
-def run_steps(carry: Carry, p: Params, spec: Spec, start, length: int, fast: bool = False):
+def step_function(spec: Spec):
+    """The RK4 step of `spec.step`: `rk4_step` or `rk4_factored.rk4_step_factored`."""
+    return rk4_step_factored if spec.step == "factored" else rk4_step
+
+
+def run_steps(carry: Carry, p: Params, spec: Spec, start, length: int):
     """`advance` over steps `start .. start + length - 1` (`start` may be traced): a
     segment of `simulate`'s scan, the same arithmetic step by step."""
-    step_fn = rk4_step_factored if fast else rk4_step
+    step_fn = step_function(spec)
     steps = start + jnp.arange(length)
     body = lambda c, k: (advance(c, k, p, spec, step_fn), None)  # noqa: E731
     carry, _ = jax.lax.scan(body, carry, steps)
     return carry
 
 
-def simulate(p: Params, spec: Spec, fast: bool = False) -> dict[str, jnp.ndarray]:
+def simulate(p: Params, spec: Spec) -> dict[str, jnp.ndarray]:
     """One closed-loop run, reduced to the metrics of docs/design.md §4 (a dict of scalars).
 
     Pure and traceable: `jax.vmap(lambda q: simulate(q, spec))` is the batched rollout.
-    `fast=False` steps with the plain `rk4_step`; `fast=True` with
+    `spec.step = "reference"` steps with the plain `rk4_step`; `"factored"` with
     `rk4_factored.rk4_step_factored`, the same step with the weights in factored form (what a
     sweep runs).
     """
     carry = initial_carry(p, spec)
-    step_fn = rk4_step_factored if fast else rk4_step
+    step_fn = step_function(spec)
     steps = jnp.arange(spec.n_steps)
     body = lambda c, k: (advance(c, k, p, spec, step_fn), None)  # noqa: E731
     carry, _ = jax.lax.scan(body, carry, steps)
     return finish(carry, p, spec)
 
 
-def simulate_batch(ps: Params, spec: Spec, fast: bool = False) -> dict[str, jnp.ndarray]:
+def simulate_batch(ps: Params, spec: Spec) -> dict[str, jnp.ndarray]:
     """`simulate` over a batch (every leaf of `ps` with a leading batch axis).
 
     `jax.vmap(simulate)`; for `projection = "located"` the scan runs over the batch, so
@@ -183,8 +188,8 @@ def simulate_batch(ps: Params, spec: Spec, fast: bool = False) -> dict[str, jnp.
     either way, up to rounding.
     """
     if spec.projection != "located":
-        return jax.vmap(lambda p: simulate(p, spec, fast))(ps)
-    substep = factored_substep if fast else reference_substep
+        return jax.vmap(lambda p: simulate(p, spec))(ps)
+    substep = factored_substep if spec.step == "factored" else reference_substep
     dtype = spec.jnp_dtype
 
     def body(carry, k):
@@ -219,10 +224,12 @@ def simulate_recorded(p: Params, spec: Spec, every: int):
         raise IblfError(f"record every must be >= 1 step, got {every}")
     dtype = spec.jnp_dtype
     blocks, rest = divmod(spec.n_steps, every)
+    step_fn = step_function(spec)
 
     def run(carry, start, length):
         steps = start + jnp.arange(length)
-        carry, _ = jax.lax.scan(lambda c, k: (advance(c, k, p, spec), None), carry, steps)
+        carry, _ = jax.lax.scan(lambda c, k: (advance(c, k, p, spec, step_fn), None), carry,
+                                steps)  # fmt: skip
         return carry
 
     def block(carry, b):

@@ -29,6 +29,12 @@ DTYPES = ("float32", "float64")
 # "rk4": classic RK4 on every state; "etd4": the command filters' linear part integrated
 # exactly, the rest classic RK4 (docs/design.md §3.6, iblf_jax/rk4.py).
 INTEGRATORS = ("rk4", "etd4")
+# How an RK4 step is computed, the same arithmetic either way up to rounding: "reference"
+# (iblf_jax/rk4.py, explicit weight vectors: `iblf simulate`, the gradients) or "factored"
+# (iblf_jax/rk4_factored.py, the weights in factored form: every batched command). Not a
+# config key: `Config.spec` gives "factored", and a command that wants the reference step
+# replaces it.
+STEPS = ("reference", "factored")
 
 # Fallbacks for a user-defined plant that does not give its own (the paper's cases do).
 _GENERIC = {
@@ -105,6 +111,7 @@ class Spec:
     dtype: str = "float64"
     controller: str = "iblf"  # a variant of iblf_jax.controllers: a different compile
     integrator: str = "rk4"  # one of INTEGRATORS: a different compile
+    step: str = "reference"  # one of STEPS: a different compile
 
     def __post_init__(self) -> None:
         if is_reference(self.controller):
@@ -115,6 +122,8 @@ class Spec:
             raise IblfError(f"projection = {self.projection!r}; allowed: {PROJECTIONS}")
         if self.integrator not in INTEGRATORS:
             raise IblfError(f"integrator = {self.integrator!r}; allowed: {INTEGRATORS}")
+        if self.step not in STEPS:
+            raise IblfError(f"step = {self.step!r}; allowed: {STEPS}")
         if self.dtype not in DTYPES:
             raise IblfError(f"dtype = {self.dtype!r}; allowed: {DTYPES}")
         if not self.dt > 0 or self.n_steps < 1:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import jax
@@ -53,7 +53,7 @@ def _jsonable(row: dict) -> dict:
 
 def run_single(cfg: Config):
     """Run one config's recorded simulation; returns `(metrics row, trajectory table)`."""
-    spec = cfg.spec()
+    spec = replace(cfg.spec(), step="reference")  # a single run: the plain RK4 step
     p = as_params(cfg.params, spec)
     cols, rec = compiled_simulate(spec, cfg.record_every)(p)
     row = mt.decode(jax.device_get(cols), spec.plant)

@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import math
@@ -154,7 +155,8 @@ def recorded(plant, controller, **overrides):
 
 @functools.lru_cache
 def fast_fn(spec):
-    return jax.jit(lambda q: ib.simulate(q, spec, fast=True))
+    factored = dataclasses.replace(spec, step="factored")
+    return jax.jit(lambda q: ib.simulate(q, factored))
 
 
 def fast_metrics(plant, controller, **overrides):

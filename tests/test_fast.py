@@ -7,6 +7,8 @@ the stages (`iblf_jax.rk4_factored`), so they agree to rounding. The batch mixes
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -32,8 +34,8 @@ def _batch(plant, dtype, n=24, seed=0):
 def _both(plant, dtype, t_final=3.0, projection="frozen"):
     spec = ib.Spec.from_times(plant, t_final, 1e-3, 1.0, dtype=dtype, projection=projection)
     params = _batch(plant, dtype)
-    fast = jax.device_get(batched_rollout(spec, fast=True)(params))
-    ref = jax.device_get(batched_rollout(spec, fast=False)(params))
+    fast = jax.device_get(batched_rollout(dataclasses.replace(spec, step="factored"))(params))
+    ref = jax.device_get(batched_rollout(dataclasses.replace(spec, step="reference"))(params))
     return mt.decode(fast, plant), mt.decode(ref, plant)
 
 

@@ -9,6 +9,7 @@ float64, the factored fast path against the reference step, and the config setti
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -141,7 +142,8 @@ def etd4_run(plant, dtype="float64", record=True, fast=False, t_final=LOOP_T, dt
     if record:
         metrics, rec = ib.compiled_simulate(spec, record_every=round(0.01 / dt))(p)
         return values, jax.tree.map(np.asarray, metrics), jax.tree.map(np.asarray, rec)
-    f = jax.jit(lambda q: ib.simulate(q, spec, fast=fast))
+    spec = dataclasses.replace(spec, step="factored" if fast else "reference")
+    f = jax.jit(lambda q: ib.simulate(q, spec))
     return values, jax.tree.map(np.asarray, f(p)), None
 
 
@@ -253,7 +255,7 @@ def test_segmented_rollout_equals_unsegmented_row_for_row(monkeypatch):
     from iblf_jax.batching import batch_sharding, batched_rollout
     from iblf_jax.sweep import segments
 
-    spec = ib.Spec.from_times(ib.CASE1, 0.4, 1e-3, 0.2, dtype="float32")
+    spec = ib.Spec.from_times(ib.CASE1, 0.4, 1e-3, 0.2, dtype="float32", step="factored")
     base = ib.default_params(ib.CASE1)
     rng = np.random.default_rng(0)
     n = 64
@@ -280,8 +282,8 @@ def test_segmented_rollout_equals_unsegmented_row_for_row(monkeypatch):
     sizes = []  # the batch size of every segment run
     real_segment = segments._segment
 
-    def spy(s, length, fast):
-        run = real_segment(s, length, fast)
+    def spy(s, length):
+        run = real_segment(s, length)
         return lambda carry, p, start: sizes.append(len(carry.status.code)) or run(carry, p, start)
 
     monkeypatch.setattr(segments, "_segment", spy)

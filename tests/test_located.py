@@ -6,6 +6,8 @@ Its accuracy against the continuous switching loop is in `test_projection.py`.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -40,7 +42,8 @@ def _spec(projection="located", dtype="float64"):
 
 
 def _rows(spec, values, fast=True):
-    cols = jax.device_get(batched_rollout(spec, fast=fast)(values))
+    spec = dataclasses.replace(spec, step="factored" if fast else "reference")
+    cols = jax.device_get(batched_rollout(spec)(values))
     return mt.decode({k: np.asarray(v) for k, v in cols.items()}, spec.plant)
 
 
@@ -94,7 +97,8 @@ def test_batched_rows_equal_single_runs():
     spec = _spec()
     values = _batch()
     batched = _rows(spec, values)
-    run = jax.jit(lambda p: ib.simulate(p, spec, fast=True))
+    factored = dataclasses.replace(spec, step="factored")
+    run = jax.jit(lambda p: ib.simulate(p, factored))
     caught = np.flatnonzero(batched["theta1_ratio_max"] >= 1 - 1e-9)
     failed = np.flatnonzero(batched["status"] != OK_LABEL)
     assert len(caught) >= 4 and len(failed) >= 1

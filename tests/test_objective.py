@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -31,7 +32,8 @@ def spec_of(controller: str) -> ib.Spec:
 
 @functools.lru_cache
 def batch_fn(spec):
-    return jax.jit(jax.vmap(lambda q: ib.simulate(q, spec, fast=True)))
+    factored = dataclasses.replace(spec, step="factored")
+    return jax.jit(jax.vmap(lambda q: ib.simulate(q, factored)))
 
 
 def batch(controller: str, seed: int = 0, **fixed) -> dict:

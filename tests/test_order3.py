@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 from pathlib import Path
 
@@ -71,7 +72,8 @@ def test_order3_initial_error_breaks_it_and_batches(x1_0):
         jax.device_get(ib.compiled_simulate(spec)(ib.as_params(values, spec))), ORDER3
     )
     batch = {k: np.asarray([v, ib.default_params(ORDER3)[k]]) for k, v in values.items()}
-    rows = mt.decode(jax.device_get(batched_rollout(spec)(batch)), ORDER3)
+    factored = dataclasses.replace(spec, step="factored")
+    rows = mt.decode(jax.device_get(batched_rollout(factored)(batch)), ORDER3)
     assert single["status"] != "ok"
     assert rows["status"][0] == single["status"] and rows["status"][1] == "ok"
     assert rows["fail_var"][0] == single["fail_var"]

@@ -23,6 +23,7 @@ released at ~1.05 s (the rate turns inward) and is caught again at ~1.5 s.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import math
@@ -260,13 +261,14 @@ def jax_recorded(projection: str):
 
 
 def jax_batched(projection: str, fast: bool):
-    """The sweep's batched rollout (`fast=True`: `rk4_factored.rk4_step_factored`), the run's
+    """The sweep's batched rollout (`fast`: the step `rk4_factored.rk4_step_factored`), the run's
     parameters in every sample of the batch; the metrics of sample 0."""
     spec = ib.Spec.from_times(
         ib.CASE1, BATCHED["t_final"], DT, BATCHED["settle"], projection=projection
     )
     params = {k: np.full(BATCHED["size"], v, np.float64) for k, v in _values().items()}
-    cols = jax.device_get(batched_rollout(spec, fast=fast)(params))
+    spec = dataclasses.replace(spec, step="factored" if fast else "reference")
+    cols = jax.device_get(batched_rollout(spec)(params))
     return {k: np.asarray(v)[0] for k, v in cols.items()}
 
 

@@ -32,13 +32,11 @@ from iblf_jax.search import objective as ob
 from iblf_jax.search.box import Box
 
 
-def rollout(p, spec: Spec, smooth: float = 0.0, fast: bool = False, checkpoint: bool = True):
+def rollout(p, spec: Spec, smooth: float = 0.0, checkpoint: bool = True):
     """`integrate.simulate` with `jax.checkpoint` on every step and, if `smooth > 0`, the
     soft minimum of the relative margins over time in `cols["soft_margin"]`."""
     carry = integrate.initial_carry(p, spec)
-    step_fn = integrate.rk4_step
-    if fast:
-        from iblf_jax.rk4_factored import rk4_step_factored as step_fn
+    step_fn = integrate.step_function(spec)
     dtype = spec.jnp_dtype
     beta = jnp.asarray(smooth if smooth > 0 else 1.0, dtype)
     lse0 = jnp.asarray(-jnp.inf, dtype)
@@ -105,7 +103,7 @@ class Evaluator:
     def value_and_grad(self, unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Hard objective and its gradient in unit coordinates (float64), per point."""
         unit = np.atleast_2d(np.asarray(unit, dtype=np.float64))
-        spec64 = replace(self.spec, dtype="float64")
+        spec64 = replace(self.spec, dtype="float64", step="reference")
         fn = _gradient(spec64, self.obj, self.box, tuple(self.base.items()), self.smooth)
         value, grad = jax.device_get(fn(jnp.asarray(unit)))
         self.simulations += unit.shape[0]

@@ -145,7 +145,8 @@ def reference_spec(cfg: Config) -> Spec:
     s = cfg.simulation
     return Spec.from_times(cfg.plant_model, s.t_final, s.dt / 2, s.settle_time,
                            projection=s.projection, dtype="float64",
-                           controller=s.controller, integrator=s.integrator)  # fmt: skip
+                           controller=s.controller, integrator=s.integrator,
+                           step="factored")  # fmt: skip
 
 
 def _scale(metric: str, rows: pd.DataFrame, ref: pd.DataFrame, n: int) -> np.ndarray:

@@ -50,9 +50,9 @@ def _initial(spec: Spec):
 
 
 @functools.lru_cache(maxsize=64)
-def _segment(spec: Spec, length: int, fast: bool):
+def _segment(spec: Spec, length: int):
     def run(carry, p, start):
-        return integrate.run_steps(carry, p, spec, start, length, fast)
+        return integrate.run_steps(carry, p, spec, start, length)
 
     return jax.jit(jax.vmap(run, in_axes=(0, 0, None)))
 
@@ -70,7 +70,6 @@ def segmented_rollout(
     spec: Spec,
     params: dict[str, np.ndarray],
     shard: Callable[[int], tuple[object, int]],
-    fast: bool = True,
     segments: int = SEGMENTS,
 ) -> dict[str, np.ndarray]:
     """The metric columns of `jax.vmap(simulate)` over `params` (host arrays, one row
@@ -98,7 +97,7 @@ def segmented_rollout(
         if size < len(lanes):  # compact: survivors first, padded with the first survivor
             slots = np.concatenate([alive, np.full(size - len(alive), alive[0])])
             lanes, carry = lanes[slots], _take(carry, slots)
-        run = _segment(spec, length, fast)
+        run = _segment(spec, length)
         carry = jax.device_get(run(put(carry, size), put(_take(params, lanes), size),
                                    np.int64(start)))  # fmt: skip
         final = _store(final, lanes, carry)
