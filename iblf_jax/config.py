@@ -10,26 +10,16 @@ import math
 import re
 import tomllib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from iblf_jax.controllers import get_controller
-from iblf_jax.designs.sampling import METHODS, check_design
-from iblf_jax.designs.vary import Choice, Range, VarySpec, parse_vary
+from iblf_jax.designs.sampling import check_design
+from iblf_jax.designs.vary import Choice, Range, VarySpec
 from iblf_jax.errors import IblfError
-from iblf_jax.params import (
-    CONTROLLERS,
-    DTYPES,
-    INTEGRATORS,
-    PROJECTIONS,
-    Spec,
-    default_params,
-    param_names,
-)
+from iblf_jax.params import CONTROLLERS, Spec, default_params, param_names
 from iblf_jax.plants import Plant, get_plant
-from iblf_jax.references import is_reference
-from iblf_jax.schema.execution import parse_scheduler
+from iblf_jax.schema.execution import Execution, parse_execution
 from iblf_jax.schema.probability import (
     Probability,
     normal_items,
@@ -37,61 +27,20 @@ from iblf_jax.schema.probability import (
     probability_items,
 )
 from iblf_jax.schema.search import Search, check_box, parse_search, search_items
-from iblf_jax.schema.values import choice, finite, integer, is_number
+from iblf_jax.schema.sensitivity import SENSITIVITY_OUTPUTS, Sensitivity, parse_sensitivity
+from iblf_jax.schema.simulation import Simulation, controller_name, parse_simulation
+from iblf_jax.schema.sweep import STATIC_KEYS, Sweep, parse_sweep
+from iblf_jax.schema.values import check_keys, finite, integer
+
+__all__ = [
+    "SENSITIVITY_OUTPUTS", "STATIC_KEYS", "Config", "Execution", "Sensitivity", "Simulation",
+    "Sweep", "apply_overrides", "load_config", "parse_config", "parse_override", "to_toml",
+    "with_samples",
+]  # fmt: skip
 
 _NAME = re.compile(r"[A-Za-z0-9_\-][A-Za-z0-9_.\-]*")
 TOP_KEYS = ("name", "plant", "params", "simulation", "sweep", "sensitivity", "execution", "search",
             "probability")  # fmt: skip
-STATIC_KEYS = (
-    "plant", "dt", "t_final", "settle_time", "dtype", "projection", "record_dt",
-    "samples", "chunk_size", "method", "seed", "audit", "audit_tol", "controller", "integrator",
-)  # fmt: skip
-# Outputs of `iblf sensitivity` (each with its rule for failed samples in iblf_jax.sensitivity).
-SENSITIVITY_OUTPUTS = ("margin_rel_min", "z1_tail_max", "u_abs_max", "failed")
-
-
-@dataclass(frozen=True)
-class Simulation:
-    """The `[simulation]` table: static settings of the rollout (docs/design.md §5.2)."""
-
-    t_final: float = 40.0
-    dt: float = 1e-3
-    settle_time: float = 15.0
-    dtype: str = "float64"
-    projection: str = "frozen"
-    record_dt: float | None = None  # simulate only; None: max(0.01 s, dt)
-    audit: int = 32  # sweeps: samples re-run at dt / 2 in float64 (0: no audit)
-    audit_tol: float = 1e-3  # relative difference of margins and tail errors that flags
-    controller: str = "iblf"  # "iblf", "blf" or "quadratic" (docs/baselines.md)
-    integrator: str = "rk4"  # "rk4" or "etd4" (exact filter decay, docs/design.md §3.6)
-
-
-@dataclass(frozen=True)
-class Sweep:
-    """The `[sweep]` table and its `[sweep.vary]` box (docs/design.md §5.2, §5.5)."""
-
-    samples: int | None = None  # None: the grid size (method "grid" only)
-    method: str = "sobol"
-    seed: int = 0
-    chunk_size: int = 1024
-    vary: Mapping[str, VarySpec] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class Sensitivity:
-    base: int = 256  # N, a power of two: the Saltelli design runs N (D + 2) samples
-    outputs: tuple[str, ...] = SENSITIVITY_OUTPUTS
-    resamples: int = 1000  # bootstrap resamples for the confidence intervals
-    seed: int = 0
-
-
-@dataclass(frozen=True)
-class Execution:
-    """Where a sweep's chunks run: not part of the results, so never in `to_toml`."""
-
-    scheduler: str | None = None  # None: in this process; "local:N" or a Dask address
-    retries: int = 2  # re-tries of a chunk whose task raises (Dask only)
-    confirm_above_s: float = 3600.0  # the CLI asks before a longer run (iblf_jax/estimate.py)
 
 
 @dataclass(frozen=True)
@@ -101,10 +50,10 @@ class Config:
     name: str
     plant: str
     params: Mapping[str, float]
-    simulation: Simulation = Simulation()
+    simulation: Simulation = Simulation()  # noqa: RUF009 (frozen: one shared default is safe)
     sweep: Sweep | None = None
     sensitivity: Sensitivity | None = None
-    execution: Execution = Execution()
+    execution: Execution = Execution()  # noqa: RUF009 (frozen, likewise)
     search: Search | None = None  # `iblf search` (iblf_jax/schema/search.py)
     probability: Probability | None = None  # `iblf probability` (iblf_jax/probability/)
 
@@ -198,133 +147,11 @@ def _check_values(params: Mapping[str, float], vary: Mapping[str, VarySpec], pla
 # ---------------------------------------------------------------- parsing
 
 
-def _known(table: Mapping, allowed: Sequence[str], where: str) -> None:
-    unknown = [k for k in table if k not in allowed]
-    if unknown:
-        raise IblfError(
-            f"unknown key {where}{unknown[0]!r}" + (f" (and {unknown[1:]})" if unknown[1:] else "")
-            + f"; allowed: {', '.join(allowed)}"
-        )  # fmt: skip
-
-
 def _table(raw: Mapping, key: str) -> Mapping:
     value = raw.get(key, {})
     if not isinstance(value, Mapping):
         raise IblfError(f"[{key}] must be a table, got {value!r}")
     return value
-
-
-def _controller(value: Any) -> str:
-    """A registered variant, or a user's `"package.module:NAME"` (imported and checked now)."""
-    if isinstance(value, str) and is_reference(value):
-        get_controller(value)
-        return value
-    return choice("simulation.controller", value, CONTROLLERS)
-
-
-def _parse_simulation(table: Mapping) -> Simulation:
-    _known(table, tuple(Simulation.__dataclass_fields__), "simulation.")
-    d = Simulation()
-    sim = Simulation(
-        t_final=finite("simulation.t_final", table.get("t_final", d.t_final), positive=True),
-        dt=finite("simulation.dt", table.get("dt", d.dt), positive=True),
-        settle_time=finite(
-            "simulation.settle_time", table.get("settle_time", d.settle_time), nonneg=True
-        ),
-        dtype=choice("simulation.dtype", table.get("dtype", d.dtype), DTYPES),
-        projection=choice(
-            "simulation.projection", table.get("projection", d.projection), PROJECTIONS
-        ),
-        record_dt=None
-        if table.get("record_dt") is None
-        else finite("simulation.record_dt", table["record_dt"], positive=True),
-        audit=integer("simulation.audit", table.get("audit", d.audit), minimum=0),
-        audit_tol=finite(
-            "simulation.audit_tol", table.get("audit_tol", d.audit_tol), positive=True
-        ),
-        controller=_controller(table.get("controller", d.controller)),
-        integrator=choice(
-            "simulation.integrator", table.get("integrator", d.integrator), INTEGRATORS
-        ),
-    )
-    if sim.settle_time > sim.t_final:
-        raise IblfError(
-            f"simulation.settle_time = {sim.settle_time!r}: must be <= t_final = {sim.t_final!r}"
-        )
-    if sim.dt > sim.t_final:
-        raise IblfError(f"simulation.dt = {sim.dt!r}: must be <= t_final = {sim.t_final!r}")
-    if sim.record_dt is None:
-        sim = replace(sim, record_dt=min(max(0.01, sim.dt), sim.t_final))
-    if sim.record_dt < sim.dt:
-        raise IblfError(f"simulation.record_dt = {sim.record_dt!r}: must be >= dt = {sim.dt!r}")
-    if sim.record_dt > sim.t_final:
-        raise IblfError(
-            f"simulation.record_dt = {sim.record_dt!r}: must be <= t_final = {sim.t_final!r}"
-        )
-    n_steps = round(sim.t_final / sim.dt)
-    if not math.isclose(n_steps * sim.dt, sim.t_final, rel_tol=1e-9):
-        raise IblfError(
-            f"simulation.t_final = {sim.t_final!r}: must be a whole number of steps dt = {sim.dt!r}"
-        )
-    return sim
-
-
-def _parse_sweep(table: Mapping, allowed: Sequence[str]) -> Sweep:
-    _known(table, tuple(Sweep.__dataclass_fields__), "sweep.")
-    d = Sweep()
-    samples = table.get("samples")
-    if samples is not None:
-        samples = integer("sweep.samples", samples, minimum=1)
-    vary_raw = table.get("vary", {})
-    if not isinstance(vary_raw, Mapping):
-        raise IblfError(f"[sweep.vary] must be a table, got {vary_raw!r}")
-    sweep = Sweep(
-        samples=samples,
-        method=choice("sweep.method", table.get("method", d.method), METHODS),
-        seed=integer("sweep.seed", table.get("seed", d.seed), minimum=0),
-        chunk_size=integer("sweep.chunk_size", table.get("chunk_size", d.chunk_size), minimum=1),
-        vary=parse_vary(vary_raw, allowed=allowed, static=STATIC_KEYS),
-    )
-    if sweep.method != "grid" and sweep.samples is None:
-        raise IblfError(f"sweep.samples is required for method = {sweep.method!r}")
-    check_design(dict(sweep.vary), sweep.method, sweep.samples)
-    return sweep
-
-
-def _parse_sensitivity(table: Mapping) -> Sensitivity:
-    _known(table, tuple(Sensitivity.__dataclass_fields__), "sensitivity.")
-    d = Sensitivity()
-    base = integer("sensitivity.base", table.get("base", d.base), minimum=2)
-    if base & (base - 1):
-        raise IblfError(f"sensitivity.base = {base!r}: must be a power of two (e.g. 256)")
-    outputs = table.get("outputs", list(d.outputs))
-    if not isinstance(outputs, list | tuple) or not outputs:
-        raise IblfError(
-            f"sensitivity.outputs = {outputs!r}: must be a non-empty list of "
-            + ", ".join(SENSITIVITY_OUTPUTS)
-        )
-    for out in outputs:
-        choice("sensitivity.outputs", out, SENSITIVITY_OUTPUTS)
-    if len(set(outputs)) < len(outputs):
-        raise IblfError(f"sensitivity.outputs = {outputs!r}: names must not repeat")
-    return Sensitivity(
-        base=base,
-        outputs=tuple(outputs),
-        resamples=integer("sensitivity.resamples", table.get("resamples", d.resamples), minimum=10),
-        seed=integer("sensitivity.seed", table.get("seed", d.seed), minimum=0),
-    )
-
-
-def _parse_execution(table: Mapping) -> Execution:
-    _known(table, tuple(Execution.__dataclass_fields__), "execution.")
-    scheduler = table.get("scheduler")
-    if scheduler is not None:
-        parse_scheduler(scheduler, "execution.scheduler")
-    retries = integer("execution.retries", table.get("retries", 2), minimum=0)
-    limit = table.get("confirm_above_s", Execution.confirm_above_s)
-    if not (is_number(limit) and limit == math.inf):  # inf: never ask
-        limit = finite("execution.confirm_above_s", limit, nonneg=True)
-    return Execution(scheduler=scheduler, retries=retries, confirm_above_s=float(limit))
 
 
 def parse_override(item: str) -> tuple[str, Any]:
@@ -389,7 +216,7 @@ def _check_vary_names(raw: Mapping, plant: Plant, controller: str, allowed) -> N
 def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
     """Validate a raw TOML dict (plus overrides) into a `Config`."""
     raw = apply_overrides(raw, overrides)
-    _known(raw, TOP_KEYS, "")
+    check_keys(raw, TOP_KEYS, "")
     name = raw.get("name")
     if not isinstance(name, str) or not _NAME.fullmatch(name):
         raise IblfError(
@@ -402,7 +229,7 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
         raise IblfError(f"plant = {raw['plant']!r}: must be a plant name (a string)")
     plant = get_plant(raw["plant"])
     sim_table = _table(raw, "simulation")
-    controller = _controller(sim_table.get("controller", "iblf"))  # first: it decides the
+    controller = controller_name(sim_table.get("controller", "iblf"))  # first: it decides the
     # parameter names
     allowed = param_names(plant, controller)
     given = _table(raw, "params")
@@ -419,12 +246,12 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
                 "; allowed: " + ", ".join(allowed)
             )
         params[key] = finite(f"params.{key}", value)
-    simulation = _parse_simulation(_table(raw, "simulation"))
+    simulation = parse_simulation(_table(raw, "simulation"))
     _check_vary_names(raw, plant, controller, allowed)
-    sweep = _parse_sweep(_table(raw, "sweep"), allowed) if "sweep" in raw else None
+    sweep = parse_sweep(_table(raw, "sweep"), allowed) if "sweep" in raw else None
     _check_values(params, sweep.vary if sweep else {}, plant)
-    sens = _parse_sensitivity(_table(raw, "sensitivity")) if "sensitivity" in raw else None
-    execution = _parse_execution(_table(raw, "execution"))
+    sens = parse_sensitivity(_table(raw, "sensitivity")) if "sensitivity" in raw else None
+    execution = parse_execution(_table(raw, "execution"))
     search = None
     if "search" in raw:
         from iblf_jax.metrics import metric_names

@@ -14,10 +14,11 @@ import pandas as pd
 import pytest
 
 from iblf_jax import cli
-from iblf_jax.config import SENSITIVITY_OUTPUTS, parse_config, to_toml
+from iblf_jax.config import parse_config, to_toml
 from iblf_jax.designs.saltelli import check_saltelli, saltelli_unit
 from iblf_jax.designs.sampling import draw_chunk
 from iblf_jax.designs.vary import Choice, Range
+from iblf_jax.schema.sensitivity import SENSITIVITY_OUTPUTS
 from iblf_jax.sensitivity import analyse, sensitivity, sensitivity_config
 from iblf_jax.sensitivity.analysis import OUTPUTS, output_table, sobol_indices
 
@@ -198,7 +199,7 @@ def test_sensitivity_table_round_trips():
         ({"outputs": ["failed", "failed"]}, "sensitivity.outputs"),
         ({"resamples": 5}, "sensitivity.resamples"),
         ({"seed": -1}, "sensitivity.seed"),
-        ({"bases": 64}, "sensitivity.'bases'"),
+        ({"bases": 64}, "sensitivity.bases"),
     ],
 )
 def test_sensitivity_table_errors(sens, key):

@@ -1,6 +1,8 @@
-"""The config schema's parts that are not the config itself: one set of value rules
-(`values`) and the `[search]` (`search`) and `[probability]` (`probability`) tables.
+"""The config schema: one module per table (`simulation`, `sweep`, `sensitivity`,
+`execution`, `search`, `probability`), each a frozen dataclass and its parser, and one set
+of value rules (`values`) they all use.
 
-Pure Python, no JAX; `iblf_jax.config` assembles them with the `[sweep.vary]` box of
-`iblf_jax.designs` into a `Config`.
+Only `simulation` imports JAX (through `params` and `controllers`, which own the allowed
+names); `iblf_jax.config` assembles them with `[params]` and the plant into a
+`Config` and checks the rules that span tables.
 """

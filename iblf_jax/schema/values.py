@@ -15,7 +15,8 @@ import numpy as np
 
 from iblf_jax.errors import IblfError
 
-__all__ = ["boolean", "choice", "finite", "integer", "is_integer", "is_number"]
+__all__ = ["boolean", "check_keys", "check_table", "choice", "finite", "integer", "is_integer",
+           "is_number"]  # fmt: skip
 
 
 def is_number(value: Any) -> bool:
@@ -61,9 +62,18 @@ def choice(key: str, value: Any, allowed: Sequence[str]) -> Any:
 
 
 def check_table(table: Any, name: str, fields: Sequence[str]) -> None:
-    """`[name]` is a table whose keys are all in `fields` (the first unknown one named)."""
+    """`[name]` is a table whose keys are all in `fields` (`check_keys`)."""
     if not isinstance(table, Mapping):
         raise IblfError(f"[{name}] must be a table, got {table!r}")
-    unknown = [k for k in table if k not in fields]
+    check_keys(table, fields, f"{name}.")
+
+
+def check_keys(table: Mapping, allowed: Sequence[str], where: str) -> None:
+    """Every key of `table` is in `allowed`; `where` prefixes the key in the message
+    (`"simulation."`): the first unknown key named, the others listed after it."""
+    unknown = [k for k in table if k not in allowed]
     if unknown:
-        raise IblfError(f"unknown key {name}.{unknown[0]}; allowed: {', '.join(fields)}")
+        raise IblfError(
+            f"unknown key {where}{unknown[0]}" + (f" (and {unknown[1:]})" if unknown[1:] else "")
+            + f"; allowed: {', '.join(allowed)}"
+        )  # fmt: skip

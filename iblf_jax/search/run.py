@@ -37,10 +37,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from iblf_jax.config import Config, Execution, to_toml
+from iblf_jax.config import Config, to_toml
 from iblf_jax.errors import IblfError
 from iblf_jax.estimate import mem_available as _mem_available  # tests patch it here
 from iblf_jax.files import hook_pause, write_atomic, write_text_atomic
+from iblf_jax.schema.execution import Execution
 from iblf_jax.search import objective as ob
 from iblf_jax.search import trials as tf
 from iblf_jax.search.box import Box

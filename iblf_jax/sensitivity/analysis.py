@@ -20,15 +20,10 @@ import pandas as pd
 
 from iblf_jax.designs.saltelli import rows_per_base
 from iblf_jax.errors import IblfError
+from iblf_jax.schema.sensitivity import OUTPUT_FILLS
 from iblf_jax.status import OK_LABEL
 
-# Output name -> what a sample that did not stay `ok` contributes (docs/guide/sensitivity.md).
-OUTPUTS: dict[str, str] = {
-    "margin_rel_min": "0 (the failure used up a margin)",
-    "z1_tail_max": "kc1, the state bound (tracking lost)",
-    "u_abs_max": "uc, the input bound (all of the input used)",
-    "failed": "1 (0 for an ok sample)",
-}
+OUTPUTS = OUTPUT_FILLS  # output name -> its fill for a failed sample (the schema owns it)
 CONF_LEVEL = 0.95
 
 
