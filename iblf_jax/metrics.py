@@ -23,7 +23,7 @@ STATUSES = LABELS
 OK, STATE_VIOLATION, INPUT_VIOLATION, INFEASIBLE, NONFINITE = map(int, StatusCode)
 
 
-def fail_var_names(plant: Plant, controller: str = "iblf") -> tuple[str, ...]:
+def fail_var_names(plant: Plant, controller: str) -> tuple[str, ...]:
     """Names that `fail_var` indexes: the bounded quantities, then the weights, then (for
     a controller with bounds on its errors, `blf`) `z1..z{n+1}`."""
     from iblf_jax.controllers import get_controller
@@ -198,7 +198,7 @@ def update(run: Running, out: Outputs, state: State, p: Params, step, alive, spe
     return Running(*(jnp.where(alive, a, b) for a, b in zip(new, run, strict=True)))
 
 
-def metric_names(plant: Plant, controller: str = "iblf") -> tuple[str, ...]:
+def metric_names(plant: Plant, controller: str) -> tuple[str, ...]:
     """The numeric metric columns of docs/design.md §4 for this plant and controller, in
     table order (a controller with bounds on its errors, `blf`, adds `margin_z1` ..
     `margin_z{n+1}`: `kb_i - |z_i|`, the last in units of u)."""
@@ -266,9 +266,11 @@ def decode(cols: dict, plant: Plant) -> dict:
     Works for one sample (scalars) and for a batch (1-d arrays) alike, and for every
     controller (the error names `z_i` of `blf` follow the IBLF's names).
     """
-    names = [*fail_var_names(plant), *_error_names(plant.order), ""]  # index -1 -> ""
+    # the names every controller shares are the IBLF's; a controller's error names follow
+    names = [*fail_var_names(plant, "iblf"), *_error_names(plant.order), ""]  # -1 -> ""
     names = np.asarray(names, dtype=object)
-    out = {name: np.asarray(cols[name], dtype=np.float64) for name in metric_names(plant)}
+    shared = metric_names(plant, "iblf")
+    out = {name: np.asarray(cols[name], dtype=np.float64) for name in shared}
     out |= {k: np.asarray(v, dtype=np.float64) for k, v in cols.items() if k.startswith("margin_z")}
     out["status"] = np.asarray(STATUSES, dtype=object)[np.asarray(cols["status"], dtype=int)]
     out["t_fail"] = np.asarray(cols["t_fail"], dtype=np.float64)

@@ -86,7 +86,7 @@ def test_audit_off(tmp_path):
 def _rows(n: int = 20) -> pd.DataFrame:
     rng = np.random.default_rng(0)
     cols = {"sample_id": np.arange(n), "kc1": 0.8, "kc2": 2.5, "uc": 10.0}
-    cols.update({m: rng.uniform(0.1, 1.0, n) for m in mt.metric_names(CASE1)})
+    cols.update({m: rng.uniform(0.1, 1.0, n) for m in mt.metric_names(CASE1, "iblf")})
     cols.update(status="ok", fail_var="", t_fail=np.nan)
     return pd.DataFrame(cols)
 

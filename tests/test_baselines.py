@@ -232,7 +232,7 @@ def test_both_paths_match_scipy(plant, controller, overrides):
     for name, w in want.items():
         for path, got in (("reference", ref), ("fast", fast)):
             assert float(got[name]) == pytest.approx(w, rel=rel, abs=1e-10), (path, name)
-    for name in mt.metric_names(plant):  # the two paths agree to rounding
+    for name in mt.metric_names(plant, "iblf"):  # the two paths agree to rounding
         assert float(fast[name]) == pytest.approx(float(ref[name]), rel=1e-10, abs=1e-13), name
 
 
@@ -414,7 +414,6 @@ def test_names_defaults_and_config_rules():
     d = ib.default_params(ib.MANIPULATOR, "blf")
     assert (d["kb1"], d["kb2"], d["kb3"]) == pytest.approx((0.5, 0.5, 2.5))  # rule (B6)
     assert mt.fail_var_names(ib.CASE1, "blf")[-3:] == ("z1", "z2", "z3")
-    assert mt.fail_var_names(ib.CASE1, "iblf") == mt.fail_var_names(ib.CASE1)
     raw = {"name": "t", "plant": "case1", "simulation": {"controller": "blf"}}
     cfg = parse_config(raw, ["kb2=1.5"])
     assert cfg.params["kb2"] == 1.5 and cfg.spec().controller == "blf"

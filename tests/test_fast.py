@@ -55,14 +55,14 @@ def test_fast_equals_reference_float64(projection):
     np.testing.assert_array_equal(fast["fail_var"], ref["fail_var"])
     np.testing.assert_array_equal(fast["t_fail"], ref["t_fail"])
     assert ref["theta1_ratio_max"][ref["status"] == "ok"].max() > 0.999  # projection active
-    for name in mt.metric_names(ib.CASE1):
+    for name in mt.metric_names(ib.CASE1, "iblf"):
         assert _max_rel(fast[name], ref[name]) < 1e-10, name
 
 
 def test_fast_equals_reference_manipulator():
     fast, ref = _both(ib.MANIPULATOR, "float64")
     np.testing.assert_array_equal(fast["status"], ref["status"])
-    for name in mt.metric_names(ib.MANIPULATOR):
+    for name in mt.metric_names(ib.MANIPULATOR, "iblf"):
         assert _max_rel(fast[name], ref[name]) < 1e-10, name
 
 
@@ -77,6 +77,6 @@ def test_fast_equals_reference_float32():
     fast, ref = _both(ib.CASE1, "float32")
     same = fast["status"] == ref["status"]
     assert same.mean() >= 0.9  # a sample right at a barrier may fall either way
-    for name in mt.metric_names(ib.CASE1):
+    for name in mt.metric_names(ib.CASE1, "iblf"):
         a, b = fast[name][same], ref[name][same]
         assert _max_rel(a, b) < 1e-3, name

@@ -207,10 +207,10 @@ def test_float32_and_fast_path():
     _, fast64, _ = etd4_run(ib.CASE1, record=False, fast=True, **stiff)
     assert ref64["status"] == ref32["status"] == fast64["status"] == mt.OK
     assert ref64["theta1_ratio_max"] > 1 - 1e-6, "projection never engaged"
-    margins = [k for k in mt.metric_names(ib.CASE1) if k.startswith("margin_")]
+    margins = [k for k in mt.metric_names(ib.CASE1, "iblf") if k.startswith("margin_")]
     for k in margins:
         assert abs(float(ref32[k]) - float(ref64[k])) < 1e-4 * 10.0, k  # bounds <= uc = 10
-    for k in mt.metric_names(ib.CASE1):
+    for k in mt.metric_names(ib.CASE1, "iblf"):
         a, b = float(fast64[k]), float(ref64[k])
         assert abs(a - b) <= 1e-10 * max(abs(b), 1e-3), (k, a, b)
 

@@ -106,7 +106,7 @@ def test_batched_rows_equal_single_runs():
         one = run({k: v[i] for k, v in values.items()})
         one = mt.decode({k: np.asarray(v)[None] for k, v in one.items()}, spec.plant)
         assert one["status"][0] == batched["status"][i], i
-        for name in mt.metric_names(spec.plant):
+        for name in mt.metric_names(spec.plant, "iblf"):
             want = float(one[name][0])
             assert batched[name][i] == pytest.approx(want, rel=1e-9, abs=1e-12, nan_ok=True), (
                 i,
@@ -120,7 +120,7 @@ def test_a_row_does_not_depend_on_its_neighbours():
     values = _batch()
     rows = _rows(spec, values)
     flipped = _rows(spec, {k: v[::-1].copy() for k, v in values.items()})
-    for name in ("status", *mt.metric_names(spec.plant)):
+    for name in ("status", *mt.metric_names(spec.plant, "iblf")):
         np.testing.assert_array_equal(rows[name], flipped[name][::-1], err_msg=name)
 
 
@@ -133,7 +133,7 @@ def test_located_equals_frozen_where_no_network_reaches_its_ball():
     values["c_theta2"] = np.full(32, 1e3)
     frozen, loc = _rows(_spec("frozen"), values), _rows(_spec("located"), values)
     np.testing.assert_array_equal(loc["status"], frozen["status"])
-    for name in mt.metric_names(ib.CASE1):
+    for name in mt.metric_names(ib.CASE1, "iblf"):
         np.testing.assert_allclose(loc[name], frozen[name], rtol=1e-13, atol=1e-15, err_msg=name)
 
 
@@ -144,7 +144,7 @@ def test_fast_located_equals_reference_located():
     fast, ref = _rows(spec, values, fast=True), _rows(spec, values, fast=False)
     np.testing.assert_array_equal(fast["status"], ref["status"])
     ok = fast["status"] == OK_LABEL
-    for name in mt.metric_names(spec.plant):
+    for name in mt.metric_names(spec.plant, "iblf"):
         np.testing.assert_allclose(fast[name][ok], ref[name][ok], rtol=1e-8, atol=1e-11)
 
 

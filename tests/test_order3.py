@@ -32,7 +32,7 @@ def test_order3_names_and_shapes():
     names = ib.param_names(ORDER3)
     for expected in ("k4", "tau3", "p3", "c_theta3", "kc3", "x3_0", "a3", "b"):
         assert expected in names
-    assert "margin_alpha3d" in mt.metric_names(ORDER3)
+    assert "margin_alpha3d" in mt.metric_names(ORDER3, "iblf")
 
 
 def test_order3_tracks_and_keeps_its_bounds():

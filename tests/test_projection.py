@@ -334,7 +334,7 @@ def test_reference_rollout_follows_numpy(projection):
     np.testing.assert_array_equal(rec.out.sliding[1][:-1], modes[::every, 1])
     norm = np.linalg.norm(rec.state.theta[0], axis=1) / C_THETA1
     _on_off_on(norm[:-1], rec.out.sliding[0][:-1], every)  # on, off and on again
-    assert set(want) == set(mt.metric_names(ib.CASE1))
+    assert set(want) == set(mt.metric_names(ib.CASE1, "iblf"))
     for name, value in want.items():
         assert float(got[name]) == pytest.approx(value, rel=1e-9, abs=1e-12), name
 

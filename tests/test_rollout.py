@@ -385,7 +385,7 @@ def test_online_metrics_equal_recorded(simulate_case):
     np.testing.assert_allclose(rec.t, np.arange(3001) * 1e-3, rtol=0, atol=1e-12)
     expected, tail = metrics_from_record(rec, run.values, run.spec, 1.5)
     assert tail.sum() == 1501
-    assert set(expected) == set(mt.metric_names(ib.CASE1))
+    assert set(expected) == set(mt.metric_names(ib.CASE1, "iblf"))
     for name, want in expected.items():
         got = float(run.metrics[name])
         assert got == pytest.approx(float(want), rel=1e-12, abs=1e-14), name
@@ -403,7 +403,7 @@ def test_online_metrics_equal_recorded(simulate_case):
 # ---------------------------------------------------------------------------------------
 # e. Failure statuses.
 
-NAMES1 = mt.fail_var_names(ib.CASE1)
+NAMES1 = mt.fail_var_names(ib.CASE1, "iblf")
 FAIL_KW = dict(t_final=2.0, dt=1e-3, settle_time=0.02, record_every=1)
 
 
@@ -426,7 +426,7 @@ def test_initial_state_violations(simulate_case, overrides, status, var):
     assert mt.STATUSES[int(m["status"])] == status
     assert NAMES1[int(m["fail_var"])] == var
     assert float(m["t_fail"]) == 0.0
-    for name in mt.metric_names(ib.CASE1):
+    for name in mt.metric_names(ib.CASE1, "iblf"):
         assert np.isnan(m[name]), (name, m[name])
     assert not np.any(run.rec.alive)
     # frozen from the start
@@ -464,7 +464,7 @@ def test_infeasible_alpha2d_then_frozen(simulate_case, c_theta):
     # the failed sample's metrics are finite (over the step ends before t_fail; the tail
     # starts at 0.02 s, before it)
     assert t_fail > 0.02 + dt
-    for name in mt.metric_names(ib.CASE1):
+    for name in mt.metric_names(ib.CASE1, "iblf"):
         assert np.isfinite(m[name]), name
     assert 0 < float(m["margin_alpha2d"]) < 0.5
     assert float(m["margin_alpha2d"]) == pytest.approx(
@@ -518,7 +518,7 @@ def test_float32_metrics_and_dtypes(simulate_case):
     assert _rel(r32.metrics["z1_max"], r64.metrics["z1_max"]) < 1e-4
     assert float(r32.metrics["theta1_ratio_max"]) <= 1 + 4 * np.finfo(np.float32).eps
     # the paper-level quantities agree to 1 % (differences ~1e-3 observed, see below)
-    for name in mt.metric_names(ib.CASE1):
+    for name in mt.metric_names(ib.CASE1, "iblf"):
         assert _rel(r32.metrics[name], r64.metrics[name]) < 1e-2, name
 
 
@@ -531,7 +531,7 @@ def test_float32_without_projection_tracks_float64(simulate_case):
     dz = np.max(np.abs(r32.rec.out.z[:, 0].astype(np.float64) - r64.rec.out.z[:, 0]))
     print(f"float32 vs float64, no projection: max |dz1| = {dz:.2e}")
     assert dz < 1e-5
-    for name in mt.metric_names(ib.CASE1):
+    for name in mt.metric_names(ib.CASE1, "iblf"):
         if name.startswith("theta"):
             continue
         assert _rel(r32.metrics[name], r64.metrics[name]) < 1e-4, name

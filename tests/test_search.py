@@ -86,9 +86,10 @@ def _cols(**kw):
 
 def test_constraint_margin_is_the_smallest_relative_margin_over_each_bound():
     # relative: x1 0.5, x2 0.4, u 0.5, alpha1d 0.6 (bound kc2), alpha2d 0.4 (bound uc)
-    assert ob.constraint_margin(_cols(), 2) == pytest.approx(0.4)
-    assert ob.constraint_margin(_cols(margin_alpha1d=0.25), 2) == pytest.approx(0.1)  # / kc2
-    assert ob.constraint_margin(_cols(margin_alpha2d=0.5), 2) == pytest.approx(0.05)  # / uc
+    assert ob.constraint_margin(_cols(), 2, "iblf") == pytest.approx(0.4)
+    # / kc2
+    assert ob.constraint_margin(_cols(margin_alpha1d=0.25), 2, "iblf") == pytest.approx(0.1)
+    assert ob.constraint_margin(_cols(margin_alpha2d=0.5), 2, "iblf") == pytest.approx(0.05)  # / uc
     tracking = ob.Objective("tracking", t_final=T, z1_bound=0.015)
     assert ob.evaluate(tracking, _cols(z1_tail_max=0.012)) == pytest.approx(0.2)
     # a violation r = (0.015 - 0.02) / 0.015 = -1/3 is squeezed into (-1, 0): r / (1 - r)

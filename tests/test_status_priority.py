@@ -72,7 +72,7 @@ def test_classify_every_combination_of_flags(n, learned, count):
         bits = np.random.default_rng(12).random((count, width_c + width_f)) < 0.3
     crossed, nonfinite = bits[:, :width_c], bits[:, width_c:]
     code, var = _classify_batch(crossed, nonfinite, n)
-    names = [*mt.fail_var_names(_Plant(n, learned)), ""]  # index -1 -> ""
+    names = [*mt.fail_var_names(_Plant(n, learned), "iblf"), ""]  # index -1 -> ""
     assert names[:-1] == flag_names(n, learned)[1]
     seen = set()
     for c, f, got_code, got_var in zip(crossed, nonfinite, code, var, strict=True):
@@ -101,7 +101,7 @@ def test_classify_each_pair_of_groups(hi, lo):
         kind, i = last[g]
         (crossed if kind == "c" else nonfinite)[i] = True
     code, var = _classify_batch(crossed[None], nonfinite[None], n)
-    names = mt.fail_var_names(_Plant(n, learned))
+    names = mt.fail_var_names(_Plant(n, learned), "iblf")
     want = expected_status(crossed, nonfinite, n, learned)
     assert want[0] == PRIORITY[hi]
     assert (mt.STATUSES[code[0]], names[var[0]]) == want
@@ -157,9 +157,9 @@ def test_initial_state_breaking_several_bounds(simulate_case, overrides, status,
     assert abs(a1) >= P["kc2"], a1
     assert (abs(P["u_0"]) >= P["uc"]) == ("u_0" in overrides)
     m = simulate_case(ib.CASE1, **RUN_KW, **overrides).metrics
-    names = mt.fail_var_names(ib.CASE1)
+    names = mt.fail_var_names(ib.CASE1, "iblf")
     assert mt.STATUSES[int(m["status"])] == status
     assert names[int(m["fail_var"])] == var
     assert float(m["t_fail"]) == 0.0
-    for name in mt.metric_names(ib.CASE1):
+    for name in mt.metric_names(ib.CASE1, "iblf"):
         assert math.isnan(float(m[name])), name

@@ -246,7 +246,7 @@ def test_worst_table_recomputed(sweeps, key, way):
     _mixed(rows)
     vary = SOBOL_VARY if key == "sobol" else GRID_VARY
     got = tables[way][1].set_index("metric")
-    names = mt.metric_names(CASE1)
+    names = mt.metric_names(CASE1, "iblf")
     assert list(got.index) == list(names)
     assert list(got.columns) == ["worst", "over", "sample_id", "status", "fail_var", *vary]
     by_id = rows.set_index("sample_id")

@@ -118,7 +118,7 @@ def test_batched_equals_a_loop_of_single_runs(tmp_path):
     assert "ok" in statuses and statuses - {"ok"}, statuses
     assert (rows["t_fail"] == 0).any(), "want a sample that fails at t = 0"
     assert (rows["t_fail"] > 0).any(), "want a sample that fails mid-run"
-    names = mt.metric_names(spec.plant)
+    names = mt.metric_names(spec.plant, "iblf")
     for _, row in rows.iterrows():
         alone = single(spec, row)
         got = row[list(names)].to_numpy(dtype=np.float64)
@@ -152,9 +152,9 @@ def test_a_failing_sample_does_not_change_its_neighbours():
     assert list(with_fail["status"]) == ["ok", "state_violation", "ok", "infeasible"]
     assert with_fail.loc[1, "t_fail"] == 0.0 and with_fail.loc[1, "fail_var"] == "x1"
     assert with_fail.loc[3, "t_fail"] > 0.0
-    assert with_fail.loc[1, mt.metric_names(CASE1)].isna().all()  # no step end to report
-    assert np.isfinite(with_fail.loc[[0, 2], list(mt.metric_names(CASE1))].to_numpy()).all()
-    margins = [m for m in mt.metric_names(CASE1) if m.startswith("margin_")]
+    assert with_fail.loc[1, mt.metric_names(CASE1, "iblf")].isna().all()  # no step end to report
+    assert np.isfinite(with_fail.loc[[0, 2], list(mt.metric_names(CASE1, "iblf"))].to_numpy()).all()
+    margins = [m for m in mt.metric_names(CASE1, "iblf") if m.startswith("margin_")]
     assert np.isfinite(with_fail.loc[3, margins].to_numpy(dtype=float)).all()  # up to t_fail
 
     # Same slots, the failing sample swapped for an ok one: the others are bitwise equal.
@@ -398,7 +398,7 @@ def test_every_file_and_column_is_there(tmp_path):
     expected = {
         "sample_id",
         *param_names(CASE1),
-        *mt.metric_names(CASE1),
+        *mt.metric_names(CASE1, "iblf"),
         "status",
         "t_fail",
         "fail_var",
@@ -409,7 +409,7 @@ def test_every_file_and_column_is_there(tmp_path):
     ok = raw["status"] == "ok"
     assert raw.loc[ok, "t_fail"].isna().all() and (raw.loc[ok, "fail_var"] == "").all()
     assert raw.loc[~ok, "t_fail"].notna().all()
-    assert set(raw.loc[~ok, "fail_var"]) <= set(mt.fail_var_names(CASE1))
+    assert set(raw.loc[~ok, "fail_var"]) <= set(mt.fail_var_names(CASE1, "iblf"))
 
     assert load_config(out / "config.toml") == cfg
     meta = json.loads((out / "meta.json").read_text())
@@ -433,7 +433,7 @@ def test_every_file_and_column_is_there(tmp_path):
 
     rows = read_rows(out)
     worst = pd.read_parquet(out / "summary.parquet").set_index("metric")
-    for metric in mt.metric_names(CASE1):
+    for metric in mt.metric_names(CASE1, "iblf"):
         if metric.startswith("margin_"):
             pool, want = rows, rows[metric].min()
         else:
@@ -513,7 +513,7 @@ def test_smoke_sweep_through_the_command_line(tmp_path, monkeypatch, capsys):
     assert {
         "sample_id",
         *param_names(CASE1),
-        *mt.metric_names(CASE1),
+        *mt.metric_names(CASE1, "iblf"),
         "status",
         "t_fail",
         "fail_var",
@@ -625,7 +625,7 @@ def test_simulate_through_the_command_line(tmp_path, monkeypatch, capsys):
 
     meta = json.loads((out / "metrics.json").read_text())
     m = meta["metrics"]
-    assert set(mt.metric_names(CASE1)) | {"status", "t_fail", "fail_var"} <= set(m)
+    assert set(mt.metric_names(CASE1, "iblf")) | {"status", "t_fail", "fail_var"} <= set(m)
     assert m["status"] == "ok" and m["fail_var"] == "" and m["t_fail"] is None
     # the recorded samples are a subset of the step ends the metrics reduce over
     assert m["z1_max"] >= traj["z1"].abs().max() - 1e-15

@@ -107,7 +107,7 @@ def bounded(controller: str, order: int) -> tuple[tuple[str, str], ...]:
     return checked(law.CHECKED, law.ERROR_BOUNDED, order)
 
 
-def constraint_margin(cols: Mapping, order: int, controller: str = "iblf"):
+def constraint_margin(cols: Mapping, order: int, controller: str):
     """The smallest relative margin over the quantities `controller` bounds (module doc)."""
     xp = _xp(cols["margin_x1"])
     rel = [cols[m] / cols[b] for m, b in bounded(controller, order)]
