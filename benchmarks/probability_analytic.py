@@ -1,12 +1,15 @@
-"""Subset simulation on analytic limit states: mean and spread over runs against the truth.
+"""Subset simulation and cross-entropy sampling on analytic limit states, against the truth.
 
     python benchmarks/probability_analytic.py [--runs 100] [--per-level 1000] [--dim 7]
+        [--final 1000]
 
 `g(x) = beta - sum_k Phi^-1(x_k) / sqrt(d)` on the unit cube, `P = Phi(-beta)`, for
 beta = 2, 3, 4.5 (`P` = 2.3e-2, 1.3e-3, 3.4e-6). Per beta: the mean estimate over the
 runs relative to the truth, the c.o.v. over runs (the spread), the mean stated c.o.v.
 (Au-Beck), their ratio, and the mean simulations; plain Monte Carlo's simulations for the
-same c.o.v. beside them. No rollout: seconds.
+same c.o.v. beside them. `subset` with `N = per-level`, `p0 = 0.1`; `ce` with `N =
+per-level / 2` per level (elite fraction 0.1) and `final` samples for the estimate. No
+rollout: about a minute.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import argparse
 import numpy as np
 from scipy import special
 
+from iblf_jax.probability.crossentropy import cross_entropy
 from iblf_jax.probability.montecarlo import samples_for_cov
 from iblf_jax.probability.subset import subset_simulation
 
@@ -28,25 +32,32 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=100)
     ap.add_argument("--per-level", type=int, default=1000)
     ap.add_argument("--dim", type=int, default=7)
+    ap.add_argument("--final", type=int, default=1000)
     args = ap.parse_args()
     d = args.dim
-    print("| beta | P | mean / P | c.o.v. over runs | stated c.o.v. | ratio | simulations | "
-          "Monte Carlo for the same c.o.v. |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|")
+    print("| estimator | beta | P | mean / P | c.o.v. over runs | stated c.o.v. | ratio | "
+          "simulations | Monte Carlo for the same c.o.v. |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for beta in (2.0, 3.0, 4.5):
         truth = float(special.ndtr(-beta))
 
         def g(x, beta=beta):
             return beta - special.ndtri(x).sum(axis=1) / np.sqrt(d)
 
-        runs = [subset_simulation(g, d, n=args.per_level, seed=s) for s in range(args.runs)]
-        est = np.array([r.estimate for r in runs])
-        spread = est.std(ddof=1) / est.mean()
-        stated = float(np.mean([r.cov for r in runs]))
-        sims = float(np.mean([r.simulations for r in runs]))
-        print(f"| {beta:g} | {truth:.3g} | {est.mean() / truth:.3f} | {spread:.3f} | "
-              f"{stated:.3f} | {spread / stated:.2f} | {sims:.0f} | "
-              f"{samples_for_cov(truth, spread):.3g} |")  # fmt: skip
+        estimators = {
+            "subset": lambda seed, g=g: subset_simulation(g, d, n=args.per_level, seed=seed),
+            "ce": lambda seed, g=g: cross_entropy(g, d, n=args.per_level // 2,
+                                                  final=args.final, seed=seed),
+        }  # fmt: skip
+        for name, run in estimators.items():
+            runs = [run(s) for s in range(args.runs)]
+            est = np.array([r.estimate for r in runs])
+            spread = est.std(ddof=1) / est.mean()
+            stated = float(np.mean([r.cov for r in runs]))
+            sims = float(np.mean([r.simulations for r in runs]))
+            print(f"| {name} | {beta:g} | {truth:.3g} | {est.mean() / truth:.3f} | "
+                  f"{spread:.3f} | {stated:.3f} | {spread / stated:.2f} | {sims:.0f} | "
+                  f"{samples_for_cov(truth, spread):.3g} |")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -24,12 +24,14 @@ Every proposal is a defensive mixture `q = a phi + (1 - a) N(mu, C)` (Hesterberg
 `a = defensive`: a weight `phi / q` is at most `1 / a`, and every point of the cube
 keeps a positive density, so the estimate stays unbiased whatever the fit.
 
-**Its limit: one failure region.** A single Gaussian follows the region that dominates
-the early levels; a region it has lost is reached only through the defensive share, so
-the estimate is low and its stated c.o.v. optimistic. On the paper's Case 1 rare box,
+**Its limit: failure regions one Gaussian cannot span.** Two regions opposite each other
+along one direction it spans with a wide variance (the two-region test); otherwise it
+follows the region that dominates the early levels, and a region it has lost is reached
+only through the defensive share, so the estimate is low and its stated c.o.v.
+optimistic. On the paper's Case 1 rare box,
 whose failures sit in two corners of the initial states, it found one corner and
-estimated 5.8e-4 (stated c.o.v. 0.07) against 1.1e-3 by brute force (docs/design.md §6.5; a
-mixture of two or three Gaussians fitted by EM at each level lost the second corner
+estimated 4.2e-4 (stated c.o.v. 0.17) against 8.9e-4 by brute force (docs/design.md §6.5;
+a mixture of two or three Gaussians fitted by EM at each level lost the second corner
 too). `subset` has no such limit; use `ce` where the failure region is known to be one,
 and check it against `subset` before quoting it.
 

@@ -217,6 +217,9 @@ def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
             f"**{result.simulations}** ({wall_s:.0f} s)",
             f"- plain Monte Carlo would need about {brute:.3g} simulations for the same "
             f"c.o.v. ({brute / result.simulations:.3g} times as many)",
+            "- **check it against `subset`**: where failures lie in regions one Gaussian "
+            "cannot span, the proposal follows one of them, and the estimate is low with an "
+            "optimistic c.o.v. (on the paper's Case 1 rare box: 4.2e-4 against 8.9e-4)",
         ]
         if not result.converged:
             lines += [f"- **not converged**: {s.max_levels} levels did not bring the "
