@@ -11,9 +11,7 @@ generated where it runs (`chunks.py`).
 from __future__ import annotations
 
 import contextlib
-import os
 import platform
-import socket
 import sys
 import time
 from pathlib import Path
@@ -173,41 +171,9 @@ def _progress(total: int, initial: int, quiet: bool):
                 desc="sweep", dynamic_ncols=True, file=sys.stderr)  # fmt: skip
 
 
-def _settle_killed(store: Store, meta: dict) -> None:
-    """Invocations recorded as running whose process is gone (we hold the lock now): mark
-    them killed and recover their samples and time from the proofs of the parts they wrote."""
-    records = None
-    for inv in meta.get("invocations", []):
-        if inv.get("state") != "running":
-            continue
-        records = records if records is not None else store.invocation_records()
-        rec = records.get(inv["id"], {"samples": 0, "compute_s": 0.0, "last": ""})
-        inv.update(state="killed", samples_run=rec["samples"], compute_s=rec["compute_s"],
-                   end_time=rec["last"] or inv["start_time"])  # fmt: skip
-        if rec["last"]:
-            from datetime import datetime
-
-            t0 = datetime.fromisoformat(inv["start_time"])
-            inv["wall_time_s"] = (datetime.fromisoformat(rec["last"]) - t0).total_seconds()
-        else:
-            inv["wall_time_s"] = 0.0
-
-
-def _reconcile(store: Store, meta: dict) -> None:
-    """Every finished invocation's samples and compute time as its parts credit them (a
-    Dask worker may write a part that its client never heard of: an interrupted client,
-    a worker that finished after the client left)."""
-    records = store.invocation_records()
-    for inv in meta.get("invocations", []):
-        if inv.get("state") == "running":
-            continue
-        rec = records.get(inv["id"], {"samples": 0, "compute_s": 0.0})
-        inv.update(samples_run=rec["samples"], compute_s=rec["compute_s"])
-
-
 def _meta(cfg: Config, store: Store, meta: dict, n: int, complete: bool, failed) -> dict:
     spec = cfg.spec()
-    _reconcile(store, meta)
+    store.reconcile_invocations(meta)
     invs = meta.get("invocations", [])
     wall = sum(i.get("wall_time_s", 0.0) for i in invs)
     ran = sum(i.get("samples_run", 0) for i in invs)
@@ -310,13 +276,9 @@ def run_sweep(
         tasks = (ChunkTask(str(out), fp, i, a, b, size, inv) for i, a, b in todo)
 
         with contextlib.ExitStack() as stack:
-            meta = store.read_meta()
-            _settle_killed(store, meta)
-            record = {"id": inv, "pid": os.getpid(), "host": socket.gethostname(),
-                      "executor": scheduler or getattr(executor, "name", "custom"),
-                      "start_time": now_iso(), "state": "running", "samples_run": 0,
-                      "wall_time_s": 0.0}  # fmt: skip
-            meta.setdefault("invocations", []).append(record)
+            meta, record = store.start_invocation(
+                inv, scheduler or getattr(executor, "name", "custom")
+            )
             store.write_meta(_meta(cfg, store, meta, n, False, []))
             t0 = time.perf_counter()
             bar = _progress(n, sum(b - a for i, a, b in parts if i in done), quiet)

@@ -402,6 +402,49 @@ class Store:
             rec["last"] = max(rec["last"], proof.written)
         return out
 
+    # ------------------------------------------------------------ the record of invocations
+
+    def start_invocation(self, inv: str, executor: str) -> tuple[dict, dict]:
+        """`meta.json` read back with a new invocation `inv` appended as running, after
+        settling the ones whose process is gone (`settle_killed`); `(meta, its record)`.
+        Called under the lock; the caller writes the meta."""
+        meta = self.read_meta()
+        self.settle_killed(meta)
+        record = {"id": inv, "pid": os.getpid(), "host": socket.gethostname(),
+                  "executor": executor, "start_time": now_iso(), "state": "running",
+                  "samples_run": 0, "wall_time_s": 0.0}  # fmt: skip
+        meta.setdefault("invocations", []).append(record)
+        return meta, record
+
+    def settle_killed(self, meta: dict) -> None:
+        """Invocations recorded as running whose process is gone (we hold the lock now):
+        mark them killed and recover their samples and time from the proofs of the parts
+        they wrote."""
+        records = None
+        for inv in meta.get("invocations", []):
+            if inv.get("state") != "running":
+                continue
+            records = records if records is not None else self.invocation_records()
+            rec = records.get(inv["id"], {"samples": 0, "compute_s": 0.0, "last": ""})
+            inv.update(state="killed", samples_run=rec["samples"], compute_s=rec["compute_s"],
+                       end_time=rec["last"] or inv["start_time"])  # fmt: skip
+            if rec["last"]:
+                t0 = datetime.fromisoformat(inv["start_time"])
+                inv["wall_time_s"] = (datetime.fromisoformat(rec["last"]) - t0).total_seconds()
+            else:
+                inv["wall_time_s"] = 0.0
+
+    def reconcile_invocations(self, meta: dict) -> None:
+        """Every finished invocation's samples and compute time as its parts credit them (a
+        Dask worker may write a part that its client never heard of: an interrupted client,
+        a worker that finished after the client left)."""
+        records = self.invocation_records()
+        for inv in meta.get("invocations", []):
+            if inv.get("state") == "running":
+                continue
+            rec = records.get(inv["id"], {"samples": 0, "compute_s": 0.0})
+            inv.update(samples_run=rec["samples"], compute_s=rec["compute_s"])
+
 
 def data_checksum(table) -> str:
     """SHA-256 over every column of a pyarrow table, in order: its name, its type, its
