@@ -279,6 +279,22 @@ def test_sensitivity_command_line(tmp_path, capsys):
     (out / "sensitivity.md").write_text("stale")
     assert cli.main(["sensitivity", str(path), "--out", str(out), "--overwrite", "--quiet"]) == 0
     assert (out / "sensitivity.md").read_text() == again.markdown
+    # a live owner of the folder: --overwrite and the analysis alone are refused, and
+    # nothing is deleted (the analysis' files go only under the lock, with the sweep's)
+    from iblf_jax.sweep.store import Store
+
+    other = Store(out)
+    other.acquire("hold it for the test")
+    try:
+        before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+        capsys.readouterr()
+        assert cli.main(["sensitivity", str(path), "--out", str(out), "--overwrite"]) == 2
+        assert "one writer at a time" in capsys.readouterr().err
+        with pytest.raises(ValueError, match="one writer at a time"):
+            analyse(out)
+        assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    finally:
+        other.release()
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "b"\nplant = "case1"\n[sensitivity]\nbase = 3\n')
     assert cli.main(["sensitivity", str(bad), "--out", str(tmp_path / "b")]) == 2

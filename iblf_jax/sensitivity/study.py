@@ -13,14 +13,16 @@ from pathlib import Path
 
 import pandas as pd
 
-from iblf_jax.config import Config, Sensitivity, load_config
+from iblf_jax.config import Config, load_config
 from iblf_jax.designs.saltelli import rows_per_base
 from iblf_jax.designs.vary import Range
 from iblf_jax.errors import IblfError
 from iblf_jax.files import write_atomic, write_text_atomic
+from iblf_jax.schema.sensitivity import Sensitivity
 from iblf_jax.sensitivity import report
 from iblf_jax.sensitivity.analysis import output_table, sobol_indices
 from iblf_jax.status import OK_LABEL
+from iblf_jax.sweep.store import Store
 
 FILES = ("sensitivity.parquet", "sensitivity.md", "sensitivity.png")
 
@@ -49,12 +51,16 @@ def sensitivity_config(cfg: Config) -> Config:
 
 
 def analyse(out: str | Path) -> SensitivityResult:
-    """Indices, table and figure from the rows of a finished sensitivity sweep in `out`."""
-    from iblf_jax.sweep.store import Store
-
+    """Indices, table and figure from the rows of a finished sensitivity sweep in `out`,
+    written under the folder's owner lock."""
     out = Path(out)
     if not (out / "config.toml").is_file():
         raise IblfError(f"{out}: not a sensitivity sweep folder (no config.toml)")
+    with Store(out).lock("write a sensitivity analysis"):
+        return _analyse(out)
+
+
+def _analyse(out: Path) -> SensitivityResult:
     cfg = load_config(out / "config.toml")
     if cfg.sweep is None or cfg.sweep.method != "saltelli" or cfg.sensitivity is None:
         raise IblfError(f"{out}: not a sensitivity sweep (sweep.method is not 'saltelli')")
@@ -119,10 +125,8 @@ def sensitivity(
 
     derived = sensitivity_config(cfg)
     out = Path(out) if out is not None else Path("results") / cfg.name / "sensitivity"
-    if overwrite and out.is_dir():
-        for name in FILES:  # the analysis' own files; the sweep clears the rest
-            (out / name).unlink(missing_ok=True)
-    run_sweep(derived, out, resume=resume, overwrite=overwrite, quiet=quiet, report=False)
+    run_sweep(derived, out, resume=resume, overwrite=overwrite, quiet=quiet, report=False,
+              also_owned=FILES)  # fmt: skip
     result = analyse(out)
     if not quiet:
         print(result.markdown)

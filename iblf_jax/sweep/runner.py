@@ -108,7 +108,7 @@ def _precheck(store: Store, resume: bool, overwrite: bool) -> None:
             )
 
 
-def _prepare(store: Store, text: str, resume: bool, overwrite: bool) -> None:
+def _prepare(store: Store, text: str, resume: bool, overwrite: bool, also=()) -> None:
     """Refuse to mix sweeps: a non-empty DIR needs `--resume` (same config) or `--overwrite`."""
     store.check_shape()
     if resume:
@@ -131,7 +131,7 @@ def _prepare(store: Store, text: str, resume: bool, overwrite: bool) -> None:
             "or --overwrite to replace it"
         )
     if others:
-        store.clear()
+        store.clear(also)
     store.write_config(text)
 
 
@@ -224,6 +224,7 @@ def run_sweep(
     report: bool = True,
     scheduler: str | None = None,
     executor=None,
+    also_owned: tuple[str, ...] = (),
 ) -> Path:
     """`iblf sweep`: run every missing chunk of a sweep and write its results to `out`.
 
@@ -232,7 +233,9 @@ def run_sweep(
     directly. `max_parts` stops after that many new parts (for tests and for splitting
     long sweeps by hand); the folder is then resumable. `quiet` hides the progress bar
     and the notes about re-run parts. Raises `IncompleteSweep` (after writing every
-    other part and `meta.json`) when some chunks failed on every try. Returns the folder.
+    other part and `meta.json`) when some chunks failed on every try. `also_owned`:
+    top-level files the calling command writes beside the sweep, which `overwrite` may
+    delete with the sweep's own (under the lock). Returns the folder.
     """
     if cfg.sweep is None:
         raise IblfError("the config has no [sweep] table: nothing to sweep")
@@ -259,7 +262,7 @@ def run_sweep(
         if own:
             outer.callback(executor.close)
         outer.enter_context(store.lock("run a sweep"))
-        _prepare(store, text, resume, overwrite)
+        _prepare(store, text, resume, overwrite, also_owned)
         parts = list(plan(cfg))
         done = set()
         for check in store.check_parts(parts, fp):

@@ -232,11 +232,16 @@ class Store:
 
     # ------------------------------------------------------------ clearing
 
-    def clear(self) -> None:
-        """Remove what a sweep writes, and nothing else; refuse before deleting anything."""
+    def clear(self, also: Sequence[str] = ()) -> None:
+        """Remove what a sweep writes, and nothing else; refuse before deleting anything.
+
+        `also`: top-level files that the command running the sweep writes beside it (the
+        sensitivity analysis' own), removed with the rest under the same lock.
+        """
+        ours = (*TOP_FILES, *also)
         foreign = []
         for p in self.out.iterdir():
-            if p.name in (*TOP_FILES, LOCK) or TMP_RE.fullmatch(p.name):
+            if p.name in (*ours, LOCK) or TMP_RE.fullmatch(p.name):
                 continue
             if p.name == SAMPLES_DIR and p.is_dir():
                 foreign += [f"{SAMPLES_DIR}/{q.name}" for q in p.iterdir()
@@ -253,7 +258,7 @@ class Store:
                 f"--overwrite: {self.out} holds files a sweep did not write: "
                 f"{sorted(foreign)[:5]}; nothing was deleted"
             )
-        for name in TOP_FILES:
+        for name in ours:
             (self.out / name).unlink(missing_ok=True)
         for folder in (self.samples, self.figures):
             if folder.is_dir():
