@@ -71,7 +71,13 @@ def _parser() -> argparse.ArgumentParser:
     pr.add_argument("config")
     pr.add_argument("--out", help="output folder (default results/NAME/probability)")
     pr.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE")
-    pr.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
+    pr_mode = pr.add_mutually_exclusive_group()
+    pr_mode.add_argument(
+        "--resume",
+        action="store_true",
+        help="go on with an interrupted run in DIR from its last level",
+    )
+    pr_mode.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
     pr.add_argument("--quiet", action="store_true", help="no per-level lines, no report")
 
     sm = sub.add_parser("summarize", help="worst-case tables of a (partial) sweep folder")
@@ -179,7 +185,8 @@ def _probability(args) -> None:
     from iblf_jax.probability.run import summary_line
 
     cfg = load_config(args.config, args.overrides)
-    print(summary_line(probability(cfg, args.out, overwrite=args.overwrite, quiet=args.quiet)))
+    print(summary_line(probability(cfg, args.out, overwrite=args.overwrite, resume=args.resume,
+                                   quiet=args.quiet)))  # fmt: skip
 
 
 def _summarize(args) -> None:

@@ -289,6 +289,62 @@ def test_ce_bad_settings():
         ce.cross_entropy(linear(2, 2), 2, n=10, rho=0.1)
 
 
+# ---------------------------------------------------------------- interrupted and resumed
+
+
+class _Interrupt:
+    """`g` that raises KeyboardInterrupt on its `after`-th call (then never again)."""
+
+    def __init__(self, g, after):
+        self.g, self.after, self.calls = g, after, 0
+
+    def __call__(self, x):
+        self.calls += 1
+        if self.calls == self.after:
+            raise KeyboardInterrupt
+        return self.g(x)
+
+
+def _same(a, b):
+    assert a.estimate == b.estimate and a.cov == b.cov and a.simulations == b.simulations
+    assert a.converged == b.converged and len(a.levels) == len(b.levels)
+    for la, lb in zip(a.levels, b.levels, strict=True):  # acceptance and gamma may be NaN
+        np.testing.assert_array_equal(list(la.__dict__.values()), list(lb.__dict__.values()))
+    np.testing.assert_array_equal(a.failures, b.failures)
+    np.testing.assert_array_equal(a.failure_values, b.failure_values)
+
+
+@pytest.mark.parametrize("where", [0.0, 0.3, 0.6, 0.99])
+@pytest.mark.parametrize("method", ["subset", "ce"])
+def test_a_resumed_run_ends_as_the_uninterrupted_one(method, where):
+    """Interrupted at a batch of evaluations (a fraction `where` of the run's batches,
+    the second at the earliest), resumed from the last state it saved (round-tripped
+    through `progress.npz`): the same result bit for bit."""
+    import tempfile
+
+    from iblf_jax.probability.run import load_progress, save_progress
+
+    g, dim = linear(3.5, 4), 4
+    run = (lambda **kw: ss.subset_simulation(g if "g" not in kw else kw.pop("g"), dim, n=200,
+                                             seed=3, **kw)) if method == "subset" else (
+           lambda **kw: ce.cross_entropy(g if "g" not in kw else kw.pop("g"), dim, n=200,
+                                         final=300, seed=3, **kw))  # fmt: skip
+    counted = _Interrupt(g, -1)
+    whole = run(g=counted)
+    after = max(2, round(where * counted.calls))
+    saved = []
+    with pytest.raises(KeyboardInterrupt):
+        run(g=_Interrupt(g, after), save=saved.append)
+    assert saved  # the first state is saved before (ce) or after (subset) the first batch
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "progress.npz"
+        save_progress(path, saved[-1], "f" * 16)
+        state = load_progress(path, "f" * 16)
+        with pytest.raises(ValueError, match="another config"):
+            load_progress(path, "0" * 16)
+    _same(run(resume=state), whole)
+
+
 # ---------------------------------------------------------------- on the rollout (Case 1)
 
 
@@ -402,6 +458,59 @@ def test_iblf_probability_ce_folder(tmp_path):
     assert "**Estimator `ce`**" in text and f"estimate: **{meta['estimate']:.3g}**" in text
     fails = pd.read_parquet(out / "failures.parquet")
     assert len(fails) > 0 and (fails["objective"] <= 0.31).all()
+
+
+def test_iblf_probability_resume(tmp_path, capsys, monkeypatch):
+    """Ctrl-C in the middle of a subset run leaves `progress.npz` and says how to resume;
+    `--resume` writes the tables an uninterrupted run writes (the re-run lines name the
+    folder, so compared without it); a complete run, a changed config and a folder with
+    no run are refused in one line, exit 2."""
+    import json
+
+    import pandas as pd
+
+    from iblf_jax.cli import main
+    from iblf_jax.config import parse_config, to_toml
+    from iblf_jax.probability import run as prun
+
+    src = tmp_path / "c.toml"
+    src.write_text(to_toml(parse_config(case1_raw(per_level=100, seed=4))))
+    whole, out = tmp_path / "whole", tmp_path / "cut"
+    assert main(["probability", str(src), "--out", str(whole), "--quiet"]) == 0
+    real, calls = prun.LimitState.__call__, []
+
+    def interrupted(self, w):
+        calls.append(1)
+        if len(calls) == 12:  # inside level 1's chains
+            raise KeyboardInterrupt
+        return real(self, w)
+
+    monkeypatch.setattr(prun.LimitState, "__call__", interrupted)
+    capsys.readouterr()
+    assert main(["probability", str(src), "--out", str(out), "--quiet"]) == 130
+    assert "--resume" in capsys.readouterr().err
+    assert (out / "progress.npz").is_file()
+    assert json.loads((out / "meta.json").read_text())["state"] == "interrupted"
+    monkeypatch.setattr(prun.LimitState, "__call__", real)
+    assert main(["probability", str(src), "--out", str(out), "--resume", "--quiet"]) == 0
+    assert not (out / "progress.npz").exists()
+    for name in ("levels.parquet", "failures.parquet"):
+        a, b = pd.read_parquet(whole / name), pd.read_parquet(out / name)
+        pd.testing.assert_frame_equal(a.drop(columns=["command"], errors="ignore"),
+                                      b.drop(columns=["command"], errors="ignore"))  # fmt: skip
+    meta, ref = (json.loads((d / "meta.json").read_text()) for d in (out, whole))
+    assert (meta["estimate"], meta["simulations"]) == (ref["estimate"], ref["simulations"])
+    for argv, match in (
+        ([str(src), "--out", str(out), "--resume"], "is complete; nothing to resume"),
+        ([str(src), "--out", str(out), "--resume", "--set", "probability.seed=5"],
+         "config differs"),
+        ([str(src), "--out", str(tmp_path / "none"), "--resume"], "holds no iblf probability"),
+    ):  # fmt: skip
+        capsys.readouterr()
+        assert main(["probability", *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and match in err, err
+    assert not (tmp_path / "none").exists()
 
 
 @pytest.mark.parametrize("key,value,match", [

@@ -17,11 +17,12 @@ _NAMES = {
 __all__ = [*_NAMES, "probability"]
 
 
-def probability(cfg, out=None, *, overwrite: bool = False, quiet: bool = False):
+def probability(cfg, out=None, *, overwrite: bool = False, resume: bool = False,
+                quiet: bool = False):  # fmt: skip
     """`iblf probability`: see `iblf_jax.probability.run.probability`."""
     from iblf_jax.probability.run import probability as run
 
-    return run(cfg, out, overwrite=overwrite, quiet=quiet)
+    return run(cfg, out, overwrite=overwrite, resume=resume, quiet=quiet)
 
 
 def __getattr__(name):

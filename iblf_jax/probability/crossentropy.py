@@ -141,11 +141,16 @@ def cross_entropy(
     seed: int = 0,
     max_levels: int = 16,
     progress: Callable[[Level], None] | None = None,
+    save: Callable[[dict], None] | None = None,
+    resume: dict | None = None,
 ) -> CrossEntropyResult:
     """Estimate `P[g(x) <= threshold]`, `x` uniform in `[0, 1]^dim` (see the module doc).
 
     `g` takes a batch `(m, dim)` of unit points and returns `(m,)` values (NaN counts as
     +inf, never a failure). `progress` is called with each level and the estimate stage.
+    `save` is called with the run's state (numpy arrays and plain values) before each
+    level and before the estimate stage; a run given that state as `resume` (same
+    arguments) goes on from there and ends exactly as the uninterrupted run would.
     """
     elite = _check(n, rho, final, defensive, max_levels)
     rng = np.random.default_rng(seed)
@@ -154,10 +159,24 @@ def cross_entropy(
         v = np.asarray(g(to_unit(u)), dtype=np.float64).reshape(len(u))
         return np.where(np.isnan(v), np.inf, v)
 
+    def state(j):
+        return {"j": j, "rng": rng.bit_generator.state, "mean": q.mean, "var": q.var,
+                "levels": [lv.__dict__ for lv in levels], "sims": sims,
+                "converged": converged, "found_u": np.concatenate(found_u),
+                "found_y": np.concatenate(found_y)}  # fmt: skip
+
     q = nominal(dim, defensive)
-    levels, sims, converged = [], 0, False
-    found_u, found_y = [], []
-    for j in range(max_levels):
+    levels, sims, converged, first = [], 0, False, 0
+    found_u, found_y = [np.zeros((0, dim))], [np.zeros(0)]
+    if resume is not None:
+        rng.bit_generator.state = resume["rng"]
+        q = Proposal(resume["mean"], resume["var"], defensive)
+        levels = [Level(**lv) for lv in resume["levels"]]
+        sims, converged, first = resume["sims"], resume["converged"], resume["j"]
+        found_u, found_y = [resume["found_u"]], [resume["found_y"]]
+    for j in range(first, max_levels):
+        if save is not None:
+            save(state(j))
         u = q.sample(n, rng)
         y = evaluate(u)
         sims += n
@@ -177,6 +196,8 @@ def cross_entropy(
         q = fit(u[keep], q.log_weight(u[keep]), defensive)
         if converged or j == max_levels - 1:
             break
+    if save is not None and first < max_levels:
+        save(state(max_levels))  # the estimate stage
     u = q.sample(final, rng)
     y = evaluate(u)
     sims += final

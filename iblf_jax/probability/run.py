@@ -23,8 +23,10 @@ line that re-runs it), `probability.md` and `probability.png`.
 
 from __future__ import annotations
 
+import json
 import math
 import platform
+import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -49,10 +51,11 @@ from iblf_jax.schema.search import Search
 from iblf_jax.search import objective as ob
 from iblf_jax.search.box import Box
 from iblf_jax.search.rollout import Evaluator
-from iblf_jax.sweep.store import Store, now_iso
+from iblf_jax.sweep.store import Store, fingerprint, now_iso
 
 OUTPUTS = ("config.toml", "meta.json", "levels.parquet", "failures.parquet",
-           "probability.md", "probability.png")  # fmt: skip
+           "probability.md", "probability.png", "progress.npz")  # fmt: skip
+PROGRESS = "progress.npz"  # the state of a run at its last level (removed when complete)
 LOCK = ".lock"
 
 
@@ -349,7 +352,7 @@ def _meta(cfg: Config, started: str, wall_s: float, result, lim: LimitState) -> 
         "command": "iblf probability", "name": cfg.name, "plant": cfg.plant,
         "estimator": (cfg.probability or Probability()).estimator,
         "started": started, "finished": now_iso(), "wall_s": wall_s,
-        "rollout_s": lim.wall_s, "simulations": lim.simulations,
+        "rollout_s": lim.wall_s, "simulations": result.simulations,
         "estimate": result.estimate, "cov": result.cov,
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
         "backend": jax.default_backend(),
@@ -381,9 +384,34 @@ class ProbabilityResult:
     markdown: str
 
 
-def estimate(cfg: Config, lim: LimitState, quiet: bool = True):
+def save_progress(path: Path, state: dict, fp: str) -> None:
+    """The estimator's state at a level (`subset_simulation`'s or `cross_entropy`'s
+    `save`), with the config's fingerprint: arrays as arrays, the rest as JSON."""
+    arrays = {k: v for k, v in state.items() if isinstance(v, np.ndarray)}
+    rest = {k: v for k, v in state.items() if k not in arrays}
+    blob = json.dumps({"fingerprint": fp, "state": rest})
+    write_atomic(path, lambda f: np.savez(f, __json__=np.array(blob), **arrays))
+
+
+def load_progress(path: Path, fp: str) -> dict:
+    """The state `save_progress` wrote, refused when it belongs to another config."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files if k != "__json__"}
+            head = json.loads(str(z["__json__"]))
+    except (OSError, ValueError, KeyError) as err:
+        raise IblfError(f"--resume: {path} cannot be read ({err}); use --overwrite to start "
+                         "again") from None  # fmt: skip
+    if head.get("fingerprint") != fp:
+        raise IblfError(f"--resume: {path} belongs to another config; use --overwrite to "
+                         "start again")  # fmt: skip
+    return {**head["state"], **arrays}
+
+
+def estimate(cfg: Config, lim: LimitState, quiet: bool = True, save=None, resume=None):
     """Run the config's estimator on `lim`: a `SubsetResult`, `CrossEntropyResult` or
-    `MonteCarloResult`."""
+    `MonteCarloResult`. `save` and `resume` (`subset` and `ce`): the level checkpoints of
+    `subset_simulation` and `cross_entropy`."""
     s = cfg.probability or Probability()
     _, target, _ = failure_event(cfg)
     dim = lim.ev.box.dim
@@ -415,36 +443,80 @@ def estimate(cfg: Config, lim: LimitState, quiet: bool = True):
     if s.estimator == "ce":
         return cross_entropy(lim, dim, threshold=target, n=s.per_level, rho=s.p0,
                              final=s.final_samples, defensive=s.defensive, seed=s.seed,
-                             max_levels=s.max_levels, progress=ce_line)  # fmt: skip
+                             max_levels=s.max_levels, progress=ce_line, save=save,
+                             resume=resume)  # fmt: skip
     return subset_simulation(lim, dim, threshold=target, n=s.per_level, p0=s.p0, seed=s.seed,
                              proposal_std=s.proposal_std, max_levels=s.max_levels,
-                             progress=level_line)  # fmt: skip
+                             progress=level_line, save=save,
+                             resume=resume)  # fmt: skip
+
+
+def _check_resume(store: Store, text: str) -> None:
+    """Under the lock: `--resume` needs this config's unfinished run in the folder."""
+    if not store.config_path.is_file():
+        raise IblfError(f"--resume: {store.out} holds no iblf probability run (no "
+                         "config.toml); run without --resume")  # fmt: skip
+    if store.read_config_text() != text:
+        raise IblfError(f"--resume: the config differs from the one in {store.config_path}; "
+                         "resume with the same config, or use --overwrite to start "
+                         "again")  # fmt: skip
+    if store.read_meta().get("state") == "complete":
+        raise IblfError(f"--resume: the run in {store.out} is complete; nothing to resume "
+                         "(use --overwrite to run it again)")  # fmt: skip
+    if not (store.out / PROGRESS).is_file():
+        raise IblfError(f"--resume: {store.out} holds no {PROGRESS} (the run stopped before "
+                         "its first level was evaluated); use --overwrite to start "
+                         "again")  # fmt: skip
 
 
 def probability(cfg: Config, out: str | Path | None = None, *, overwrite: bool = False,
-                quiet: bool = False) -> ProbabilityResult:  # fmt: skip
+                resume: bool = False, quiet: bool = False) -> ProbabilityResult:  # fmt: skip
     """`iblf probability`: estimate how likely the config's box fails; write to `out`.
 
     `out` defaults to `results/NAME/probability`; a non-empty folder is refused unless
-    `overwrite` (which deletes only what this command writes).
+    `overwrite` (which deletes only what this command writes) or `resume`. The `subset`
+    and `ce` estimators write their state at every level to `progress.npz`; `resume`
+    goes on from it and ends with what the uninterrupted run would have written.
     """
+    if resume and overwrite:
+        raise IblfError("--resume and --overwrite exclude each other")
     cfg = replace(cfg, probability=cfg.probability or Probability())
+    if resume and cfg.probability.estimator == "montecarlo":
+        raise IblfError("--resume: estimator = 'montecarlo' has no levels to resume; a "
+                         "resumable brute force is an iblf sweep with sweep.method = "
+                         "'random' (then probability.run.from_sweep)")  # fmt: skip
     lim = limit_state(cfg)  # validates before anything is written
     _, target, _ = failure_event(cfg)
     out = Path(out) if out is not None else Path("results") / cfg.name / "probability"
-    store = Store(out)
+    if resume and not (out / "config.toml").is_file():
+        raise IblfError(f"--resume: {out} holds no iblf probability run (no config.toml); "
+                         "run without --resume")  # fmt: skip
+    text, store = to_toml(cfg), Store(out)
+    fp = fingerprint(text)
     with store.lock("run iblf probability"):
-        _prepare(store, overwrite)
-        started, t0 = now_iso(), time.perf_counter()
-        store.write_config(to_toml(cfg))
+        if resume:
+            _check_resume(store, text)
+            state = load_progress(out / PROGRESS, fp)
+            started = store.read_meta().get("started", now_iso())
+        else:
+            _prepare(store, overwrite)
+            state, started = None, now_iso()
+            store.write_config(text)
+        t0 = time.perf_counter()
         store.write_meta({"command": "iblf probability", "started": started,
                           "state": "running"})  # fmt: skip
+        save = None
+        if cfg.probability.estimator != "montecarlo":
+            save = lambda st: save_progress(out / PROGRESS, st, fp)  # noqa: E731
         try:
-            result = estimate(cfg, lim, quiet)
+            result = estimate(cfg, lim, quiet, save=save, resume=state)
         except BaseException as err:  # Ctrl-C or a failure: the record says so, not "running"
             state = "interrupted" if isinstance(err, KeyboardInterrupt) else "failed"
             store.write_meta({"command": "iblf probability", "started": started,
                               "state": state, "ended": now_iso()})  # fmt: skip
+            if (out / PROGRESS).is_file():
+                print(f"{state}: {out} is resumable with `iblf probability CONFIG --resume "
+                      f"--out {out}`", file=sys.stderr)  # fmt: skip
             raise
         wall = time.perf_counter() - t0
         levels = levels_table(result)
@@ -455,10 +527,11 @@ def probability(cfg: Config, out: str | Path | None = None, *, overwrite: bool =
         write_text_atomic(out / "probability.md", md)
         figure(levels, fails, lim, target, out / "probability.png")
         store.write_meta(_meta(cfg, started, wall, result, lim) | {"state": "complete"})
+        (out / PROGRESS).unlink(missing_ok=True)
     if not quiet:
         print(md)
-    return ProbabilityResult(out, result.estimate, result.cov, lim.simulations, result, levels,
-                             fails, md)  # fmt: skip
+    return ProbabilityResult(out, result.estimate, result.cov, result.simulations, result,
+                             levels, fails, md)  # fmt: skip
 
 
 def summary_line(r: ProbabilityResult) -> str:

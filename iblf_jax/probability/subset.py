@@ -118,11 +118,16 @@ def subset_simulation(
     proposal_std: float = 1.0,
     max_levels: int = 16,
     progress: Callable[[Level], None] | None = None,
+    save: Callable[[dict], None] | None = None,
+    resume: dict | None = None,
 ) -> SubsetResult:
     """Estimate `P[g(x) <= threshold]`, `x` uniform in `[0, 1]^dim` (see the module doc).
 
     `g` takes a batch `(m, dim)` of unit points and returns `(m,)` values (non-finite
     values count as +inf, never a failure). `progress` is called with each level.
+    `save` is called with the run's state (numpy arrays and plain values) each time a
+    level's samples are all evaluated; a run given that state as `resume` (same
+    arguments) goes on from there and ends exactly as the uninterrupted run would.
     """
     nc, ns = _check(n, p0, proposal_std, max_levels)
     rng = np.random.default_rng(seed)
@@ -131,13 +136,25 @@ def subset_simulation(
         v = np.asarray(g(to_unit(u)), dtype=np.float64).reshape(len(u))
         return np.where(np.isnan(v), np.inf, v)
 
-    u = rng.standard_normal((n, dim))
-    y = evaluate(u)
-    sims, levels, product = n, [], 1.0
-    chains = None  # (ns, nc) layout of the current level's samples (None: i.i.d.)
-    acceptance, level_sims = float("nan"), n
+    if resume is None:
+        u = rng.standard_normal((n, dim))
+        y = evaluate(u)
+        sims, levels, product = n, [], 1.0
+        chains = None  # (ns, nc) layout of the current level's samples (None: i.i.d.)
+        acceptance, level_sims, first = float("nan"), n, 0
+    else:
+        rng.bit_generator.state = resume["rng"]
+        u, y, sims, product = resume["u"], resume["y"], resume["sims"], resume["product"]
+        levels = [Level(**lv) for lv in resume["levels"]]
+        chains = True if resume["chains"] else None
+        acceptance, level_sims, first = resume["acceptance"], resume["level_sims"], resume["j"]
     converged = False
-    for j in range(max_levels):
+    for j in range(first, max_levels):
+        if save is not None:
+            save({"j": j, "rng": rng.bit_generator.state, "u": u, "y": y, "sims": sims,
+                  "product": product, "levels": [lv.__dict__ for lv in levels],
+                  "chains": chains is not None, "acceptance": acceptance,
+                  "level_sims": level_sims})  # fmt: skip
         order = np.argsort(y, kind="stable")
         b = 0.5 * (y[order[nc - 1]] + y[order[nc]]) if nc < n else y[order[-1]]
         last = b <= threshold or j == max_levels - 1
