@@ -492,6 +492,8 @@ def test_iblf_probability_resume(tmp_path, capsys, monkeypatch):
     assert (out / "progress.npz").is_file()
     assert json.loads((out / "meta.json").read_text())["state"] == "interrupted"
     monkeypatch.setattr(prun.LimitState, "__call__", real)
+    assert main(["probability", str(src), "--out", str(out), "--quiet"]) == 2
+    assert "use --resume to go on" in capsys.readouterr().err
     assert main(["probability", str(src), "--out", str(out), "--resume", "--quiet"]) == 0
     assert not (out / "progress.npz").exists()
     for name in ("levels.parquet", "failures.parquet"):

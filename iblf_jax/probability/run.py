@@ -332,7 +332,9 @@ def _prepare(store: Store, overwrite: bool) -> None:
     if not present:
         return
     if not overwrite:
-        raise IblfError(f"{out} is not empty; use --overwrite to replace what iblf "
+        hint = "--resume to go on with the interrupted run in it, or " if (
+            out / PROGRESS).is_file() else ""  # fmt: skip
+        raise IblfError(f"{out} is not empty; use {hint}--overwrite to replace what iblf "
                          "probability wrote there")  # fmt: skip
     ours = set(OUTPUTS)
     foreign = [str(p.relative_to(out)) for p in present
