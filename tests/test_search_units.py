@@ -162,6 +162,19 @@ def test_cmaes_restarts_after_patience_generations_without_improvement():
         assert state.restarts == (1 if i == len(gens) - 1 else 0), i
 
 
+def test_cmaes_counts_patience_from_the_first_generation_of_a_start():
+    """The first generation of a start sets its best; the restart comes `patience`
+    generations without improvement after it (not one sooner), after a restart too."""
+    es = CMAES(2, batch=6, patience=4, std_min=0.0)
+    state = es.init(0)
+    restarts = []
+    for _ in range(10):  # never improving after the first generation of each start
+        points, _, state = es.ask(state)
+        state = es.tell(state, points, np.full(len(points), 5.0))
+        restarts.append(state.restarts)
+    assert restarts == [0, 0, 0, 0, 1, 1, 1, 1, 1, 2]
+
+
 class _Rerun:
     """What `worst_case` needs of an evaluator: a 1-D box, parameters and a re-run."""
 

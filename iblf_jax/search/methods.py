@@ -149,7 +149,10 @@ class CMAES:
         es, _ = self._es()[3](sub, jnp.asarray(state.z), jnp.asarray(values), state.es,
                                 self._params())  # fmt: skip
         best = float(values.min())
-        improved = best < state.best - self.tol * max(1.0, abs(state.best))
+        if np.isfinite(state.best):
+            improved = best < state.best - self.tol * max(1.0, abs(state.best))
+        else:  # the first generation of a (re)start improves on nothing yet (inf - inf: NaN)
+            improved = bool(np.isfinite(best))
         stall = 0 if improved else state.stall + 1
         state = state._replace(es=es, key=key, best=min(best, state.best), stall=stall)
         if stall >= self.patience or float(es.std) < self.std_min:
