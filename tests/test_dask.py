@@ -77,6 +77,34 @@ def test_two_workers_give_the_in_process_table_bit_for_bit(tmp_path, cluster, ho
     assert meta["complete"] and meta["invocations"][-1]["executor"].startswith("tcp://")
 
 
+def test_a_dask_sweeps_audit_runs_on_a_worker(tmp_path, cluster, hooks, monkeypatch):
+    """The step-size audit of a Dask sweep runs where the chunks run: with this process's
+    rollout broken, the audit still completes, and it re-ran the samples an in-process
+    audit picks, to the same differences (rounding aside)."""
+    import dataclasses
+
+    from iblf_jax.sweep import chunks
+
+    set_hooks(hooks)
+    cfg = config()
+    cfg = dataclasses.replace(cfg, simulation=dataclasses.replace(cfg.simulation, audit=4))
+    local = run_sweep(cfg, tmp_path / "local", quiet=True, report=False)
+    want = json.loads((local / "meta.json").read_text())["audit"]
+
+    def not_here(*args, **kwargs):
+        raise AssertionError("the client ran a rollout")
+
+    monkeypatch.setattr(chunks, "run_padded", not_here)  # what run_chunk calls, here
+    out = run_sweep(cfg, tmp_path / "d", quiet=True, report=False,
+                    scheduler=cluster.scheduler_address)  # fmt: skip
+    got = json.loads((out / "meta.json").read_text())["audit"]
+    assert got["sample_ids"] == want["sample_ids"] and got["flagged"] == want["flagged"]
+    for g, w in zip(got["metrics"], want["metrics"], strict=True):
+        assert g["metric"] == w["metric"]
+        if w["max_rel"] is not None:
+            assert g["max_rel"] == pytest.approx(w["max_rel"], rel=1e-6, abs=1e-12), w["metric"]
+
+
 def test_more_parts_than_the_window_of_tasks_in_flight(tmp_path, cluster, hooks, reference):
     """11 parts on 2 workers: beyond the executor's first window of submitted tasks
     (`max(8, 4 * workers)`), each finished task lets the next one in, to the last part."""

@@ -202,10 +202,12 @@ def compare(rows: pd.DataFrame, ref: pd.DataFrame, cfg: Config, tol: float) -> d
     }
 
 
-def run_audit(cfg: Config, rows: pd.DataFrame, n: int | None = None) -> Audit:
+def run_audit(cfg: Config, rows: pd.DataFrame, n: int | None = None, call=None) -> Audit:
     """Re-run `n` (default `simulation.audit`) samples of a sweep at `dt / 2` in float64.
 
     `rows` are the sweep's result rows (every parameter, status and metric per sample).
+    `call(fn, *args)` runs the re-run where the sweep's chunks run (an executor's
+    `call`); by default, here.
     """
     from iblf_jax.sweep.chunks import run_chunk
 
@@ -218,7 +220,7 @@ def run_audit(cfg: Config, rows: pd.DataFrame, n: int | None = None) -> Audit:
     ids, worst = audit_ids(rows, min(n, len(rows)), cfg.sweep.seed if cfg.sweep else 0)
     picked = rows[rows["sample_id"].isin(ids)].reset_index(drop=True)
     spec = reference_spec(cfg)
-    ref = run_chunk(spec, picked, len(picked))
+    ref = (call or (lambda fn, *a: fn(*a)))(run_chunk, spec, picked, len(picked))
     numbers = compare(picked, ref, cfg, sim.audit_tol)
     return Audit(
         samples=len(picked), dt=sim.dt, dtype=sim.dtype, dt_ref=spec.dt, dtype_ref=spec.dtype,
@@ -307,7 +309,7 @@ def audit_pool(store, n: int, seed: int) -> pd.DataFrame:
     return pd.concat(keep, ignore_index=True).sort_values("sample_id").reset_index(drop=True)
 
 
-def audit_sweep(cfg: Config, store) -> dict | None:
+def audit_sweep(cfg: Config, store, call=None) -> dict | None:
     """Audit a complete sweep once and keep the record in its `meta.json` under "audit".
 
     Skipped when `simulation.audit = 0`, or when `meta.json` already holds the audit of
@@ -319,7 +321,8 @@ def audit_sweep(cfg: Config, store) -> dict | None:
     old = meta.get("audit")
     if old and old.get("fingerprint") == meta.get("fingerprint"):
         return old
-    record = run_audit(cfg, audit_pool(store, cfg.simulation.audit, cfg.sweep.seed)).to_dict()
+    pool = audit_pool(store, cfg.simulation.audit, cfg.sweep.seed)
+    record = run_audit(cfg, pool, call=call).to_dict()
     record["fingerprint"] = meta.get("fingerprint")
     meta["audit"] = record
     store.write_meta(meta)

@@ -2,7 +2,9 @@
 
 Both executors take `ChunkTask`s (plain data) and yield an `Outcome` as each part is
 written, in completion order, in the spirit of `concurrent.futures.as_completed`. The
-jitted rollout is built where the task runs, never shipped.
+jitted rollout is built where the task runs, never shipped. `call(fn, *args)` runs one
+function where the chunks run and returns its result (the step-size audit: a Dask
+sweep's client computes nothing).
 
 - `LocalExecutor` runs the chunks one after another on this process's devices, in a
   background thread, so that the main thread stays responsive to Ctrl-C at any moment.
@@ -89,6 +91,10 @@ class LocalExecutor:
         finally:
             self._stop.set()  # interrupted or closed: the worker stops before its next chunk
 
+    def call(self, fn, *args):
+        """`fn(*args)`, here."""
+        return fn(*args)
+
     def close(self) -> None:
         self._stop.set()
 
@@ -109,6 +115,14 @@ def execute_on_worker(task: ChunkTask) -> ChunkResult:
 
     setup()
     return execute(task)
+
+
+def call_on_worker(fn, *args):
+    """`fn(*args)` on a Dask worker, its process set up as for a chunk."""
+    from iblf_jax.process import setup
+
+    setup()
+    return fn(*args)
 
 
 CONNECT_TIMEOUT = "20s"  # how long a scheduler address is tried before the run is refused
@@ -182,6 +196,14 @@ class DaskExecutor:
             fut.release()
             submit_next()
             yield out
+
+    def call(self, fn, *args):
+        """`fn(*args)` on a worker (retried as a chunk is); its result, here."""
+        fut = self.client.submit(call_on_worker, fn, *args, pure=False, retries=self.retries)
+        try:
+            return fut.result()
+        finally:
+            fut.release()
 
     def close(self) -> None:
         """Close the client and a cluster of our own (idempotent)."""

@@ -291,8 +291,8 @@ def run_sweep(
             try:
                 tally.drain(executor.run(tasks), bar, quiet)
             finally:
-                if own:  # no worker of ours writes a part after this
-                    executor.close()
+                if own and tally.state != "finished":  # no worker of ours writes a part
+                    executor.close()  # after this (a finished run has none in flight)
                 record.update(state=tally.state, end_time=now_iso(),
                               wall_time_s=time.perf_counter() - t0)  # fmt: skip
                 valid = {c.index for c in store.check_parts(parts, fp) if c.problem is None}
@@ -312,7 +312,7 @@ def run_sweep(
         if complete:  # the step-size audit (simulation.audit samples at dt / 2, float64)
             from iblf_jax.sweep.audit import audit_sweep
 
-            audit_sweep(cfg, store)
+            audit_sweep(cfg, store, call=getattr(executor, "call", None))  # where chunks ran
         if complete and report:
             from iblf_jax.sweep.summary import summarize
 
