@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from iblf_jax.errors import IblfError
-from iblf_jax.probability.subset import Level, LimitState, to_unit
+from iblf_jax.probability.subset import Level, LimitState, to_unit, values_at
 
 RIDGE = 1e-9  # added to every fitted variance (a degenerate elite set)
 LOG_2PI = math.log(2 * math.pi)
@@ -155,34 +155,33 @@ def cross_entropy(
     elite = _check(n, rho, final, defensive, max_levels)
     rng = np.random.default_rng(seed)
 
-    def evaluate(u):
-        v = np.asarray(g(to_unit(u)), dtype=np.float64).reshape(len(u))
-        return np.where(np.isnan(v), np.inf, v)
-
     def state(j):
         return {"j": j, "rng": rng.bit_generator.state, "mean": q.mean, "var": q.var,
-                "levels": [lv.__dict__ for lv in levels], "sims": sims,
-                "converged": converged, "found_u": np.concatenate(found_u),
-                "found_y": np.concatenate(found_y)}  # fmt: skip
+                "levels": [lv.__dict__ for lv in levels], "converged": converged,
+                "found_u": np.concatenate(found_u), "found_y": np.concatenate(found_y)}  # fmt: skip
+
+    def draw(m):
+        """`m` points of the proposal and their values; the failures among them kept."""
+        u = q.sample(m, rng)
+        y = values_at(g, u)
+        fail = y <= threshold
+        found_u.append(u[fail])
+        found_y.append(y[fail])
+        return u, y, fail
 
     q = nominal(dim, defensive)
-    levels, sims, converged, first = [], 0, False, 0
+    levels, converged, start = [], False, 0
     found_u, found_y = [np.zeros((0, dim))], [np.zeros(0)]
     if resume is not None:
         rng.bit_generator.state = resume["rng"]
         q = Proposal(resume["mean"], resume["var"], defensive)
         levels = [Level(**lv) for lv in resume["levels"]]
-        sims, converged, first = resume["sims"], resume["converged"], resume["j"]
+        converged, start = resume["converged"], resume["j"]
         found_u, found_y = [resume["found_u"]], [resume["found_y"]]
-    for j in range(first, max_levels):
+    for j in range(start, max_levels):
         if save is not None:
             save(state(j))
-        u = q.sample(n, rng)
-        y = evaluate(u)
-        sims += n
-        fail = y <= threshold
-        found_u.append(u[fail])
-        found_y.append(y[fail])
+        u, y, _ = draw(n)
         b = float(np.sort(y, kind="stable")[elite - 1])
         converged = b <= threshold
         b = threshold if converged else b
@@ -196,14 +195,9 @@ def cross_entropy(
         q = fit(u[keep], q.log_weight(u[keep]), defensive)
         if converged or j == max_levels - 1:
             break
-    if save is not None and first < max_levels:
+    if save is not None and start < max_levels:
         save(state(max_levels))  # the estimate stage
-    u = q.sample(final, rng)
-    y = evaluate(u)
-    sims += final
-    fail = y <= threshold
-    found_u.append(u[fail])
-    found_y.append(y[fail])
+    u, _, fail = draw(final)
     terms = np.where(fail, np.exp(q.log_weight(u)), 0.0)
     p = float(terms.mean())
     cov = float(terms.std(ddof=1) / (math.sqrt(final) * p)) if p > 0 else math.inf
@@ -213,8 +207,9 @@ def cross_entropy(
                         float("nan"), cov))  # fmt: skip
     if progress is not None:
         progress(levels[-1])
-    pts, first = np.unique(to_unit(np.concatenate(found_u)), axis=0, return_index=True)
-    values = np.concatenate(found_y)[first]
+    pts, idx = np.unique(to_unit(np.concatenate(found_u)), axis=0, return_index=True)
+    values = np.concatenate(found_y)[idx]
+    sims = sum(lv.simulations for lv in levels)
     settings = {"n": n, "rho": rho, "final": final, "defensive": defensive, "seed": seed,
                 "max_levels": max_levels, "threshold": threshold}  # fmt: skip
     return CrossEntropyResult(p, cov, tuple(levels), sims, pts, values, bool(converged), ess,

@@ -234,7 +234,7 @@ def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
         last = len(levels) - 1
         for _, r in levels.iterrows():
             name = "estimate" if int(r.level) == last else str(int(r.level))
-            cov = f"{r['cov']:.3g}" if math.isfinite(r["cov"]) else ""
+            cov = "" if math.isnan(r["cov"]) else f"{r['cov']:.3g}"
             lines.append(f"| {name} | {r.threshold:.4g} | {r.probability:.3g} | "
                          f"{int(r.simulations)} | {cov} |")  # fmt: skip
     else:
@@ -431,7 +431,8 @@ def estimate(cfg: Config, lim: LimitState, quiet: bool = True, save=None, resume
 
     def ce_line(lv):
         if not quiet:
-            what = "estimate" if math.isfinite(lv.cov) else f"level threshold {lv.threshold:.4g}"
+            # only the estimate stage states a c.o.v. (inf when nothing failed), levels NaN
+            what = f"level threshold {lv.threshold:.4g}" if math.isnan(lv.cov) else "estimate"
             print(f"probability ce: {what}, fraction below {lv.probability:.3g}, "
                   f"{lim.simulations} simulations ({time.perf_counter() - t0:.0f} s)",
                   flush=True)  # fmt: skip
@@ -453,11 +454,15 @@ def estimate(cfg: Config, lim: LimitState, quiet: bool = True, save=None, resume
                              resume=resume)  # fmt: skip
 
 
+def _require_run(out: Path) -> None:
+    if not (out / "config.toml").is_file():
+        raise IblfError(f"--resume: {out} holds no iblf probability run (no config.toml); "
+                         "run without --resume")  # fmt: skip
+
+
 def _check_resume(store: Store, text: str) -> None:
     """Under the lock: `--resume` needs this config's unfinished run in the folder."""
-    if not store.config_path.is_file():
-        raise IblfError(f"--resume: {store.out} holds no iblf probability run (no "
-                         "config.toml); run without --resume")  # fmt: skip
+    _require_run(store.out)
     if store.read_config_text() != text:
         raise IblfError(f"--resume: the config differs from the one in {store.config_path}; "
                          "resume with the same config, or use --overwrite to start "
@@ -490,9 +495,8 @@ def probability(cfg: Config, out: str | Path | None = None, *, overwrite: bool =
     lim = limit_state(cfg)  # validates before anything is written
     _, target, _ = failure_event(cfg)
     out = Path(out) if out is not None else Path("results") / cfg.name / "probability"
-    if resume and not (out / "config.toml").is_file():
-        raise IblfError(f"--resume: {out} holds no iblf probability run (no config.toml); "
-                         "run without --resume")  # fmt: skip
+    if resume:
+        _require_run(out)  # before the lock file is created: a refusal leaves nothing
     text, store = to_toml(cfg), Store(out)
     fp = fingerprint(text)
     with store.lock("run iblf probability"):

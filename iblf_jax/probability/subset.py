@@ -42,6 +42,13 @@ def to_unit(u: np.ndarray) -> np.ndarray:
     return special.ndtr(u)
 
 
+def values_at(g: LimitState, u: np.ndarray) -> np.ndarray:
+    """`g` at the standard normal points `u` (mapped into the cube), float64, NaN as
+    +inf (never a failure)."""
+    v = np.asarray(g(to_unit(u)), dtype=np.float64).reshape(len(u))
+    return np.where(np.isnan(v), np.inf, v)
+
+
 @dataclass(frozen=True)
 class Level:
     threshold: float  # b_j (the last level: the failure threshold c)
@@ -131,14 +138,9 @@ def subset_simulation(
     """
     nc, ns = _check(n, p0, proposal_std, max_levels)
     rng = np.random.default_rng(seed)
-
-    def evaluate(u):
-        v = np.asarray(g(to_unit(u)), dtype=np.float64).reshape(len(u))
-        return np.where(np.isnan(v), np.inf, v)
-
     if resume is None:
         u = rng.standard_normal((n, dim))
-        y = evaluate(u)
+        y = values_at(g, u)
         sims, levels, product = n, [], 1.0
         chains = None  # (ns, nc) layout of the current level's samples (None: i.i.d.)
         acceptance, level_sims, first = float("nan"), n, 0
@@ -183,7 +185,7 @@ def subset_simulation(
             moved = np.any(cand != cur_u, axis=1)
             new_u, new_y = cur_u.copy(), cur_y.copy()
             if moved.any():
-                cy = evaluate(cand[moved])
+                cy = values_at(g, cand[moved])
                 level_sims += int(moved.sum())
                 ok = cy <= b
                 idx = np.flatnonzero(moved)[ok]

@@ -95,7 +95,7 @@ class Evaluator:
         cols = run_padded(self.spec, p, max(m, self.batch))
         self.simulations += m
         # the objective in float64 numpy, on the same columns and parameters as the rollout
-        given = {k: np.asarray(v[:m], dtype=np.float64) for k, v in p.items()}
+        given = {k: np.asarray(v, dtype=np.float64) for k, v in p.items()}
         wide = {k: v if k == "status" else np.asarray(v, dtype=np.float64) for k, v in cols.items()}
         value = ob.evaluate(self.obj, {**wide, **given})
         return np.asarray(value, dtype=np.float64), mt.decode(cols, self.spec.plant)

@@ -202,6 +202,10 @@ def compare(rows: pd.DataFrame, ref: pd.DataFrame, cfg: Config, tol: float) -> d
     }
 
 
+def _here(fn, *args):
+    return fn(*args)
+
+
 def run_audit(cfg: Config, rows: pd.DataFrame, n: int | None = None, call=None) -> Audit:
     """Re-run `n` (default `simulation.audit`) samples of a sweep at `dt / 2` in float64.
 
@@ -220,7 +224,7 @@ def run_audit(cfg: Config, rows: pd.DataFrame, n: int | None = None, call=None) 
     ids, worst = audit_ids(rows, min(n, len(rows)), cfg.sweep.seed if cfg.sweep else 0)
     picked = rows[rows["sample_id"].isin(ids)].reset_index(drop=True)
     spec = reference_spec(cfg)
-    ref = (call or (lambda fn, *a: fn(*a)))(run_chunk, spec, picked, len(picked))
+    ref = (call or _here)(run_chunk, spec, picked, len(picked))
     numbers = compare(picked, ref, cfg, sim.audit_tol)
     return Audit(
         samples=len(picked), dt=sim.dt, dtype=sim.dtype, dt_ref=spec.dt, dtype_ref=spec.dtype,
