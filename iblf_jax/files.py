@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import fnmatch
-import json
 import os
 import secrets
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
@@ -137,22 +135,3 @@ def prepare_output(out: str | Path, patterns: tuple[str, ...], overwrite: bool, 
     for d in sorted((p for p in out.rglob("*") if p.is_dir()), key=lambda p: -len(p.parts)):
         d.rmdir()
     return out
-
-
-def hook_pause(key: str) -> None:
-    """Fault injection for the test suite only (as `sweep.chunks` has for chunks): pause
-    here while the file named by `key` in the JSON file that `IBLF_TEST_HOOKS` names does
-    not exist (at most 300 s), so that a test meets the process at this point. Unset:
-    nothing happens."""
-    path = os.environ.get("IBLF_TEST_HOOKS")
-    if not path:
-        return
-    try:
-        until = json.loads(Path(path).read_text()).get(key)
-    except (OSError, ValueError, AttributeError):
-        return
-    if not isinstance(until, str):
-        return
-    t0 = time.monotonic()
-    while not Path(until).exists() and time.monotonic() - t0 < 300:
-        time.sleep(0.05)

@@ -14,7 +14,7 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config
-from iblf_jax.files import hook_pause, write_atomic, write_text_atomic
+from iblf_jax.files import write_atomic, write_text_atomic
 from iblf_jax.integrate import Record, compiled_simulate
 from iblf_jax.params import as_params
 from iblf_jax.sweep.store import owned_output
@@ -85,7 +85,6 @@ def simulate_config(
     """
     out = Path(out) if out is not None else Path("results") / cfg.name
     with owned_output(out, OUTPUTS, overwrite, "iblf simulate", "write a simulation"):
-        hook_pause("simulate_pause")  # tests: meet the run holding its folder
         return simulate_into(cfg, out, figures)
 
 

@@ -3,9 +3,14 @@
 `IBLF_TEST_HOOKS` names a JSON file read before each chunk. Keys: `delay_s` (sleep before
 each chunk), `raise_at` (parts whose task always raises), `exit_at` (parts whose first
 worker dies: `os._exit` once, remembered by creating the file `exit_marker`), `hold_at`
-(parts that wait while the file `hold` exists). Unset, nothing happens.
+(parts that wait while the file `hold` exists), and two pauses outside the sweep:
+`trial_pause` (a search waits after writing each trial) and `simulate_pause` (`iblf
+simulate` waits holding its folder, before it runs), each until the file it names exists
+(at most 300 s). Unset, nothing happens.
 
-`install()` wraps the task function the executors run (`executors.execute`); in a CLI
+`install()` wraps the task function the executors run (`executors.execute`), the
+search's trial writer (`search.trials.write_trial`) and the simulation's writer
+(`run.simulate_into`), the functions the package calls through their modules; in a CLI
 process `install_cli()` does it when a command starts (inside `cli.main`, so that a
 Ctrl-C meets the command's own handling), and a Dask worker does it through this file
 as its preload (`dask_setup`).
@@ -22,14 +27,31 @@ from pathlib import Path
 PATH = Path(__file__).resolve()
 
 
-def apply(index: int) -> None:
-    """The faults the hook file asks for at part `index`."""
+def _hooks() -> dict:
     path = os.environ.get("IBLF_TEST_HOOKS")
     if not path:
-        return
+        return {}
     try:
         hooks = json.loads(Path(path).read_text())
     except (OSError, ValueError):
+        return {}
+    return hooks if isinstance(hooks, dict) else {}
+
+
+def pause(key: str) -> None:
+    """Wait while the file that the hook file names under `key` does not exist (300 s)."""
+    until = _hooks().get(key)
+    if not isinstance(until, str):
+        return
+    t0 = time.monotonic()
+    while not Path(until).exists() and time.monotonic() - t0 < 300:
+        time.sleep(0.05)
+
+
+def apply(index: int) -> None:
+    """The faults the hook file asks for at part `index`."""
+    hooks = _hooks()
+    if not hooks:
         return
     if index in hooks.get("raise_at", ()):
         raise RuntimeError(f"test hook: part {index} always raises")
@@ -58,12 +80,33 @@ def wrap(execute):
     return faulty
 
 
+def _paused(function, key: str, after: bool):
+    @functools.wraps(function)
+    def paused(*args, **kwargs):
+        if not after:
+            pause(key)
+        result = function(*args, **kwargs)
+        if after:
+            pause(key)
+        return result
+
+    paused.faulty = True
+    return paused
+
+
 def install() -> None:
-    """Wrap the task function of this process's executors (once)."""
+    """Wrap the task function of this process's executors and the search's and the
+    simulation's writers (once)."""
+    from iblf_jax import run
+    from iblf_jax.search import trials
     from iblf_jax.sweep import executors
 
     if not getattr(executors.execute, "faulty", False):
         executors.execute = wrap(executors.execute)
+    if not getattr(trials.write_trial, "faulty", False):
+        trials.write_trial = _paused(trials.write_trial, "trial_pause", after=True)
+    if not getattr(run.simulate_into, "faulty", False):
+        run.simulate_into = _paused(run.simulate_into, "simulate_pause", after=False)
 
 
 def install_cli() -> None:

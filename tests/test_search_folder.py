@@ -3,9 +3,9 @@ lost, nothing half-written, nothing deleted that the command did not write.
 
 Concurrency, SIGKILL and Ctrl-C are exercised with real processes (the `iblf` console
 script, as `tests/test_result_folder.py` launches it); the test hook file
-(`IBLF_TEST_HOOKS`, read by `files.hook_delay`) makes each process pause after a trial
-(`trial_delay_s`) or before its simulation (`simulate_delay_s`), so that the test meets
-it mid-run. Ground truth is an uninterrupted in-process search of the same config,
+(`IBLF_TEST_HOOKS`, read by the wrappers of `tests/faults.py`) makes each process pause
+after a trial (`trial_pause`) or before its simulation (`simulate_pause`), so that the
+test meets it mid-run. Ground truth is an uninterrupted in-process search of the same config,
 compared bit for bit (its wall times aside).
 """
 
@@ -36,8 +36,9 @@ SIM = {"t_final": 0.2, "dt": 2e-3, "settle_time": 0.1, "dtype": "float64"}
 VARY = {"x1_0": {"low": 0.0, "high": 0.78}, "k1": {"low": 0.5, "high": 2.0}}
 TRIALS = 4  # 2 methods x 2 trials
 LAUNCH = (
-    "import signal, runpy, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-    "sys.argv = ['iblf', *sys.argv[1:]]; runpy.run_module('iblf_jax.cli', run_name='__main__')"
+    "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+    f"sys.path.insert(0, {str(Path(__file__).parent)!r}); import faults; faults.install_cli(); "
+    "sys.argv = ['iblf', *sys.argv[1:]]; import iblf_jax.cli; sys.exit(iblf_jax.cli.main())"
 )
 
 

@@ -40,7 +40,7 @@ import pandas as pd
 from iblf_jax.config import Config, to_toml
 from iblf_jax.errors import IblfError
 from iblf_jax.estimate import mem_available as _mem_available  # tests patch it here
-from iblf_jax.files import hook_pause, write_atomic, write_text_atomic
+from iblf_jax.files import write_atomic, write_text_atomic
 from iblf_jax.schema.execution import Execution
 from iblf_jax.search import objective as ob
 from iblf_jax.search import trials as tf
@@ -433,7 +433,6 @@ def search(
 
         def done(p: Planned, trial: Trial) -> None:
             tf.write_trial(out, p, trial, fp)
-            hook_pause("trial_pause")  # tests: meet the search between two trials
 
         try:
             kept = kept_trials(out, planned, fp, quiet) if resume else {}
