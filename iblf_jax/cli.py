@@ -107,7 +107,7 @@ def _simulate(args) -> None:
 def _sweep(args) -> None:
     from iblf_jax.config import load_config, with_samples
     from iblf_jax.sweep.runner import run_sweep
-    from iblf_jax.sweep.summary import summarize
+    from iblf_jax.sweep.summary import written_headline
 
     cfg = load_config(args.config, args.overrides)
     if args.samples is not None:
@@ -115,8 +115,8 @@ def _sweep(args) -> None:
     if not getattr(args, "resume", False):
         _confirm(args, cfg, "sweep")
     out = run_sweep(cfg, args.out, resume=args.resume, overwrite=args.overwrite,
-                    quiet=args.quiet, scheduler=args.scheduler, report=False)  # fmt: skip
-    print(summarize(out, figures=True).headline)
+                    quiet=args.quiet, scheduler=args.scheduler)  # fmt: skip
+    print(written_headline(out))
     _audit_warning(out)
 
 

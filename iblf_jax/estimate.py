@@ -73,7 +73,7 @@ def of_sample_steps(steps: float, dtype: str, gradient_steps: float = 0.0) -> Es
 
 def sweep(cfg) -> Estimate | None:
     """A sweep (or a sensitivity study's derived sweep) of `cfg`."""
-    from iblf_jax.sweep.chunks import sample_count
+    from iblf_jax.sweep.plan import sample_count
 
     spec = cfg.spec()
     return of_sample_steps(float(sample_count(cfg)) * spec.n_steps, spec.dtype)

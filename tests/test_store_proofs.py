@@ -152,3 +152,27 @@ def test_a_killed_invocation_is_recorded_with_its_samples_and_time(tmp_path):
     assert resumed["state"] == "finished" and resumed["samples_run"] == 4
     assert meta["samples_run"] == 12 and meta["complete"] is True
     assert meta["wall_time_s"] == pytest.approx(killed["wall_time_s"] + resumed["wall_time_s"])
+
+
+def test_a_cli_sweep_verifies_each_part_twice_and_prints_its_summary_headline(
+    tmp_path, monkeypatch, capsys
+):
+    """The plan is made once and passed down: a part is checked by its task (is it on
+    disk already?) and once more when the sweep ends, and the summary counts the rows of
+    that last check instead of verifying the folder a third time. The headline the CLI
+    prints is the one `summarize` computes from the folder."""
+    from iblf_jax import cli
+    from iblf_jax.sweep.summary import summarize
+
+    checked = []
+    real = Store.verify_part
+    monkeypatch.setattr(Store, "verify_part",
+                        lambda self, i, *a: checked.append(i) or real(self, i, *a))  # fmt: skip
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(to_toml(config()))
+    out = tmp_path / "D"
+    assert cli.main(["sweep", str(cfg), "--out", str(out), "--quiet", "--yes"]) == 0
+    printed = capsys.readouterr().out.strip()
+    assert sorted(checked) == [0, 0, 1, 1, 2, 2]
+    assert (out / "summary.md").is_file()
+    assert printed == summarize(out).headline

@@ -569,8 +569,7 @@ def from_sweep(
 
     from iblf_jax.config import parse_config
     from iblf_jax.intervals import interval
-    from iblf_jax.sweep.chunks import plan
-    from iblf_jax.sweep.store import fingerprint
+    from iblf_jax.sweep.plan import SweepPlan
 
     store = Store(sweep_dir)
     if not store.config_path.is_file():
@@ -581,7 +580,8 @@ def from_sweep(
         method_ = cfg.sweep.method if cfg.sweep else None
         raise IblfError(f"{store.config_path}: sweep.method = {method_!r}: a binomial "
                          "estimate needs i.i.d. samples, sweep.method = 'random'")  # fmt: skip
-    bad = [c for c in store.check_parts(list(plan(cfg)), fingerprint(text)) if c.problem]
+    plan = SweepPlan.of(cfg, text)  # the parts carry the fingerprint of the text on disk
+    bad = [c for c in store.check_parts(list(plan.parts()), plan.fingerprint) if c.problem]
     if bad:
         raise IblfError(f"{store.out}: {len(bad)} part(s) do not hold what they claim "
                          f"({bad[0].path.name}: {bad[0].problem})")  # fmt: skip

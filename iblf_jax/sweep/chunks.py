@@ -13,7 +13,6 @@ from __future__ import annotations
 import functools
 import time
 import tomllib
-from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,29 +21,10 @@ import pandas as pd
 from iblf_jax import metrics as mt
 from iblf_jax.batching import run_padded
 from iblf_jax.config import Config, parse_config
-from iblf_jax.designs.sampling import check_design, draw_chunk
-from iblf_jax.errors import IblfError
+from iblf_jax.designs.sampling import draw_chunk
 from iblf_jax.params import Spec
+from iblf_jax.sweep.plan import sample_count
 from iblf_jax.sweep.store import PartProof, Store, fingerprint, now_iso
-
-
-def sample_count(cfg: Config) -> int:
-    """Samples in a sweep: `sweep.samples`, or the grid size for method `grid`."""
-    if cfg.sweep is None:
-        raise IblfError("the config has no [sweep] table: nothing to sweep")
-    sw = cfg.sweep
-    return check_design(dict(sw.vary), sw.method, sw.samples)
-
-
-def chunk_size(cfg: Config) -> int:
-    return min(cfg.sweep.chunk_size, sample_count(cfg))
-
-
-def plan(cfg: Config) -> Iterator[tuple[int, int, int]]:
-    """`(part index, first sample_id, one past the last)` of every chunk, lazily."""
-    n, size = sample_count(cfg), chunk_size(cfg)
-    for index in range(-(-n // size)):
-        yield index, index * size, min(n, (index + 1) * size)
 
 
 def chunk_table(cfg: Config, start: int, stop: int) -> pd.DataFrame:

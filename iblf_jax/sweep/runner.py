@@ -21,22 +21,16 @@ import numpy as np
 import pandas as pd
 
 from iblf_jax import metrics as mt
-from iblf_jax.config import Config, to_toml
+from iblf_jax.config import Config
 from iblf_jax.designs.sampling import design_bytes
 from iblf_jax.errors import IblfError
 from iblf_jax.estimate import mem_available as _mem_available  # tests patch it here
 from iblf_jax.process import require_x64
 from iblf_jax.schema.execution import parse_scheduler
-from iblf_jax.sweep.chunks import (
-    ChunkTask,
-    chunk_size,
-    plan,
-    run_chunk,
-    sample_count,
-    sample_table,
-)
+from iblf_jax.sweep.chunks import ChunkTask, run_chunk, sample_table
 from iblf_jax.sweep.executors import LocalExecutor, make_executor
-from iblf_jax.sweep.store import Store, fingerprint, new_invocation_id, now_iso
+from iblf_jax.sweep.plan import SweepPlan, sample_count
+from iblf_jax.sweep.store import Store, new_invocation_id, now_iso
 
 __all__ = [
     "IncompleteSweep",
@@ -57,30 +51,29 @@ def read_rows(out: str | Path) -> pd.DataFrame:
     return Store(out).read_rows()
 
 
-def host_bytes(cfg: Config) -> int:
+def host_bytes(plan: SweepPlan) -> int:
     """Host memory a sweep needs beyond the interpreter: the design a method must hold
     whole (LHS only), one chunk's tables and buffers, and the per-part bookkeeping."""
-    n, size = sample_count(cfg), chunk_size(cfg)
+    cfg = plan.cfg
     columns = (
         len(cfg.param_names) + len(mt.metric_names(cfg.plant_model, cfg.spec().controller)) + 4
     )
-    parts = -(-n // size)
     sw = cfg.sweep
     per_part = 600  # its plan entry, its check on resume, its task description
-    chunk = 16 * 8 * size * columns  # the chunk's tables, device buffers and padding
-    return design_bytes(dict(sw.vary), sw.method, sw.samples) + chunk + per_part * parts
+    chunk = 16 * 8 * plan.chunk_size * columns  # the chunk's tables, buffers and padding
+    return design_bytes(dict(sw.vary), sw.method, sw.samples) + chunk + per_part * plan.n_parts
 
 
-def check_size(cfg: Config) -> None:
+def check_size(plan: SweepPlan) -> None:
     """Refuse, before allocating anything, a sweep whose host-side tables cannot fit."""
-    need, have = host_bytes(cfg), _mem_available()
+    need, have = host_bytes(plan), _mem_available()
     if have is not None and need > 0.8 * have:
-        sw = cfg.sweep
+        cfg, sw = plan.cfg, plan.cfg.sweep
         if sw.method == "saltelli":  # a sensitivity study: its design is fixed
-            what = f"sensitivity.base = {cfg.sensitivity.base} ({sample_count(cfg)} runs)"
+            what = f"sensitivity.base = {cfg.sensitivity.base} ({plan.samples} runs)"
             advice = "use a smaller sensitivity.base or a smaller sweep.chunk_size"
         else:
-            what = f"sweep.samples = {sample_count(cfg)}"
+            what = f"sweep.samples = {plan.samples}"
             advice = "use fewer samples, a smaller chunk_size" + (
                 ", or method sobol/random (which never hold the whole design)"
                 if sw.method == "lhs"
@@ -162,17 +155,67 @@ def _versions() -> dict:
     }
 
 
-def _progress(total: int, initial: int, quiet: bool):
+def _scheduler(cfg: Config, given: str | None) -> tuple[str | None, str]:
+    """The scheduler a sweep runs on (`--scheduler`, else `execution.scheduler`) and the
+    name its errors give it; a given one is checked before anything is written."""
+    if given is None:  # the config's, validated when the config was loaded
+        return cfg.execution.scheduler, "execution.scheduler"
+    parse_scheduler(given, "--scheduler")
+    return given, "--scheduler"
+
+
+@contextlib.contextmanager
+def _progress(plan: SweepPlan, done: set[int], quiet: bool):
+    """A progress bar over all samples, starting at those of the parts already done."""
     if quiet:
-        return None
+        yield None
+        return
     from tqdm import tqdm
 
-    return tqdm(total=total, initial=initial, unit="sample", unit_scale=True, smoothing=0.1,
-                desc="sweep", dynamic_ncols=True, file=sys.stderr)  # fmt: skip
+    initial = sum(b - a for i, a, b in plan.parts() if i in done)
+    with tqdm(total=plan.samples, initial=initial, unit="sample", unit_scale=True,
+              smoothing=0.1, desc="sweep", dynamic_ncols=True, file=sys.stderr) as bar:  # fmt: skip
+        yield bar
 
 
-def _meta(cfg: Config, store: Store, meta: dict, n: int, complete: bool, failed) -> dict:
-    spec = cfg.spec()
+def _valid_parts(store: Store, plan: SweepPlan, quiet: bool) -> set[int]:
+    """The parts on disk that prove their contents; the others are removed (and re-run)."""
+    done = set()
+    for check in store.check_parts(list(plan.parts()), plan.fingerprint):
+        if check.problem is None:
+            done.add(check.index)
+            continue
+        if not quiet:
+            print(f"{check.path}: {check.problem}; running it again", file=sys.stderr)
+        store.remove_part(check.index)
+    return done
+
+
+def _valid_rows(store: Store, plan: SweepPlan) -> int:
+    """The rows of the parts on disk that prove their contents."""
+    checks = store.check_parts(list(plan.parts()), plan.fingerprint)
+    return sum(c.proof.rows for c in checks if c.problem is None)
+
+
+def _tasks(plan: SweepPlan, out: Path, invocation: str, done: set[int],
+           max_parts: int | None) -> list[ChunkTask]:  # fmt: skip
+    """The chunk tasks of the parts not done (the first `max_parts` of them)."""
+    todo = [p for p in plan.parts() if p[0] not in done][:max_parts]
+    return [ChunkTask(str(out), plan.fingerprint, i, a, b, plan.chunk_size, invocation)
+            for i, a, b in todo]  # fmt: skip
+
+
+def _incomplete(failed: list, tried: int, out: Path) -> IncompleteSweep:
+    names = ", ".join(f"{o.task.describe()}: {o.error}" for o in failed[:3])
+    return IncompleteSweep(
+        f"{len(failed)} of {tried} chunks failed on every try ({names}"
+        f"{', ...' if len(failed) > 3 else ''}); the other parts are written and "
+        f"`iblf sweep CONFIG --resume --out {out}` retries the failed ones"
+    )
+
+
+def _meta(plan: SweepPlan, store: Store, meta: dict, complete: bool, failed) -> dict:
+    cfg, spec = plan.cfg, plan.cfg.spec()
     store.reconcile_invocations(meta)
     invs = meta.get("invocations", [])
     wall = sum(i.get("wall_time_s", 0.0) for i in invs)
@@ -181,9 +224,9 @@ def _meta(cfg: Config, store: Store, meta: dict, n: int, complete: bool, failed)
         "name": cfg.name, "plant": cfg.plant, "versions": _versions(),
         "devices": [str(d) for d in jax.devices()], "backend": jax.default_backend(),
         "dtype": spec.dtype, "dt": spec.dt, "t_final": spec.t_final, "n_steps": spec.n_steps,
-        "projection": spec.projection, "controller": spec.controller, "samples": n,
-        "chunk_size": cfg.sweep.chunk_size,
-        "fingerprint": fingerprint(to_toml(cfg)), "complete": complete,
+        "projection": spec.projection, "controller": spec.controller,
+        "samples": plan.samples, "chunk_size": cfg.sweep.chunk_size,
+        "fingerprint": plan.fingerprint, "complete": complete,
         "start_time": invs[0]["start_time"] if invs else now_iso(), "end_time": now_iso(),
         "wall_time_s": wall, "invocations": invs, "samples_run": ran,
         "samples_per_second": ran / wall if wall > 0 and ran else None,
@@ -237,23 +280,15 @@ def run_sweep(
     top-level files the calling command writes beside the sweep, which `overwrite` may
     delete with the sweep's own (under the lock). Returns the folder.
     """
-    if cfg.sweep is None:
-        raise IblfError("the config has no [sweep] table: nothing to sweep")
     if resume and overwrite:
         raise IblfError("--resume and --overwrite exclude each other")
     out = Path(out) if out is not None else Path("results") / cfg.name
-    n, size = sample_count(cfg), chunk_size(cfg)
-    check_size(cfg)
+    plan = SweepPlan.of(cfg)  # the design check, the fingerprint and the chunks, once
+    check_size(plan)
     require_x64(cfg.simulation.dtype)
     if cfg.simulation.audit:  # the audit re-runs samples in float64: refuse now, not after
         require_x64("float64")
-    where = "--scheduler" if scheduler is not None else "execution.scheduler"
-    if scheduler is not None:
-        parse_scheduler(scheduler, where)  # fails before anything is written
-    else:
-        scheduler = cfg.execution.scheduler  # validated when the config was loaded
-    text = to_toml(cfg)
-    fp = fingerprint(text)
+    scheduler, where = _scheduler(cfg, scheduler)
     store = Store(out)
     _precheck(store, resume, overwrite)
     own = executor is None  # connect (or start a LocalCluster) before writing anything
@@ -262,61 +297,37 @@ def run_sweep(
         if own:
             outer.callback(executor.close)
         outer.enter_context(store.lock("run a sweep"))
-        _prepare(store, text, resume, overwrite, also_owned)
-        parts = list(plan(cfg))
-        done = set()
-        for check in store.check_parts(parts, fp):
-            if check.problem is None:
-                done.add(check.index)
-                continue
-            if not quiet:
-                print(f"{check.path}: {check.problem}; running it again", file=sys.stderr)
-            store.remove_part(check.index)
+        _prepare(store, plan.text, resume, overwrite, also_owned)
+        done = _valid_parts(store, plan, quiet)  # a part on disk is trusted once verified
         inv = new_invocation_id()
-        todo = [p for p in parts if p[0] not in done]
-        if max_parts is not None:
-            todo = todo[:max_parts]
-        tasks = (ChunkTask(str(out), fp, i, a, b, size, inv) for i, a, b in todo)
-
-        with contextlib.ExitStack() as stack:
-            meta, record = store.start_invocation(
-                inv, scheduler or getattr(executor, "name", "custom")
-            )
-            store.write_meta(_meta(cfg, store, meta, n, False, []))
-            t0 = time.perf_counter()
-            bar = _progress(n, sum(b - a for i, a, b in parts if i in done), quiet)
-            if bar is not None:
-                stack.callback(bar.close)
-            tally = _Tally()
-            try:
+        tasks = _tasks(plan, out, inv, done, max_parts)
+        meta, record = store.start_invocation(inv, scheduler or getattr(executor, "name", "custom"))
+        store.write_meta(_meta(plan, store, meta, False, []))
+        tally, t0 = _Tally(), time.perf_counter()
+        try:
+            with _progress(plan, done, quiet) as bar:
                 tally.drain(executor.run(tasks), bar, quiet)
-            finally:
-                if own and tally.state != "finished":  # no worker of ours writes a part
-                    executor.close()  # after this (a finished run has none in flight)
-                record.update(state=tally.state, end_time=now_iso(),
-                              wall_time_s=time.perf_counter() - t0)  # fmt: skip
-                valid = {c.index for c in store.check_parts(parts, fp) if c.problem is None}
-                complete = len(valid) == len(parts)
-                store.write_meta(_meta(cfg, store, meta, n, complete, tally.failed))
-                if tally.state == "interrupted":
-                    print(f"interrupted: {out} is resumable with "
-                          f"`iblf sweep CONFIG --resume --out {out}`", file=sys.stderr)  # fmt: skip
-        failed = tally.failed
-        if failed:
-            names = ", ".join(f"{o.task.describe()}: {o.error}" for o in failed[:3])
-            raise IncompleteSweep(
-                f"{len(failed)} of {len(todo)} chunks failed on every try ({names}"
-                f"{', ...' if len(failed) > 3 else ''}); the other parts are written and "
-                f"`iblf sweep CONFIG --resume --out {out}` retries the failed ones"
-            )
+        finally:
+            if own and tally.state != "finished":  # no worker of ours writes a part
+                executor.close()  # after this (a finished run has none in flight)
+            record.update(state=tally.state, end_time=now_iso(),
+                          wall_time_s=time.perf_counter() - t0)  # fmt: skip
+            rows = _valid_rows(store, plan)  # the parts now on disk, verified again
+            complete = rows == plan.samples
+            store.write_meta(_meta(plan, store, meta, complete, tally.failed))
+            if tally.state == "interrupted":
+                print(f"interrupted: {out} is resumable with "
+                      f"`iblf sweep CONFIG --resume --out {out}`", file=sys.stderr)  # fmt: skip
+        if tally.failed:
+            raise _incomplete(tally.failed, len(tasks), out)
         if complete:  # the step-size audit (simulation.audit samples at dt / 2, float64)
             from iblf_jax.sweep.audit import audit_sweep
 
             audit_sweep(cfg, store, call=getattr(executor, "call", None))  # where chunks ran
         if complete and report:
-            from iblf_jax.sweep.summary import summarize
+            from iblf_jax.sweep.summary import write_summary
 
-            summarize(out, figures=True, store=store)
+            write_summary(store, plan, rows, figures=True)  # the parts verified above
     return out
 
 

@@ -20,13 +20,12 @@ import pandas as pd
 
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config, parse_config
-from iblf_jax.designs.sampling import check_design
 from iblf_jax.designs.vary import Choice, Range
 from iblf_jax.errors import IblfError
 from iblf_jax.files import write_atomic, write_text_atomic
 from iblf_jax.status import OK_LABEL
-from iblf_jax.sweep.chunks import plan
-from iblf_jax.sweep.store import Store, fingerprint
+from iblf_jax.sweep.plan import SweepPlan
+from iblf_jax.sweep.store import Store
 
 N_BINS = 8
 FIGURE_ROWS = 50_000
@@ -207,9 +206,10 @@ def rerun_command(out: Path, row: pd.Series, varied) -> str:
     return f"iblf simulate {out / 'config.toml'} --out {rerun} {sets}"
 
 
-def markdown(counts: dict, n_rows: int, cfg: Config, worst: pd.DataFrame, bins: pd.DataFrame,
-             out: Path = Path("DIR"), audit: dict | None = None) -> str:  # fmt: skip
-    total = check_design(dict(cfg.sweep.vary), cfg.sweep.method, cfg.sweep.samples)
+def markdown(counts: dict, n_rows: int, plan: SweepPlan, worst: pd.DataFrame,
+             bins: pd.DataFrame, out: Path = Path("DIR"),
+             audit: dict | None = None) -> str:  # fmt: skip
+    cfg, total = plan.cfg, plan.samples
     ok = int(counts.get(OK_LABEL, 0))
     lines = [f"# Sweep `{cfg.name}`: worst cases", ""]
     if audit:  # the step-size audit, from meta.json (iblf_jax.sweep.audit)
@@ -286,9 +286,18 @@ def headline(counts: dict, n_rows: int, worst: pd.DataFrame, out: Path) -> str:
 # ---------------------------------------------------------------- the folder
 
 
-def _verified(store: Store, cfg: Config, text: str) -> int:
+def written_headline(out: str | Path) -> str:
+    """The headline of the summary a sweep has written (its `summary.parquet` and the
+    status counts of its `meta.json`), read back without verifying the parts again."""
+    store = Store(out)
+    worst = pd.read_parquet(store.out / "summary.parquet")
+    counts = store.read_meta()["status_counts"]
+    return headline(counts, sum(counts.values()), worst, store.out)
+
+
+def _verified(store: Store, plan: SweepPlan) -> int:
     """Refuse a folder whose parts do not prove their contents; returns the rows on disk."""
-    checks = store.check_parts(list(plan(cfg)), fingerprint(text))
+    checks = store.check_parts(list(plan.parts()), plan.fingerprint)
     bad = [c for c in checks if c.problem]
     if bad:
         named = "; ".join(f"{c.path.name}: {c.problem}" for c in bad[:4])
@@ -327,32 +336,39 @@ def summarize(out: str | Path, figures: bool = True, store: Store | None = None)
         raise IblfError(f"{store.config_path}: {err}") from None
     if cfg.sweep is None:
         raise IblfError(f"{store.config_path}: no [sweep] table: not a sweep folder")
+    plan = SweepPlan.of(cfg, text)  # the parts carry the fingerprint of the text on disk
     with store.lock("write its summary"):
-        n_rows = _verified(store, cfg, text)
-        if n_rows == 0:
-            raise IblfError(f"{out}: no result parts under {store.samples}")
-        metrics = tuple(mt.metric_names(cfg.plant_model, cfg.spec().controller))
-        worst_acc = WorstCases(metrics, tuple(cfg.sweep.vary))
-        bin_acc = BinStats(dict(cfg.sweep.vary))
-        counts: dict = {}
-        fails: Counter = Counter()
-        for part in store.iter_parts():
-            worst_acc.add(part)
-            bin_acc.add(part)
-            for k, v in part["status"].value_counts().items():
-                counts[k] = counts.get(k, 0) + int(v)
-            fails.update(part.loc[part["status"] != OK_LABEL, "fail_var"].tolist())
-        counts["_fail_vars"] = dict(fails)
-        worst, bins = worst_acc.table(), bin_acc.table()
-        audit = store.read_meta().get("audit")  # only a complete sweep has one
-        text_md = markdown(counts, n_rows, cfg, worst, bins, out, audit)
-        write_text_atomic(out / "summary.md", text_md)
-        write_atomic(out / "summary.parquet", lambda f: worst.to_parquet(f, index=False))
-        write_atomic(out / "summary_bins.parquet", lambda f: bins.to_parquet(f, index=False))
-        rows = _figure_rows(store, cfg, n_rows)
-        if figures:
-            from iblf_jax.sweep.figures import sweep_figures
+        return write_summary(store, plan, _verified(store, plan), figures)
 
-            for problem in sweep_figures(rows, bins, cfg, store.figures):
-                print(f"figure skipped: {problem}", file=sys.stderr)
+
+def write_summary(store: Store, plan: SweepPlan, n_rows: int, figures: bool = True) -> Summary:
+    """`summarize` of a folder whose `n_rows` rows the caller holds the lock of and has
+    verified against `plan` (`run_sweep` at its end)."""
+    cfg, out = plan.cfg, store.out
+    if n_rows == 0:
+        raise IblfError(f"{out}: no result parts under {store.samples}")
+    metrics = tuple(mt.metric_names(cfg.plant_model, cfg.spec().controller))
+    worst_acc = WorstCases(metrics, tuple(cfg.sweep.vary))
+    bin_acc = BinStats(dict(cfg.sweep.vary))
+    counts: dict = {}
+    fails: Counter = Counter()
+    for part in store.iter_parts():
+        worst_acc.add(part)
+        bin_acc.add(part)
+        for k, v in part["status"].value_counts().items():
+            counts[k] = counts.get(k, 0) + int(v)
+        fails.update(part.loc[part["status"] != OK_LABEL, "fail_var"].tolist())
+    counts["_fail_vars"] = dict(fails)
+    worst, bins = worst_acc.table(), bin_acc.table()
+    audit = store.read_meta().get("audit")  # only a complete sweep has one
+    text_md = markdown(counts, n_rows, plan, worst, bins, out, audit)
+    write_text_atomic(out / "summary.md", text_md)
+    write_atomic(out / "summary.parquet", lambda f: worst.to_parquet(f, index=False))
+    write_atomic(out / "summary_bins.parquet", lambda f: bins.to_parquet(f, index=False))
+    rows = _figure_rows(store, cfg, n_rows)
+    if figures:
+        from iblf_jax.sweep.figures import sweep_figures
+
+        for problem in sweep_figures(rows, bins, cfg, store.figures):
+            print(f"figure skipped: {problem}", file=sys.stderr)
     return Summary(text_md, worst, bins, rows, headline(counts, n_rows, worst, out))
