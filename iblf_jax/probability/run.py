@@ -455,7 +455,7 @@ def estimate(cfg: Config, lim: LimitState, quiet: bool = True, save=None, resume
 
 
 def _require_run(out: Path) -> None:
-    if not (out / "config.toml").is_file():
+    if not Store(out).exists():
         raise IblfError(f"--resume: {out} holds no iblf probability run (no config.toml); "
                          "run without --resume")  # fmt: skip
 

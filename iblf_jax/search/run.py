@@ -362,11 +362,11 @@ def _owned(out: Path, text: str, overwrite: bool, resume: bool) -> Iterator[Path
     if not resume:
         with owned_output(out, OUTPUTS, overwrite, "iblf search", "run a search",
                           "use --resume to complete the search in it, or ") as out:  # fmt: skip
-            write_text_atomic(out / "config.toml", text)
+            Store(out).write_config(text)
             yield out
         return
     store = Store(out)
-    if not store.exists() and not (out / ".lock").exists():
+    if not store.ever_owned():
         raise IblfError(f"--resume: {out} holds no search (no config.toml); run without it")
     with store.lock("run a search"):
         if not store.exists():

@@ -53,18 +53,19 @@ def sensitivity_config(cfg: Config) -> Config:
 def analyse(out: str | Path) -> SensitivityResult:
     """Indices, table and figure from the rows of a finished sensitivity sweep in `out`,
     written under the folder's owner lock."""
-    out = Path(out)
-    if not (out / "config.toml").is_file():
-        raise IblfError(f"{out}: not a sensitivity sweep folder (no config.toml)")
-    with Store(out).lock("write a sensitivity analysis"):
-        return _analyse(out)
+    store = Store(out)
+    if not store.exists():
+        raise IblfError(f"{store.out}: not a sensitivity sweep folder (no config.toml)")
+    with store.lock("write a sensitivity analysis"):
+        return _analyse(store)
 
 
-def _analyse(out: Path) -> SensitivityResult:
-    cfg = load_config(out / "config.toml")
+def _analyse(store: Store) -> SensitivityResult:
+    out = store.out
+    cfg = load_config(store.config_path)
     if cfg.sweep is None or cfg.sweep.method != "saltelli" or cfg.sensitivity is None:
         raise IblfError(f"{out}: not a sensitivity sweep (sweep.method is not 'saltelli')")
-    rows = Store(out).read_rows()
+    rows = store.read_rows()
     if len(rows) != cfg.sweep.samples:
         raise IblfError(
             f"{out}: {len(rows)} of {cfg.sweep.samples} design rows on disk; finish the sweep "
@@ -83,7 +84,7 @@ def _analyse(out: Path) -> SensitivityResult:
         f"{sens.resamples} bootstrap resamples.",
         "",
     ]
-    audit = _audit_line(out)
+    audit = _audit_line(store)
     if audit:
         intro += [audit + ".", ""]
     text = report.markdown(indices, title=f"Sensitivity of `{cfg.name}`", lines_before=intro)
@@ -94,13 +95,8 @@ def _analyse(out: Path) -> SensitivityResult:
     return SensitivityResult(out, indices, text)
 
 
-def _audit_line(out: Path) -> str | None:
-    import json
-
-    try:
-        audit = json.loads((out / "meta.json").read_text()).get("audit")
-    except (OSError, ValueError):
-        return None
+def _audit_line(store: Store) -> str | None:
+    audit = store.read_meta().get("audit")
     if not audit:
         return None
     from iblf_jax.sweep.audit import verdict

@@ -91,7 +91,7 @@ def _precheck(store: Store, resume: bool, overwrite: bool) -> None:
     if store.out.exists() and not store.out.is_dir():
         raise IblfError(f"output folder {str(store.out)!r} is a file, not a folder")
     store.check_shape()
-    if resume and not store.exists() and not (store.out / ".lock").exists():
+    if resume and not store.ever_owned():
         raise IblfError(f"--resume: {store.out} holds no sweep (no config.toml); run without it")
     if not resume and not overwrite and not store.is_empty():
         if any(p.name != ".lock" for p in store.out.iterdir()):

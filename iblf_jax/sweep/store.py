@@ -148,11 +148,19 @@ class Store:
     def figures(self) -> Path:
         return self.out / FIGURES_DIR
 
+    @property
+    def lock_path(self) -> Path:
+        return self.out / LOCK
+
     def part_path(self, index: int) -> Path:
         return self.samples / PART.format(index)
 
     def exists(self) -> bool:
         return self.config_path.is_file()
+
+    def ever_owned(self) -> bool:
+        """Has a run held this folder (its `config.toml` or its lock file is there)?"""
+        return self.exists() or self.lock_path.exists()
 
     def is_empty(self) -> bool:
         return not self.out.exists() or not any(self.out.iterdir())
@@ -172,7 +180,7 @@ class Store:
     def owner(self) -> str:
         """Who holds (or last held) the lock, from the lock file; '' when unknown."""
         try:
-            info = json.loads((self.out / LOCK).read_text())
+            info = json.loads(self.lock_path.read_text())
         except (OSError, ValueError):
             return ""
         return (f"pid {info.get('pid')} on {info.get('host')} since {info.get('since')}"
@@ -186,8 +194,7 @@ class Store:
         if self._lock_fd is not None:
             return
         check_writable_dir(self.out)
-        path = self.out / LOCK
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -484,8 +491,8 @@ def owned_output(out: str | Path, patterns: tuple[str, ...], overwrite: bool, cm
     block. A folder without a lock file is checked first, so that a refused command
     creates nothing; the checks are repeated under the lock.
     """
-    out = Path(out)
-    if not (out / LOCK).exists():
-        check_output(out, patterns, overwrite, cmd, resume_hint)
-    with Store(out).lock(what):
+    store = Store(out)
+    if not store.lock_path.exists():
+        check_output(store.out, patterns, overwrite, cmd, resume_hint)
+    with store.lock(what):
         yield prepare_output(out, patterns, overwrite, cmd, resume_hint)
