@@ -6,7 +6,8 @@ and (`--segments`) the saving of dropping failed lanes between segments
 Runs the first `--samples` points of `configs/case1_robustness.toml` (40 s, factored
 fast path, one batch sharded over the CPU devices, as a sweep chunk runs), each timed
 after a warm-up compile, and prints the figures. A run is
-`INTEGRATOR[/PROJECTION][@DTYPE]:DT` (defaults: the main job's):
+`INTEGRATOR[/PROJECTION][@DTYPE]:DT[>FROM:COARSE_DT]` (defaults: the main job's; the
+graded step as in `benchmarks/dt_study.py`):
 
     nice -n 10 python benchmarks/audited_speed.py [--samples 1024] \\
         [--runs rk4/frozen@float64:5e-4,rk4/located@float64:1e-3] [--repeats 1] [--segments]
@@ -17,11 +18,11 @@ Not a test: the numbers depend on the machine and its load (print `uptime` with 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 
 import jax
 import numpy as np
+from dt_study import parse_run
 
 from iblf_jax.batching import batch_sharding, batched_rollout
 from iblf_jax.config import load_config, with_samples
@@ -70,13 +71,8 @@ def main() -> None:
     print("| step | dtype | dt | rollout | s | samples/s | failed samples |")
     print("|---|---|---|---|---|---|---|")
     for run in a.runs.split(","):
-        step, dt = run.split(":")
-        step, _, dtype = step.partition("@")
-        integrator, _, projection = step.partition("/")
-        sim = dataclasses.replace(cfg.simulation, dt=float(dt), integrator=integrator,
-                                  dtype=dtype or cfg.simulation.dtype,
-                                  projection=projection or cfg.simulation.projection)  # fmt: skip
-        spec = dataclasses.replace(cfg, simulation=sim).spec()
+        step, dt, _, c = parse_run(cfg, run)
+        spec = c.spec()
         pad = np.concatenate([np.arange(len(rows)), np.full(size - len(rows), len(rows) - 1)])
         params = {n: np.asarray(rows[n].to_numpy()[pad], spec.jnp_dtype)
                   for n in spec.param_names}  # fmt: skip
@@ -87,7 +83,7 @@ def main() -> None:
             seconds, cols = timed(fn, a.repeats)
             failed = int(np.sum(np.asarray(cols["status"])[: len(rows)] != 0))
             print(
-                f"| {step} | {spec.dtype} | {float(dt):g} | {label} | {seconds:.1f} | "
+                f"| {step} | {spec.dtype} | {dt} | {label} | {seconds:.1f} | "
                 f"{len(rows) / seconds:.1f} | {failed} |",
                 flush=True,
             )

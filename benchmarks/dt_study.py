@@ -11,8 +11,10 @@ no status changes, against both. Prints a markdown table:
     nice -n 10 python benchmarks/dt_study.py [--samples 256] [--ref-dt 2.5e-4] \\
         [--runs rk4:1e-3,rk4/located:1.6e-3,rk4/located@float64:1e-3,...] [--cache DIR]
 
-A run is `INTEGRATOR[/PROJECTION][@DTYPE]:DT` (default projection and dtype: the main
-job's); `--cache` keeps each run's rows as `INTEGRATOR_DT_PROJECTION_DTYPE.parquet`.
+A run is `INTEGRATOR[/PROJECTION][@DTYPE]:DT[>FROM:COARSE_DT]` (default projection and
+dtype: the main job's; `>FROM:COARSE_DT` a graded step, `dt` up to `FROM` seconds, then
+`COARSE_DT`; without it the step is uniform whatever the config says); `--cache` keeps
+each run's rows as `INTEGRATOR_DT[_FROM_COARSE_DT]_PROJECTION_DTYPE.parquet`.
 """
 
 from __future__ import annotations
@@ -34,11 +36,31 @@ from iblf_jax.sweep.chunks import run_chunk, sample_table
 CONFIG = "configs/case1_robustness.toml"
 
 
-def with_step(cfg, dt: float, integrator: str, dtype: str | None = None, projection=None):
+def with_step(cfg, dt: float, integrator: str, dtype: str | None = None, projection=None,
+              coarse: tuple[float, float] | None = None):  # fmt: skip
+    """`cfg` with this step; `coarse = (from, coarse_dt)` a graded step, None uniform."""
     sim = dataclasses.replace(cfg.simulation, dt=dt, integrator=integrator,
                               dtype=dtype or cfg.simulation.dtype,
-                              projection=projection or cfg.simulation.projection)  # fmt: skip
+                              projection=projection or cfg.simulation.projection,
+                              coarse_from=coarse[0] if coarse else None,
+                              coarse_dt=coarse[1] if coarse else None)  # fmt: skip
     return dataclasses.replace(cfg, simulation=sim)
+
+
+def parse_run(cfg, run: str):
+    """`(step label, dt label, file label, config)` of a run `INTEGRATOR[/PROJECTION]
+    [@DTYPE]:DT[>FROM:COARSE_DT]`."""
+    step, _, rest = run.partition(":")
+    dt, _, graded = rest.partition(">")
+    coarse = tuple(map(float, graded.split(":"))) if graded else None
+    step, _, dtype = step.partition("@")
+    integrator, _, projection = step.partition("/")
+    c = with_step(cfg, float(dt), integrator, dtype or None, projection or None, coarse)
+    dt_label = f"{float(dt):g}" + (f" to {coarse[0]:g} s, then {coarse[1]:g}" if coarse else "")
+    graded_part = f"_{coarse[0]:g}_{coarse[1]:g}" if coarse else ""
+    sim = c.simulation
+    label = f"{integrator}_{float(dt):g}{graded_part}_{sim.projection}_{sim.dtype}"
+    return step, dt_label, label, c
 
 
 def reference_rows(cfg, rows: pd.DataFrame, dt: float, projection: str) -> pd.DataFrame:
@@ -104,11 +126,7 @@ def main() -> None:
     )
     print("|---|---|---|---|---|---|---|---|")
     for run in a.runs.split(","):
-        step, dt = run.split(":")
-        step, _, dtype = step.partition("@")
-        integrator, _, projection = step.partition("/")
-        c = with_step(cfg, float(dt), integrator, dtype or None, projection or None)
-        label = f"{integrator}_{float(dt):g}_{c.simulation.projection}_{c.simulation.dtype}"
+        step, dt, label, c = parse_run(cfg, run)
         got = cached(key(label),
                      lambda c=c: run_chunk(c.spec(), rows, len(rows)))  # fmt: skip
         fine = compare(got, ref, c, tol)
@@ -116,7 +134,7 @@ def main() -> None:
         passes = not fine["flagged_ids"] and not audit.flagged
         verdict = "**flagged**" if audit.flagged else "passes"
         changed = f"{100 * fine['status_changed']:.1f} % ({100 * fine['outcome_changed']:.1f} %)"
-        print(f"| {step} | {c.simulation.dtype} | {float(dt):g} | {largest(fine['metrics'])} | "
+        print(f"| {step} | {c.simulation.dtype} | {dt} | {largest(fine['metrics'])} | "
               f"{len(fine['flagged_ids'])} | {changed} | {verdict}: {largest(audit.metrics)} | "
               f"{'**yes**' if passes else 'no'} |", flush=True)  # fmt: skip
 

@@ -66,7 +66,8 @@ class Config:
         return Spec.from_times(
             self.plant_model, s.t_final, s.dt, s.settle_time,
             projection=s.projection, dtype=s.dtype, controller=s.controller,
-            integrator=s.integrator, step="factored",
+            integrator=s.integrator, step="factored", coarse_dt=s.coarse_dt,
+            coarse_from=s.coarse_from,
         )  # fmt: skip
 
     @property
@@ -257,6 +258,11 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
         from iblf_jax.metrics import metric_names
 
         search = parse_search(raw["search"], metric_names(plant, controller))
+        if "gradient" in search.methods and simulation.coarse_dt is not None:
+            raise IblfError(
+                "search.methods: 'gradient' differentiates a rollout of one step size; "
+                "leave out simulation.coarse_dt (a graded step) for it"
+            )
     probability = None
     if "probability" in raw:
         if sweep is None:
@@ -332,8 +338,10 @@ def to_toml(cfg: Config) -> str:
     lines = [f"name = {_toml_value(cfg.name)}", f"plant = {_toml_value(cfg.plant)}", "", "[params]"]
     lines += [f"{k} = {_toml_value(v)}" for k, v in cfg.params.items()]
     lines += ["", "[simulation]"]
-    lines += [
-        f"{k} = {_toml_value(getattr(cfg.simulation, k))}" for k in Simulation.__dataclass_fields__
+    lines += [  # an unset optional setting (None) is left out: old texts stay the same
+        f"{k} = {_toml_value(getattr(cfg.simulation, k))}"
+        for k in Simulation.__dataclass_fields__
+        if getattr(cfg.simulation, k) is not None
     ]
     if cfg.sweep is not None:
         lines += ["", "[sweep]"]

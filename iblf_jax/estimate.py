@@ -76,7 +76,7 @@ def sweep(cfg) -> Estimate | None:
     from iblf_jax.sweep.plan import sample_count
 
     spec = cfg.spec()
-    return of_sample_steps(float(sample_count(cfg)) * spec.n_steps, spec.dtype)
+    return of_sample_steps(float(sample_count(cfg)) * spec.steps_total, spec.dtype)
 
 
 def search(cfg) -> Estimate | None:
@@ -85,7 +85,7 @@ def search(cfg) -> Estimate | None:
     sims = float(s.budget) * s.trials
     forward = sims * sum(m != "gradient" for m in s.methods)
     gradient = sims * sum(m == "gradient" for m in s.methods)
-    return of_sample_steps(forward * spec.n_steps, spec.dtype, gradient * spec.n_steps)
+    return of_sample_steps(forward * spec.steps_total, spec.dtype, gradient * spec.steps_total)
 
 
 def check(estimate: Estimate | None, limit: float, yes: bool, command: str, ask=None) -> str:

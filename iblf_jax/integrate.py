@@ -172,11 +172,9 @@ def simulate(p: Params, spec: Spec) -> dict[str, jnp.ndarray]:
     sweep runs).
     """
     carry = initial_carry(p, spec)
-    step_fn = step_function(spec)
-    steps = jnp.arange(spec.n_steps)
-    body = lambda c, k: (advance(c, k, p, spec, step_fn), None)  # noqa: E731
-    carry, _ = jax.lax.scan(body, carry, steps)
-    return finish(carry, p, spec)
+    for piece, start, length in spec.phases():  # one scan per step size (§3.7)
+        carry = run_steps(carry, p, piece, start, length)
+    return finish(carry, p, spec.phases()[-1][0])
 
 
 def simulate_batch(ps: Params, spec: Spec) -> dict[str, jnp.ndarray]:
@@ -192,16 +190,22 @@ def simulate_batch(ps: Params, spec: Spec) -> dict[str, jnp.ndarray]:
     substep = factored_substep if spec.step == "factored" else reference_substep
     dtype = spec.jnp_dtype
 
-    def body(carry, k):
-        t = k.astype(dtype) * jnp.asarray(spec.dt, dtype)
-        alive = carry.status.code == mt.OK
-        result = located_batch_step(substep, t, carry.y, ps, alive, spec)
-        given = lambda c, p, r: advance(c, k, p, spec, lambda *_: r)  # noqa: E731
-        return jax.vmap(given)(carry, ps, result), None
+    def located_steps(carry, piece: Spec, start: int, length: int):
+        def body(carry, k):
+            t = k.astype(dtype) * jnp.asarray(piece.dt, dtype)
+            alive = carry.status.code == mt.OK
+            result = located_batch_step(substep, t, carry.y, ps, alive, piece)
+            given = lambda c, p, r: advance(c, k, p, piece, lambda *_: r)  # noqa: E731
+            return jax.vmap(given)(carry, ps, result), None
+
+        carry, _ = jax.lax.scan(body, carry, start + jnp.arange(length))
+        return carry
 
     carry = jax.vmap(lambda p: initial_carry(p, spec))(ps)
-    carry, _ = jax.lax.scan(body, carry, jnp.arange(spec.n_steps))
-    return jax.vmap(lambda c, p: finish(c, p, spec))(carry, ps)
+    for piece, start, length in spec.phases():  # one scan per step size (§3.7)
+        carry = located_steps(carry, piece, start, length)
+    last = spec.phases()[-1][0]
+    return jax.vmap(lambda c, p: finish(c, p, last))(carry, ps)
 
 
 class Record(NamedTuple):
@@ -223,29 +227,36 @@ def simulate_recorded(p: Params, spec: Spec, every: int):
     if every < 1:
         raise IblfError(f"record every must be >= 1 step, got {every}")
     dtype = spec.jnp_dtype
-    blocks, rest = divmod(spec.n_steps, every)
-    step_fn = step_function(spec)
+    carry, pieces = initial_carry(p, spec), []
+    for piece, start, length in spec.phases():  # a graded step records per piece (§3.7)
+        per = max(1, round(every * spec.dt / piece.dt))
+        carry, recs = _recorded_steps(carry, p, piece, start, length, per)
+        pieces.append(recs)
+    last = spec.phases()[-1][0]
+    end = _record(carry, jnp.asarray(spec.t_final, dtype), p, last)
+    end = jax.tree.map(lambda x: x[None], end)
+    recs = jax.tree.map(lambda *a: jnp.concatenate(a), *pieces, end)
+    return finish(carry, p, last), recs
 
-    def run(carry, start, length):
-        steps = start + jnp.arange(length)
-        carry, _ = jax.lax.scan(lambda c, k: (advance(c, k, p, spec, step_fn), None), carry,
-                                steps)  # fmt: skip
-        return carry
+
+def _recorded_steps(carry: Carry, p: Params, spec: Spec, start: int, length: int, every: int):
+    """Steps `start .. start + length - 1` of a uniform `spec`, the state recorded at the
+    start of every `every`-th (and of the last, shorter block)."""
+    dtype = spec.jnp_dtype
+    blocks, rest = divmod(length, every)
 
     def block(carry, b):
-        start = b * every
-        rec = _record(carry, start.astype(dtype) * spec.dt, p, spec)
-        return run(carry, start, every), rec
+        first = start + b * every
+        rec = _record(carry, first.astype(dtype) * spec.dt, p, spec)
+        return run_steps(carry, p, spec, first, every), rec
 
-    carry = initial_carry(p, spec)
     carry, recs = jax.lax.scan(block, carry, jnp.arange(blocks))
-    tail = []
-    if rest:  # the end of the last whole block, then the remaining steps
-        tail.append(_record(carry, jnp.asarray(blocks * every, dtype) * spec.dt, p, spec))
-        carry = run(carry, blocks * every, rest)
-    tail.append(_record(carry, jnp.asarray(spec.t_final, dtype), p, spec))
-    recs = jax.tree.map(lambda a, *b: jnp.concatenate([a, *(x[None] for x in b)]), recs, *tail)
-    return finish(carry, p, spec), recs
+    if rest:  # the start of the remaining steps, then the steps
+        first = start + blocks * every
+        tail = _record(carry, jnp.asarray(first, dtype) * spec.dt, p, spec)
+        recs = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), recs, tail)
+        carry = run_steps(carry, p, spec, first, rest)
+    return carry, recs
 
 
 @functools.lru_cache(maxsize=64)

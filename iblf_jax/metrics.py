@@ -173,6 +173,13 @@ def update(run: Running, out: Outputs, state: State, p: Params, step, alive, spe
         [jnp.sqrt(n2) / c for n2, c in zip(out.theta_norm_sq, c_theta, strict=True)]
     ) if learned else run.theta_ratio_max  # fmt: skip
     first = run.count == 0
+    # a graded step's coarse step end stands for `spec.weight` fine ones in the rms
+    # averages (docs/design.md §3.7); a uniform step adds its terms unscaled
+    weighted = (lambda v: v) if spec.weight == 1.0 else (lambda v: spec.weight * v)
+    if spec.weight != 1.0:  # the IAE's interval before the piece's first step is fine
+        width = jnp.where(step == spec.joined_at, dt / spec.weight, dt)
+    else:
+        width = dt
     if spec.law.ERROR_BOUNDED:  # at the step end's time, as `violations` checks them
         error_margin = spec.law.error_margins(step.astype(dt.dtype) * dt, state, p)
         error_margin = jnp.minimum(run.error_margin, error_margin)
@@ -183,17 +190,17 @@ def update(run: Running, out: Outputs, state: State, p: Params, step, alive, spe
         error_margin=error_margin,
         z1_max=jnp.maximum(run.z1_max, z1),
         z1_tail_max=jnp.where(tail, jnp.maximum(run.z1_tail_max, z1), run.z1_tail_max),
-        z1_tail_sumsq=run.z1_tail_sumsq + jnp.where(tail, z1 * z1, 0.0),
-        tail_count=run.tail_count + jnp.where(tail, 1.0, 0.0),
-        z1_iae=run.z1_iae + jnp.where(first, 0.0, 0.5 * dt * (run.z1_prev + z1)),
+        z1_tail_sumsq=run.z1_tail_sumsq + jnp.where(tail, weighted(z1 * z1), 0.0),
+        tail_count=run.tail_count + jnp.where(tail, weighted(1.0), 0.0),
+        z1_iae=run.z1_iae + jnp.where(first, 0.0, 0.5 * width * (run.z1_prev + z1)),
         z1_prev=z1,
         f_err_tail_max=jnp.where(tail, jnp.maximum(run.f_err_tail_max, f_err), run.f_err_tail_max),
         theta_ratio_max=jnp.maximum(run.theta_ratio_max, ratio),
         filter_err_max=jnp.maximum(run.filter_err_max, jnp.abs(out.alpha - state.alpha_d)),
         u_abs_max=jnp.maximum(run.u_abs_max, jnp.abs(state.u)),
         udot_abs_max=jnp.maximum(run.udot_abs_max, jnp.abs(out.u_dot)),
-        u_sumsq=run.u_sumsq + state.u * state.u,
-        count=run.count + 1.0,
+        u_sumsq=run.u_sumsq + weighted(state.u * state.u),
+        count=run.count + weighted(1.0),
     )
     return Running(*(jnp.where(alive, a, b) for a, b in zip(new, run, strict=True)))
 

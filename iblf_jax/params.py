@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import jax.numpy as jnp
 import numpy as np
@@ -112,6 +112,12 @@ class Spec:
     controller: str = "iblf"  # a variant of iblf_jax.controllers: a different compile
     integrator: str = "rk4"  # one of INTEGRATORS: a different compile
     step: str = "reference"  # one of STEPS: a different compile
+    # A graded step (docs/design.md §3.7): `dt` for steps 0 .. coarse_start - 1, then
+    # `coarse_dt` to `t_final`; None: `dt` throughout.
+    coarse_dt: float | None = None
+    coarse_start: int = 0
+    weight: float = 1.0  # a step's share in the step-count averages (rms), in steps of dt
+    joined_at: int = 0  # a coarse piece's first step, which follows a step of dt / weight
 
     def __post_init__(self) -> None:
         if is_reference(self.controller):
@@ -128,17 +134,47 @@ class Spec:
             raise IblfError(f"dtype = {self.dtype!r}; allowed: {DTYPES}")
         if not self.dt > 0 or self.n_steps < 1:
             raise IblfError(f"need dt > 0 and n_steps >= 1, got {self.dt}, {self.n_steps}")
+        if self.coarse_dt is not None:
+            check_graded(self.t_final, self.dt, self.coarse_dt, self.coarse_start * self.dt)
 
     @classmethod
-    def from_times(cls, plant: Plant, t_final: float, dt: float, settle_time: float, **kw):
-        """Step counts from times; `t_final / dt` must be a whole number of steps."""
-        n_steps = round(t_final / dt)
-        if n_steps < 1 or not math.isclose(n_steps * dt, t_final, rel_tol=1e-9, abs_tol=0.0):
-            raise IblfError(
-                f"simulation.t_final = {t_final} is not a whole number of steps of dt = {dt}"
-            )
+    def from_times(cls, plant: Plant, t_final: float, dt: float, settle_time: float,
+                   coarse_dt: float | None = None, coarse_from: float | None = None,
+                   **kw):  # fmt: skip
+        """Step counts from times; `t_final / dt` must be a whole number of steps. With
+        `coarse_dt` and `coarse_from`, the step is `dt` up to `coarse_from`, then
+        `coarse_dt` (`check_graded` says which grids fit)."""
+        n_steps = whole_steps(t_final, dt, f"simulation.t_final = {t_final}", f"dt = {dt}")
         settle_steps = math.ceil(settle_time / dt - 1e-9)
+        if coarse_dt is not None:
+            check_graded(t_final, dt, coarse_dt, coarse_from)
+            kw.update(coarse_dt=coarse_dt, coarse_start=round(coarse_from / dt))
         return cls(plant, dt=dt, n_steps=n_steps, settle_steps=settle_steps, **kw)
+
+    def phases(self) -> tuple[tuple[Spec, int, int], ...]:
+        """The rollout as pieces of one step size each, `(spec, first step, steps)`: the
+        whole run for a uniform step; for a graded one the `dt` steps up to `coarse_from`,
+        then the `coarse_dt` steps to `t_final`, numbered on their own grid (step `k`
+        ends at `(k + 1) coarse_dt`), so that every piece is a uniform spec."""
+        if self.coarse_dt is None:
+            return ((self, 0, self.n_steps),)
+        fine = replace(self, coarse_dt=None, coarse_start=0)
+        n = round(self.t_final / self.coarse_dt)
+        start = round(self.coarse_start * self.dt / self.coarse_dt)
+        settle = math.ceil(self.settle_steps * self.dt / self.coarse_dt - 1e-9)
+        coarse = replace(fine, dt=self.coarse_dt, n_steps=n, settle_steps=settle,
+                         weight=self.coarse_dt / self.dt, joined_at=start)  # fmt: skip
+        return ((fine, 0, self.coarse_start), (coarse, start, n - start))
+
+    @property
+    def steps_total(self) -> int:
+        """Steps of one rollout (`n_steps` for a uniform step)."""
+        return sum(length for _, _, length in self.phases())
+
+    @property
+    def dt_max(self) -> float:
+        """The largest step: how far apart two instants a rollout can tell may be."""
+        return self.dt if self.coarse_dt is None else max(self.dt, self.coarse_dt)
 
     @property
     def t_final(self) -> float:
@@ -161,6 +197,32 @@ class Spec:
     def law(self):
         """The controller variant's module (`iblf_jax.controllers`)."""
         return get_controller(self.controller)
+
+
+def whole_steps(t: float, dt: float, what: str, of: str) -> int:
+    """`t / dt` as a whole number of steps (>= 1), or a one-line error naming `what`."""
+    n = round(t / dt)
+    if n < 1 or not math.isclose(n * dt, t, rel_tol=1e-9, abs_tol=0.0):
+        raise IblfError(f"{what} is not a whole number of steps of {of}")
+    return n
+
+
+def check_graded(t_final: float, dt: float, coarse_dt: float, coarse_from: float | None):
+    """A graded step's grids fit: `dt < coarse_dt`, `0 < coarse_from < t_final`, and
+    `coarse_from` whole steps of both, `t_final` whole steps of `coarse_dt`."""
+    if coarse_from is None:
+        raise IblfError("simulation.coarse_dt needs simulation.coarse_from (when it starts)")
+    if not coarse_dt > dt:
+        raise IblfError(f"simulation.coarse_dt = {coarse_dt!r}: must be > dt = {dt!r}")
+    if not 0 < coarse_from < t_final:
+        raise IblfError(
+            f"simulation.coarse_from = {coarse_from!r}: must be in (0, t_final = {t_final!r})"
+        )
+    whole_steps(coarse_from, dt, f"simulation.coarse_from = {coarse_from!r}", f"dt = {dt!r}")
+    whole_steps(coarse_from, coarse_dt, f"simulation.coarse_from = {coarse_from!r}",
+                f"coarse_dt = {coarse_dt!r}")  # fmt: skip
+    whole_steps(t_final, coarse_dt, f"simulation.t_final = {t_final!r}",
+                f"coarse_dt = {coarse_dt!r}")  # fmt: skip
 
 
 def as_params(values: Mapping[str, float | np.ndarray], spec: Spec) -> Params:

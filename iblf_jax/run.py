@@ -102,6 +102,8 @@ def simulate_into(cfg: Config, out: Path, figures: bool = True) -> RunResult:
             "settle_time": cfg.simulation.settle_time, "projection": cfg.simulation.projection,
             "controller": cfg.simulation.controller,
             "wall_time_s": wall, "metrics": _jsonable(row), "params": dict(cfg.params)}  # fmt: skip
+    if cfg.simulation.coarse_dt is not None:  # a graded step (docs/design.md §3.7)
+        meta.update(coarse_dt=cfg.simulation.coarse_dt, coarse_from=cfg.simulation.coarse_from)
     write_text_atomic(out / "metrics.json", json.dumps(meta, indent=2))
     if figures:
         report.single_run_figures(traj, cfg, out)

@@ -191,7 +191,7 @@ def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
     )  # fmt: skip
     lines = [f"# Probability of failure: `{cfg.name}`", "",
              f"Failure: {_what(search, obj, target)}.", "", f"Inputs: {inputs}.", "",
-             f"{cfg.simulation.t_final:g} s horizon, dt = {cfg.simulation.dt:g}, "
+             f"{cfg.simulation.t_final:g} s horizon, {cfg.simulation.steps}, "
              f"{cfg.simulation.dtype}, controller `{cfg.simulation.controller}`.", ""]  # fmt: skip
     p = result.estimate
     if isinstance(result, MonteCarloResult):

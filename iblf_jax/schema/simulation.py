@@ -9,7 +9,7 @@ from typing import Any
 
 from iblf_jax.controllers import get_controller
 from iblf_jax.errors import IblfError
-from iblf_jax.params import CONTROLLERS, DTYPES, INTEGRATORS, PROJECTIONS
+from iblf_jax.params import CONTROLLERS, DTYPES, INTEGRATORS, PROJECTIONS, check_graded
 from iblf_jax.references import is_reference
 from iblf_jax.schema.values import check_keys, choice, finite, integer
 
@@ -28,6 +28,15 @@ class Simulation:
     audit_tol: float = 1e-3  # relative difference of margins and tail errors that flags
     controller: str = "iblf"  # "iblf", "blf" or "quadratic" (docs/baselines.md)
     integrator: str = "rk4"  # "rk4" or "etd4" (exact filter decay, docs/design.md §3.6)
+    coarse_dt: float | None = None  # a graded step: dt up to coarse_from, then coarse_dt
+    coarse_from: float | None = None  # (docs/design.md §3.7); None: dt throughout
+
+    @property
+    def steps(self) -> str:
+        """The step in words: `dt = 0.001`, or `dt = 0.00125 to 1 s, then 0.003125`."""
+        if self.coarse_dt is None:
+            return f"dt = {self.dt:g}"
+        return f"dt = {self.dt:g} to {self.coarse_from:g} s, then {self.coarse_dt:g}"
 
 
 def controller_name(value: Any) -> str:
@@ -62,6 +71,8 @@ def parse_simulation(table: Mapping) -> Simulation:
         integrator=choice(
             "simulation.integrator", table.get("integrator", d.integrator), INTEGRATORS
         ),
+        coarse_dt=_optional(table, "coarse_dt"),
+        coarse_from=_optional(table, "coarse_from"),
     )
     if sim.settle_time > sim.t_final:
         raise IblfError(
@@ -69,6 +80,11 @@ def parse_simulation(table: Mapping) -> Simulation:
         )
     if sim.dt > sim.t_final:
         raise IblfError(f"simulation.dt = {sim.dt!r}: must be <= t_final = {sim.t_final!r}")
+    if (sim.coarse_dt is None) != (sim.coarse_from is None):
+        given, other = ("coarse_dt", "coarse_from") if sim.coarse_from is None else (
+            "coarse_from", "coarse_dt")  # fmt: skip
+        raise IblfError(f"simulation.{given} needs simulation.{other} too (a graded step, "
+                        "docs/design.md §3.7)")  # fmt: skip
     if sim.record_dt is None:
         sim = replace(sim, record_dt=min(max(0.01, sim.dt), sim.t_final))
     if sim.record_dt < sim.dt:
@@ -82,4 +98,11 @@ def parse_simulation(table: Mapping) -> Simulation:
         raise IblfError(
             f"simulation.t_final = {sim.t_final!r}: must be a whole number of steps dt = {sim.dt!r}"
         )
+    if sim.coarse_dt is not None:
+        check_graded(sim.t_final, sim.dt, sim.coarse_dt, sim.coarse_from)
     return sim
+
+
+def _optional(table: Mapping, key: str) -> float | None:
+    v = table.get(key)
+    return None if v is None else finite(f"simulation.{key}", v, positive=True)

@@ -27,6 +27,7 @@ from iblf_jax import integrate
 from iblf_jax import metrics as mt
 from iblf_jax.batching import run_padded
 from iblf_jax.bounds import error_bounds
+from iblf_jax.errors import IblfError
 from iblf_jax.params import Spec
 from iblf_jax.search import objective as ob
 from iblf_jax.search.box import Box
@@ -34,7 +35,10 @@ from iblf_jax.search.box import Box
 
 def rollout(p, spec: Spec, smooth: float = 0.0, checkpoint: bool = True):
     """`integrate.simulate` with `jax.checkpoint` on every step and, if `smooth > 0`, the
-    soft minimum of the relative margins over time in `cols["soft_margin"]`."""
+    soft minimum of the relative margins over time in `cols["soft_margin"]`. A uniform
+    step only (the config refuses a gradient search with a graded step)."""
+    if spec.coarse_dt is not None:
+        raise IblfError("the differentiated rollout has no graded step (simulation.coarse_dt)")
     carry = integrate.initial_carry(p, spec)
     step_fn = integrate.step_function(spec)
     dtype = spec.jnp_dtype

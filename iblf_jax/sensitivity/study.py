@@ -80,7 +80,7 @@ def _analyse(store: Store) -> SensitivityResult:
     intro = [
         f"Saltelli design over {len(params)} parameters of `{cfg.name}` (plant `{cfg.plant}`): "
         f"N = {sens.base} base points, {len(rows)} runs of {cfg.simulation.t_final:g} s at "
-        f"dt = {cfg.simulation.dt:g} ({cfg.simulation.dtype}); {failed:.1%} of the runs failed; "
+        f"{cfg.simulation.steps} ({cfg.simulation.dtype}); {failed:.1%} of the runs failed; "
         f"{sens.resamples} bootstrap resamples.",
         "",
     ]

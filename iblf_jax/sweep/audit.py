@@ -72,9 +72,14 @@ class Audit:
     wall_time_s: float
     worst: dict = field(default_factory=dict)  # metric -> sample_id of the worst rows picked
     tie_ids: tuple[int, ...] = ()  # failure kind changed within TIE_STEPS steps
+    # a graded step (docs/design.md §3.7): (coarse_from, coarse_dt, coarse_dt of the re-run)
+    coarse: tuple[float, float, float] | None = None
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if d["coarse"] is None:  # a uniform step's record, as before graded steps
+            del d["coarse"]
+        return d
 
     @property
     def largest(self) -> MetricDiff | None:
@@ -141,12 +146,15 @@ def audit_ids(rows: pd.DataFrame, n: int, seed: int) -> tuple[np.ndarray, dict[s
 
 
 def reference_spec(cfg: Config) -> Spec:
-    """The sweep's rollout (its integrator too) at half its step, in float64."""
+    """The sweep's rollout (its integrator too) at half its step, in float64 (a graded
+    step halves both of its steps, `coarse_from` unchanged)."""
     s = cfg.simulation
+    coarse = s.coarse_dt / 2 if s.coarse_dt is not None else None
     return Spec.from_times(cfg.plant_model, s.t_final, s.dt / 2, s.settle_time,
                            projection=s.projection, dtype="float64",
                            controller=s.controller, integrator=s.integrator,
-                           step="factored")  # fmt: skip
+                           step="factored", coarse_dt=coarse,
+                           coarse_from=s.coarse_from)  # fmt: skip
 
 
 def _scale(metric: str, rows: pd.DataFrame, ref: pd.DataFrame, n: int) -> np.ndarray:
@@ -173,7 +181,7 @@ def compare(rows: pd.DataFrame, ref: pd.DataFrame, cfg: Config, tol: float) -> d
     both_failed = ((rows["status"] != OK_LABEL) & ~changed).to_numpy()
     moved = np.abs(rows["t_fail"].to_numpy(float) - ref["t_fail"].to_numpy(float))
     kind = (changed | var_changed) & ~outcome  # failed in both, another kind
-    tie = kind & (moved <= TIE_STEPS * cfg.simulation.dt * (1 + 1e-9))
+    tie = kind & (moved <= TIE_STEPS * cfg.spec().dt_max * (1 + 1e-9))
     flagged = set(ids[outcome | (kind & ~tie)].tolist())
     diffs = []
     for metric in mt.metric_names(cfg.plant_model, cfg.spec().controller):
@@ -231,6 +239,8 @@ def run_audit(cfg: Config, rows: pd.DataFrame, n: int | None = None, call=None) 
         tol=sim.audit_tol, sample_ids=tuple(int(i) for i in ids),
         flagged=bool(numbers["flagged_ids"]), wall_time_s=time.perf_counter() - t0,
         worst=worst, **numbers,
+        coarse=None if sim.coarse_dt is None else (sim.coarse_from, sim.coarse_dt,
+                                                    sim.coarse_dt / 2),
     )  # fmt: skip
 
 
@@ -250,8 +260,14 @@ def verdict(audit: Audit | dict) -> str:
     top = max(checked, key=lambda m: m["max_rel"]) if checked else None
     biggest = f"largest relative difference {_g(top['max_rel'])} ({top['metric']})" if top else (
         "no sample stayed ok in both runs")  # fmt: skip
-    head = (f"step-size audit ({a['samples']} samples at dt = {a['dt_ref']:g} in "
-            f"{a['dtype_ref']} against the sweep's dt = {a['dt']:g}, {a['dtype']}): {biggest}, "
+    then, then_ref = "", ""
+    if a.get("coarse"):  # a graded step: both of its steps
+        start, coarse, coarse_ref = a["coarse"]
+        then, then_ref = (f" to {start:g} s, then {coarse:g}",
+                          f" to {start:g} s, then {coarse_ref:g}")  # fmt: skip
+    head = (f"step-size audit ({a['samples']} samples at dt = {a['dt_ref']:g}{then_ref} in "
+            f"{a['dtype_ref']} against the sweep's dt = {a['dt']:g}{then}, {a['dtype']}): "
+            f"{biggest}, "
             f"status changed for {a['status_changed']:.0%} "
             f"(ok <-> failed for {a.get('outcome_changed', 0.0):.0%}"
             f"{_ties(a)})")  # fmt: skip
@@ -260,7 +276,8 @@ def verdict(audit: Audit | dict) -> str:
     ids = a["flagged_ids"]
     more = f" and {len(ids) - 10} more" if len(ids) > 10 else ""
     return (f"{head}: FLAGGED beyond tolerance {a['tol']:g}, samples "
-            f"{', '.join(map(str, ids[:10]))}{more}; try a smaller simulation.dt")  # fmt: skip
+            f"{', '.join(map(str, ids[:10]))}{more}; try a smaller simulation.dt"
+            f"{' or simulation.coarse_dt' if a.get('coarse') else ''}")  # fmt: skip
 
 
 def markdown(audit: Audit | dict) -> list[str]:

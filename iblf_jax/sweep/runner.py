@@ -223,7 +223,8 @@ def _meta(plan: SweepPlan, store: Store, meta: dict, complete: bool, failed) -> 
     meta.update({
         "name": cfg.name, "plant": cfg.plant, "versions": _versions(),
         "devices": [str(d) for d in jax.devices()], "backend": jax.default_backend(),
-        "dtype": spec.dtype, "dt": spec.dt, "t_final": spec.t_final, "n_steps": spec.n_steps,
+        "dtype": spec.dtype, "dt": spec.dt, "t_final": spec.t_final,
+        "n_steps": spec.steps_total,
         "projection": spec.projection, "controller": spec.controller,
         "samples": plan.samples, "chunk_size": cfg.sweep.chunk_size,
         "fingerprint": plan.fingerprint, "complete": complete,
@@ -234,6 +235,8 @@ def _meta(plan: SweepPlan, store: Store, meta: dict, complete: bool, failed) -> 
                           "error": o.error} for o in failed],
         "status_counts": store.status_counts(),
     })  # fmt: skip
+    if cfg.simulation.coarse_dt is not None:  # a graded step (docs/design.md §3.7)
+        meta.update(coarse_dt=cfg.simulation.coarse_dt, coarse_from=cfg.simulation.coarse_from)
     return meta
 
 

@@ -24,6 +24,7 @@ import numpy as np
 
 from iblf_jax import integrate
 from iblf_jax import metrics as mt
+from iblf_jax.errors import IblfError
 from iblf_jax.params import Spec
 
 SEGMENTS = 16  # segments per horizon: a failed lane costs at most 1/16 of it after failing
@@ -78,6 +79,9 @@ def segmented_rollout(
     `shard(size)` returns `(sharding, padded size)` for a batch (`batching.batch_sharding`);
     `padded size - size` is the block granularity it rounds to.
     """
+    if spec.coarse_dt is not None:
+        raise IblfError("segmented_rollout: a graded step (simulation.coarse_dt) is not "
+                        "supported; run the one scan of integrate.simulate")  # fmt: skip
     full = len(next(iter(params.values())))
     if shard(full)[1] != full:
         raise ValueError(f"segmented_rollout: a batch of {full} is not whole lane blocks")

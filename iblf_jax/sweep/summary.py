@@ -220,7 +220,7 @@ def markdown(counts: dict, n_rows: int, plan: SweepPlan, worst: pd.DataFrame,
         lines += [f"**Partial sweep: {n_rows} of {total} samples on disk.**", ""]
     lines += [
         f"{n_rows} samples, plant `{cfg.plant}`, method `{cfg.sweep.method}`, "
-        f"dt = {cfg.simulation.dt:g}, t_final = {cfg.simulation.t_final:g} s, "
+        f"{cfg.simulation.steps}, t_final = {cfg.simulation.t_final:g} s, "
         f"settle_time = {cfg.simulation.settle_time:g} s, {cfg.simulation.dtype}.",
         "",
         "| status | samples | fraction |",
