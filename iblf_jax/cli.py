@@ -16,8 +16,16 @@ import sys
 YES_HELP = "run even if estimated longer than execution.confirm_above_s (default 1 h)"
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors in the form of every other error: one line on stderr,
+    `PROG: error: MESSAGE (see PROG --help)`, exit code 2 (subcommands inherit it)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = _Parser(
         prog="iblf", description="IBLF neural control: single runs, sweeps, the paper's runs."
     )
     sub = ap.add_subparsers(dest="command", required=True)

@@ -78,12 +78,24 @@ def test_an_error_that_is_not_the_users_shows_its_traceback(monkeypatch, capsys)
     assert capsys.readouterr().err == ""
 
 
-def test_a_malformed_command_line_is_argparse_exit_2(capsys):
-    for argv in (["nonsense"], ["sweep"], ["sweep", "c.toml", "--resume", "--overwrite"]):
-        with pytest.raises(SystemExit) as info:
-            cli.main(argv)
-        assert info.value.code == 2, argv
-    capsys.readouterr()
+@pytest.mark.parametrize(
+    ("argv", "start", "word"),
+    [
+        (["nonsense"], "iblf: error: ", "invalid choice"),
+        (["sweep"], "iblf sweep: error: ", "config"),
+        (["sweep", "c.toml", "--resume", "--overwrite"], "iblf sweep: error: ", "--resume"),
+        (["probability", "c.toml", "--resume", "--overwrite"], "iblf probability: error: ",
+         "--overwrite"),
+        (["simulate", "c.toml", "--bogus"], "iblf: error: ", "--bogus"),
+    ],
+)  # fmt: skip
+def test_a_malformed_command_line_is_one_line_and_exit_2(capsys, argv, start, word):
+    with pytest.raises(SystemExit) as info:
+        cli.main(argv)
+    assert info.value.code == 2, argv
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1, err
+    assert err.startswith(start) and word in err, err
 
 
 def test_every_command_refuses_bad_input_with_2_before_any_work(tmp_path, capsys):
