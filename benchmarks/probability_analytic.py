@@ -7,7 +7,8 @@
 beta = 2, 3, 4.5 (`P` = 2.3e-2, 1.3e-3, 3.4e-6). Per beta: the mean estimate over the
 runs relative to the truth, the c.o.v. over runs (the spread), the mean stated c.o.v.
 (Au-Beck), their ratio, and the mean simulations; plain Monte Carlo's simulations for the
-same c.o.v. beside them. `subset` with `N = per-level`, `p0 = 0.1`; `ce` with `N =
+same c.o.v. beside them. `subset` with `N = per-level`, `p0 = 0.1` (componentwise
+Metropolis, and `acs`: adaptive conditional sampling); `ce` with `N =
 per-level / 2` per level (elite fraction 0.1) and `final` samples for the estimate. No
 rollout: about a minute.
 """
@@ -46,6 +47,8 @@ def main() -> None:
 
         estimators = {
             "subset": lambda seed, g=g: subset_simulation(g, d, n=args.per_level, seed=seed),
+            "subset, acs": lambda seed, g=g: subset_simulation(g, d, n=args.per_level,
+                                                               seed=seed, move="acs"),
             "ce": lambda seed, g=g: cross_entropy(g, d, n=args.per_level // 2,
                                                   final=args.final, seed=seed),
         }  # fmt: skip

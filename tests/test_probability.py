@@ -94,14 +94,16 @@ def test_correlation_factor_closed_forms():
     assert abs(ss.correlation_factor(iid, float(iid.mean()))) < 0.1
 
 
+@pytest.mark.parametrize("move", ["metropolis", "acs"])
 @pytest.mark.parametrize("beta,n,runs", [(2.0, 500, 60), (3.0, 500, 60), (4.5, 1000, 60)])
-def test_subset_linear_limit_state(beta, n, runs):
+def test_subset_linear_limit_state(beta, n, runs, move):
     """Mean of independent runs within its stated c.o.v. of Phi(-beta); the stated c.o.v.
     within a factor 2 of the spread over runs (Au-Beck's formula neglects the correlation
     between levels, so it is somewhat low)."""
     dim = 7
     truth = special.ndtr(-beta)
-    res = [ss.subset_simulation(linear(beta, dim), dim, n=n, seed=s) for s in range(runs)]
+    res = [ss.subset_simulation(linear(beta, dim), dim, n=n, seed=s, move=move)
+           for s in range(runs)]  # fmt: skip
     est = np.array([r.estimate for r in res])
     stated = float(np.mean([r.cov for r in res]))
     assert all(r.converged for r in res)
@@ -112,10 +114,12 @@ def test_subset_linear_limit_state(beta, n, runs):
     assert len(res[0].levels) >= np.floor(-np.log10(truth))  # levels of p0 = 0.1
 
 
-def test_subset_two_regions():
+@pytest.mark.parametrize("move", ["metropolis", "acs"])
+def test_subset_two_regions(move):
     beta = 3.0
     truth = 2 * special.ndtr(-beta)
-    res = [ss.subset_simulation(two_region(beta), 4, n=500, seed=s) for s in range(60)]
+    res = [ss.subset_simulation(two_region(beta), 4, n=500, seed=s, move=move)
+           for s in range(60)]  # fmt: skip
     est = np.array([r.estimate for r in res])
     stated = float(np.mean([r.cov for r in res]))
     assert abs(est.mean() / truth - 1) < 3 * stated / np.sqrt(len(res))
@@ -153,6 +157,24 @@ def test_chain_moves_never_leave_the_box():
         assert x.min() >= 0.0 and x.max() <= 1.0
 
 
+def test_conditional_proposal_leaves_the_standard_normal_invariant():
+    """aCS's move (`rho u + sigma eps`) from standard normal points gives standard normal
+    points (Kolmogorov-Smirnov against scipy's normal, and the lag-one correlation is
+    `rho`), whatever `sigma` in (0, 1]; the adapted spread is capped at 1."""
+    from scipy import stats
+
+    rng = np.random.default_rng(0)
+    u = rng.standard_normal((40000, 3))
+    sigma = np.array([0.1, 0.6, 1.0])
+    xi = ss.conditional_proposal(u, sigma, rng)
+    for k in range(3):
+        assert stats.kstest(xi[:, k], "norm").pvalue > 0.01, k
+        rho = np.corrcoef(u[:, k], xi[:, k])[0, 1]
+        assert rho == pytest.approx(np.sqrt(1 - sigma[k] ** 2), abs=0.02), k
+    seeds = np.array([[0.0, 0.0], [2.0, 0.1], [4.0, 0.2]])
+    np.testing.assert_allclose(ss.acs_sigma(seeds, 0.6), [1.0, 0.06])
+
+
 def test_subset_failures_are_failures():
     g = linear(3.0, 4)
     r = ss.subset_simulation(g, 4, n=500, seed=0)
@@ -169,6 +191,8 @@ def test_subset_bad_settings():
         ss.subset_simulation(linear(2, 2), 2, n=105, p0=0.1)
     with pytest.raises(ValueError, match="p0"):
         ss.subset_simulation(linear(2, 2), 2, n=100, p0=1.5)
+    with pytest.raises(ValueError, match="move = 'gibbs': allowed values are metropolis, acs"):
+        ss.subset_simulation(linear(2, 2), 2, n=100, move="gibbs")
 
 
 def test_failure_is_at_or_below_the_threshold():
@@ -315,7 +339,7 @@ def _same(a, b):
 
 
 @pytest.mark.parametrize("where", [0.0, 0.3, 0.6, 0.99])
-@pytest.mark.parametrize("method", ["subset", "ce"])
+@pytest.mark.parametrize("method", ["subset", "acs", "ce"])
 def test_a_resumed_run_ends_as_the_uninterrupted_one(method, where):
     """Interrupted at a batch of evaluations (a fraction `where` of the run's batches,
     the second at the earliest), resumed from the last state it saved (round-tripped
@@ -325,8 +349,9 @@ def test_a_resumed_run_ends_as_the_uninterrupted_one(method, where):
     from iblf_jax.probability.run import load_progress, save_progress
 
     g, dim = linear(3.5, 4), 4
+    move = "acs" if method == "acs" else "metropolis"
     run = (lambda **kw: ss.subset_simulation(g if "g" not in kw else kw.pop("g"), dim, n=200,
-                                             seed=3, **kw)) if method == "subset" else (
+                                             seed=3, move=move, **kw)) if method != "ce" else (
            lambda **kw: ce.cross_entropy(g if "g" not in kw else kw.pop("g"), dim, n=200,
                                          final=300, seed=3, **kw))  # fmt: skip
     counted = _Interrupt(g, -1)

@@ -449,7 +449,7 @@ def estimate(cfg: Config, lim: LimitState, quiet: bool = True, save=None, resume
                              max_levels=s.max_levels, progress=ce_line, save=save,
                              resume=resume)  # fmt: skip
     return subset_simulation(lim, dim, threshold=target, n=s.per_level, p0=s.p0, seed=s.seed,
-                             proposal_std=s.proposal_std, max_levels=s.max_levels,
+                             proposal_std=s.proposal_std, max_levels=s.max_levels, move=s.move,
                              progress=level_line, save=save,
                              resume=resume)  # fmt: skip
 

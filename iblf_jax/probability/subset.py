@@ -17,6 +17,14 @@ samples, so that `P(F) = p0^(m-1) P(F | F_{m-1})` (Au-Beck eq. 1-2).
   `min(1, phi(xi_k) / phi(u_k))`; the candidate is then kept only if `g <= b_j`
   (otherwise the chain repeats its state). Candidates that moved no coordinate are not
   simulated.
+- `move = "acs"`: adaptive conditional sampling (Papaioannou, Betz, Zwirglmaier and
+  Straub 2015, Algorithm 5). Each coordinate proposes `rho_k u_k + sigma_k eps`,
+  `rho_k = sqrt(1 - sigma_k^2)`, a draw of the standard normal conditioned on `u_k`, so
+  the candidate needs no Metropolis ratio and is kept when `g <= b_j`. The spread
+  `sigma_k = min(1, lambda s_k)`, `s_k` the seeds' sample standard deviation in
+  coordinate `k`, and the scale starts at `lambda = 0.6` each level and follows the
+  acceptance of each batch step of the chains towards 0.44:
+  `log lambda += (a_t - 0.44) / sqrt(t)` after step `t`.
 - The c.o.v. of level `j` is `delta_j^2 = (1 - p_j) / (N p_j) (1 + gamma_j)` (Au-Beck
   eq. 28), `gamma_j = 2 sum_k (1 - k / N_s) rho_j(k)` from the chains' correlation of the
   indicator `1{g <= b_{j+1}}` (eq. 25-29; `gamma_0 = 0`), and the estimate's c.o.v. is
@@ -101,6 +109,23 @@ def metropolis_proposal(u: np.ndarray, std: float, rng: np.random.Generator) -> 
     return np.where(keep, xi, u)
 
 
+MOVES = ("metropolis", "acs")
+ACS_START, ACS_TARGET = 0.6, 0.44  # Papaioannou et al. 2015: lambda_0 and a*
+
+
+def conditional_proposal(u: np.ndarray, sigma: np.ndarray,
+                         rng: np.random.Generator) -> np.ndarray:  # fmt: skip
+    """`rho u + sigma eps` per coordinate (`rho = sqrt(1 - sigma^2)`, `sigma <= 1`): a
+    draw from the standard normal conditioned on `u`, which leaves `N(0, I)` invariant."""
+    return np.sqrt(1.0 - sigma * sigma) * u + sigma * rng.standard_normal(u.shape)
+
+
+def acs_sigma(seeds: np.ndarray, scale: float) -> np.ndarray:
+    """`min(1, lambda s_k)` for the seeds' spread `s_k` in each coordinate (one seed: 1)."""
+    spread = seeds.std(axis=0, ddof=1) if len(seeds) > 1 else np.ones(seeds.shape[1])
+    return np.minimum(1.0, scale * spread)
+
+
 def _check(n: int, p0: float, std: float, max_levels: int) -> tuple[int, int]:
     if not 0 < p0 < 1:
         raise IblfError(f"p0 = {p0!r}: must be in (0, 1), e.g. 0.1")
@@ -124,6 +149,7 @@ def subset_simulation(
     seed: int = 0,
     proposal_std: float = 1.0,
     max_levels: int = 16,
+    move: str = "metropolis",
     progress: Callable[[Level], None] | None = None,
     save: Callable[[dict], None] | None = None,
     resume: dict | None = None,
@@ -137,6 +163,8 @@ def subset_simulation(
     arguments) goes on from there and ends exactly as the uninterrupted run would.
     """
     nc, ns = _check(n, p0, proposal_std, max_levels)
+    if move not in MOVES:
+        raise IblfError(f"move = {move!r}: allowed values are {', '.join(MOVES)}")
     rng = np.random.default_rng(seed)
     if resume is None:
         u = rng.standard_normal((n, dim))
@@ -179,9 +207,13 @@ def subset_simulation(
         states_y = np.empty((ns, nc))
         states_u[0], states_y[0] = u[seeds], y[seeds]
         moved_count, level_sims = 0, 0
+        scale = ACS_START  # aCS: the scale of this level's proposal, adapted step by step
         for t in range(1, ns):
             cur_u, cur_y = states_u[t - 1], states_y[t - 1]
-            cand = metropolis_proposal(cur_u, proposal_std, rng)
+            if move == "acs":
+                cand = conditional_proposal(cur_u, acs_sigma(states_u[0], scale), rng)
+            else:
+                cand = metropolis_proposal(cur_u, proposal_std, rng)
             moved = np.any(cand != cur_u, axis=1)
             new_u, new_y = cur_u.copy(), cur_y.copy()
             if moved.any():
@@ -191,6 +223,8 @@ def subset_simulation(
                 idx = np.flatnonzero(moved)[ok]
                 new_u[idx], new_y[idx] = cand[idx], cy[ok]
                 moved_count += int(ok.sum())
+                if move == "acs":
+                    scale *= float(np.exp((ok.sum() / nc - ACS_TARGET) / np.sqrt(t)))
             states_u[t], states_y[t] = new_u, new_y
         sims += level_sims
         acceptance = moved_count / (nc * (ns - 1)) if ns > 1 else float("nan")
@@ -201,5 +235,7 @@ def subset_simulation(
     cov = float(np.sqrt(sum(lv.cov**2 for lv in levels)))
     settings = {"n": n, "p0": p0, "seed": seed, "proposal_std": proposal_std,
                 "max_levels": max_levels, "threshold": threshold}  # fmt: skip
+    if move != "metropolis":
+        settings["move"] = move
     return SubsetResult(product, cov, tuple(levels), sims, pts, y[fail][first], converged,
                         settings)  # fmt: skip

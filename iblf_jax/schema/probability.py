@@ -19,6 +19,7 @@ from iblf_jax.errors import IblfError
 from iblf_jax.schema.values import check_table, finite, integer
 
 ESTIMATORS = ("subset", "ce", "montecarlo")
+MOVES = ("metropolis", "acs")  # subset's chain moves (`probability.subset.MOVES`)
 INTERVALS = ("clopper-pearson", "wilson")
 
 
@@ -40,6 +41,7 @@ class Probability:
     final_samples: int = 1000  # ce: samples of the importance-sampling estimate
     defensive: float = 0.1  # ce: weight of the input law in the proposal mixture
     proposal_std: float = 1.0  # subset: componentwise Metropolis step in normal space
+    move: str = "metropolis"  # subset: the chains' move, "metropolis" or "acs" (adaptive)
     seed: int = 0
     batch: int = 100  # rollouts per vmapped call
     interval: str = "clopper-pearson"  # montecarlo: the interval of k / n
@@ -99,6 +101,9 @@ def parse_probability(table: Mapping, vary: Mapping) -> Probability:
     estimator = table.get("estimator", d.estimator)
     if estimator not in ESTIMATORS:
         raise _fail("estimator", estimator, f"allowed values are {', '.join(ESTIMATORS)}")
+    move = table.get("move", d.move)
+    if move not in MOVES:
+        raise _fail("move", move, f"allowed values are {', '.join(MOVES)}")
     interval = table.get("interval", d.interval)
     if interval not in INTERVALS:
         raise _fail("interval", interval, f"allowed values are {', '.join(INTERVALS)}")
@@ -111,6 +116,7 @@ def parse_probability(table: Mapping, vary: Mapping) -> Probability:
         final_samples=_int(table, "final_samples", d.final_samples, 2),
         defensive=_defensive(table, d.defensive),
         proposal_std=_number(table, "proposal_std", d.proposal_std, 0.0, math.inf),
+        move=move,
         seed=_int(table, "seed", d.seed, 0),
         batch=_int(table, "batch", d.batch, 2),
         interval=interval,
@@ -127,8 +133,10 @@ def parse_probability(table: Mapping, vary: Mapping) -> Probability:
 
 def probability_items(p: Probability) -> list[tuple[str, Any]]:
     """The `[probability]` keys to write back (`config.to_toml`), `normal` left out (it is
-    written as `[probability.normal]` by `normal_items`)."""
-    return [(k, getattr(p, k)) for k in Probability.__dataclass_fields__ if k != "normal"]
+    written as `[probability.normal]` by `normal_items`; `move` only when not the default,
+    so that the texts, and the fingerprints, of runs from before it are unchanged)."""
+    return [(k, getattr(p, k)) for k in Probability.__dataclass_fields__
+            if k != "normal" and not (k == "move" and p.move == "metropolis")]  # fmt: skip
 
 
 def normal_items(p: Probability) -> list[tuple[str, str]]:
