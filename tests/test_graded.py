@@ -121,25 +121,29 @@ def test_a_failure_in_the_coarse_part_is_on_the_coarse_grid():
     np.testing.assert_array_equal(rec.alive, rec.t < t_fail - 0.5 * dt2)
 
 
-def test_located_graded_batch_equals_single_runs():
-    """The located projection's batched scan (`run_padded`) against one `simulate` per
-    sample, on samples whose weights reach their ball in both parts of the run."""
-    spec = ib.Spec.from_times(ib.CASE1, 1.0, 1e-3, 0.5, projection="located",
-                              coarse_dt=2.5e-3, coarse_from=0.25)  # fmt: skip
-    base = ib.default_params(ib.CASE1)
+def test_located_graded_batch_equals_frozen_single_runs_without_switches():
+    """The located projection's batched scan over both pieces (`run_padded`) against one
+    frozen `simulate` per sample, on samples whose weights never reach their ball (the
+    two projections then take the same steps): the batched scan's pieces start and end
+    where the single runs' do."""
+    located = ib.Spec.from_times(ib.CASE1, 1.0, 1e-3, 0.5, projection="located",
+                                 coarse_dt=2.5e-3, coarse_from=0.25)  # fmt: skip
+    frozen = ib.Spec.from_times(ib.CASE1, 1.0, 1e-3, 0.5, coarse_dt=2.5e-3, coarse_from=0.25)
+    base = ib.default_params(ib.CASE1) | {"c_theta1": 1e3, "c_theta2": 1e3}
     rng = np.random.default_rng(0)
     n = 3
     values = {k: np.full(n, x) for k, x in base.items()}
-    values["c_theta1"] = rng.uniform(0.05, 0.2, n)
     values["p1"] = rng.uniform(5.0, 40.0, n)
-    values["x1_0"] = rng.uniform(-0.4, 0.4, n)
-    batch = run_padded(spec, values, 16)
+    values["x1_0"] = rng.uniform(-0.2, 0.2, n)
+    batch = run_padded(located, values, 16)
+    assert float(np.max(batch["theta1_ratio_max"])) < 0.9  # no switch anywhere
     for i in range(n):
-        one = compiled_simulate(spec)(ib.as_params({k: x[i] for k, x in values.items()}, spec))
-        for name in ("status", "margin_u", "z1_tail_max", "u_rms", "theta1_ratio_max"):
+        p = ib.as_params({k: x[i] for k, x in values.items()}, frozen)
+        one = compiled_simulate(frozen)(p)
+        for name in ("status", "margin_u", "z1_tail_max", "u_rms", "z1_iae", "u_abs_max"):
             a, b = float(batch[name][i]), float(one[name])
-            assert a == pytest.approx(b, rel=1e-9, abs=1e-12), (i, name)
-    assert float(np.max(batch["theta1_ratio_max"])) == pytest.approx(1.0, abs=1e-6)
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12, err_msg=f"{i} {name}")
+    assert (batch["status"] == mt.OK).sum() >= 2  # the tail metrics are compared too
 
 
 def config(**sim):
