@@ -172,7 +172,7 @@ def test_conditional_proposal_leaves_the_standard_normal_invariant():
         rho = np.corrcoef(u[:, k], xi[:, k])[0, 1]
         assert rho == pytest.approx(np.sqrt(1 - sigma[k] ** 2), abs=0.02), k
     seeds = np.array([[0.0, 0.0], [2.0, 0.1], [4.0, 0.2]])
-    np.testing.assert_allclose(ss.acs_sigma(seeds, 0.6), [1.0, 0.06])
+    np.testing.assert_allclose(ss.acs_sigma(ss.acs_spread(seeds), 0.6), [1.0, 0.06])
 
 
 def test_subset_failures_are_failures():

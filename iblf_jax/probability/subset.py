@@ -120,9 +120,13 @@ def conditional_proposal(u: np.ndarray, sigma: np.ndarray,
     return np.sqrt(1.0 - sigma * sigma) * u + sigma * rng.standard_normal(u.shape)
 
 
-def acs_sigma(seeds: np.ndarray, scale: float) -> np.ndarray:
-    """`min(1, lambda s_k)` for the seeds' spread `s_k` in each coordinate (one seed: 1)."""
-    spread = seeds.std(axis=0, ddof=1) if len(seeds) > 1 else np.ones(seeds.shape[1])
+def acs_spread(seeds: np.ndarray) -> np.ndarray:
+    """The seeds' sample standard deviation `s_k` per coordinate (one seed: 1)."""
+    return seeds.std(axis=0, ddof=1) if len(seeds) > 1 else np.ones(seeds.shape[1])
+
+
+def acs_sigma(spread: np.ndarray, scale: float) -> np.ndarray:
+    """`min(1, lambda s_k)`: the conditional draw's spread per coordinate."""
     return np.minimum(1.0, scale * spread)
 
 
@@ -208,10 +212,11 @@ def subset_simulation(
         states_u[0], states_y[0] = u[seeds], y[seeds]
         moved_count, level_sims = 0, 0
         scale = ACS_START  # aCS: the scale of this level's proposal, adapted step by step
+        spread = acs_spread(states_u[0]) if move == "acs" else None  # once per level
         for t in range(1, ns):
             cur_u, cur_y = states_u[t - 1], states_y[t - 1]
             if move == "acs":
-                cand = conditional_proposal(cur_u, acs_sigma(states_u[0], scale), rng)
+                cand = conditional_proposal(cur_u, acs_sigma(spread, scale), rng)
             else:
                 cand = metropolis_proposal(cur_u, proposal_std, rng)
             moved = np.any(cand != cur_u, axis=1)
