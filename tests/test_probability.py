@@ -16,6 +16,7 @@ from scipy import special, stats
 
 from iblf_jax import intervals as iv
 from iblf_jax.probability import crossentropy as ce
+from iblf_jax.probability import mixture as mx
 from iblf_jax.probability import subset as ss
 from iblf_jax.probability.montecarlo import montecarlo
 
@@ -28,6 +29,18 @@ def linear(beta: float, dim: int):
 def two_region(beta: float):
     """`g(x) = beta - |u1 + u2| / sqrt(2)`: two half-planes, `P = 2 Phi(-beta)`."""
     return lambda x: beta - np.abs(special.ndtri(x[:, 0]) + special.ndtri(x[:, 1])) / np.sqrt(2)
+
+
+def two_corners(b1: float, b2: float):
+    """Failure in one of two opposite quadrant corners, `u1 >= b1, u2 <= -b1` or
+    `u1 <= -b2, u2 >= b2` (the shape of the Case 1 rare box's failures in `x1_0, x2_0`):
+    `P = Phi(-b1)^2 + Phi(-b2)^2`."""
+
+    def g(x):
+        u = special.ndtri(x)
+        return np.minimum(b1 - np.minimum(u[:, 0], -u[:, 1]), b2 - np.minimum(-u[:, 0], u[:, 1]))
+
+    return g
 
 
 # ---------------------------------------------------------------- intervals
@@ -313,6 +326,125 @@ def test_ce_bad_settings():
         ce.cross_entropy(linear(2, 2), 2, n=10, rho=0.1)
 
 
+# ---------------------------------------------------------------- subset, then importance sampling
+
+
+def _subset_is_runs(g, dim, runs):
+    return [mx.subset_importance(g, dim, n=500, final=1000, seed=s, move="acs")
+            for s in range(runs)]  # fmt: skip
+
+
+@pytest.mark.parametrize("beta", [2.0, 3.0, 4.5])
+def test_subset_is_linear_limit_state(beta):
+    """Mean of 30 runs within 3 standard errors of Phi(-beta), down to 3.4e-6; the stated
+    c.o.v. within a factor 1.6 of the spread over runs and below the Au-Beck c.o.v. of
+    the same runs' subset stage."""
+    dim, runs = 7, 30
+    truth = special.ndtr(-beta)
+    res = _subset_is_runs(linear(beta, dim), dim, runs)
+    est = np.array([r.estimate for r in res])
+    stated = float(np.mean([r.cov for r in res]))
+    spread = est.std(ddof=1) / truth
+    assert all(r.converged for r in res)
+    assert abs(est.mean() / truth - 1) < 3 * spread / np.sqrt(runs)
+    assert stated / 1.6 < spread < 1.6 * stated
+    assert stated < np.mean([r.subset.cov for r in res])
+
+
+def test_subset_is_two_corners():
+    """Two opposite corners (`P = 1.0e-3`, 81 % and 19 % of it): the mean of 40 runs
+    within 3 standard errors of the truth, the stated c.o.v. within a factor 1.6 of the
+    spread, and the first run's mixture has a component in each corner."""
+    b1, b2, runs = 1.9, 2.2, 40
+    truth = special.ndtr(-b1) ** 2 + special.ndtr(-b2) ** 2
+    res = _subset_is_runs(two_corners(b1, b2), 7, runs)
+    est = np.array([r.estimate for r in res])
+    stated = float(np.mean([r.cov for r in res]))
+    spread = est.std(ddof=1) / truth
+    assert abs(est.mean() / truth - 1) < 3 * spread / np.sqrt(runs)
+    assert stated / 1.6 < spread < 1.6 * stated
+    m = res[0].proposal.means
+    assert ((m[:, 0] > 1) & (m[:, 1] < -1)).any() and ((m[:, 0] < -1) & (m[:, 1] > 1)).any()
+
+
+def test_mixture_weight_is_the_likelihood_ratio_and_the_sample_its_law():
+    """`log(phi / q)` against scipy's densities of the parts, by hand; the sample's share
+    near each component's mean is that component's weight (plus the input law's share)."""
+    rng = np.random.default_rng(0)
+    w = np.array([0.7, 0.3])
+    means = np.array([[2.0, -2.0, 0.0], [-2.5, 2.5, 0.5]])
+    var = np.array([[0.1, 0.2, 1.0], [0.05, 0.1, 0.8]])
+    q = mx.MixtureProposal(w, means, var, 0.2)
+    u = rng.normal(size=(60, 3)) * 2
+    phi = stats.multivariate_normal(np.zeros(3), np.eye(3)).pdf(u)
+    mix = sum(w[k] * stats.multivariate_normal(means[k], np.diag(var[k])).pdf(u) for k in (0, 1))
+    np.testing.assert_allclose(q.log_weight(u), np.log(phi / (0.2 * phi + 0.8 * mix)),
+                               rtol=1e-10)  # fmt: skip
+    x = q.sample(40000, rng)
+    near = [(np.abs(x[:, :2] - means[k, :2]).max(axis=1) < 1.0).mean() for k in (0, 1)]
+    box = [np.prod(np.diff(stats.norm.cdf(means[k, :2, None] + [-1, 1]))) for k in (0, 1)]
+    for k in (0, 1):
+        inner = np.prod(stats.norm.cdf(1 / np.sqrt(var[k, :2])) * 2 - 1)
+        assert abs(near[k] - (0.8 * w[k] * inner + 0.2 * box[k])) < 0.01
+
+
+def test_mixture_fit_finds_two_clusters_and_shrinks_towards_the_input_law():
+    """EM on 3000 points of a known two-component mixture: BIC picks 2 components, their
+    weights and means come back; the variances are the fitted ones shrunk by
+    `PRIOR` pseudo-samples of 1 and widened by `INFLATE`, recomputed here by hand."""
+    rng = np.random.default_rng(3)
+    n, d = 3000, 4
+    pick = rng.uniform(size=n) < 0.25
+    truth_m = np.array([[2.0, -2.0, 0.0, 0.0], [-2.0, 2.0, 0.0, 0.0]])
+    truth_s = np.array([[0.3, 0.3, 1.0, 1.0], [0.5, 0.2, 1.0, 1.0]])
+    k = pick.astype(int)
+    u = truth_m[k] + rng.standard_normal((n, d)) * truth_s[k]
+    q = mx.mixture_fit(special.ndtr(u), 0.1, np.random.default_rng(0))
+    assert len(q.weights) == 2
+    order = np.argsort(-q.weights)  # the heavier (75 %) is the first truth component
+    np.testing.assert_allclose(q.weights[order], [0.75, 0.25], atol=0.03)
+    np.testing.assert_allclose(q.means[order], truth_m, atol=0.1)
+    nk = q.weights[order, None] * n
+    fitted = (q.var[order] / mx.INFLATE**2 * (nk + mx.PRIOR) - mx.PRIOR) / nk
+    np.testing.assert_allclose(np.sqrt(fitted), truth_s, rtol=0.1)
+
+
+def test_subset_is_same_seed_same_estimate_points_in_the_box_and_its_cost():
+    seen = []
+
+    def g(x):
+        seen.append(x.copy())
+        return linear(3.0, 5)(x)
+
+    a, b = (mx.subset_importance(g, 5, n=200, final=300, seed=4) for _ in range(2))
+    c = mx.subset_importance(g, 5, n=200, final=300, seed=5)
+    assert a.estimate == b.estimate and np.array_equal(a.failures, b.failures)
+    assert c.estimate != a.estimate
+    pts = np.concatenate(seen)
+    assert pts.min() >= 0.0 and pts.max() <= 1.0
+    assert a.simulations == a.subset.simulations + 300 == sum(lv.simulations for lv in a.levels)
+    assert a.levels[:-1] == a.subset.levels and a.levels[-1].samples == 300
+    np.testing.assert_allclose(linear(3.0, 5)(a.failures), a.failure_values, atol=1e-9)
+    assert (a.failure_values <= 0).all() and len(a.failures) > len(a.subset.failures)
+
+
+def test_subset_is_with_no_failure_found_is_plain_monte_carlo():
+    """One subset level cannot reach `P = 3.4e-6`: not converged, no failure to fit, and
+    the estimate stage samples the input law itself (every weight 1)."""
+    r = mx.subset_importance(linear(4.5, 3), 3, n=100, final=200, seed=0, max_levels=1)
+    assert not r.converged and len(r.proposal.weights) == 0
+    assert r.estimate == r.levels[-1].probability
+
+
+def test_subset_is_bad_settings():
+    with pytest.raises(ValueError, match="final = 1"):
+        mx.subset_importance(linear(2, 2), 2, final=1)
+    with pytest.raises(ValueError, match="defensive = 0"):
+        mx.subset_importance(linear(2, 2), 2, defensive=0)
+    with pytest.raises(ValueError, match=r"p0 = 1\.5"):
+        mx.subset_importance(linear(2, 2), 2, p0=1.5)
+
+
 # ---------------------------------------------------------------- interrupted and resumed
 
 
@@ -339,7 +471,7 @@ def _same(a, b):
 
 
 @pytest.mark.parametrize("where", [0.0, 0.3, 0.6, 0.99])
-@pytest.mark.parametrize("method", ["subset", "acs", "ce"])
+@pytest.mark.parametrize("method", ["subset", "acs", "ce", "subset-is"])
 def test_a_resumed_run_ends_as_the_uninterrupted_one(method, where):
     """Interrupted at a batch of evaluations (a fraction `where` of the run's batches,
     the second at the earliest), resumed from the last state it saved (round-tripped
@@ -350,16 +482,18 @@ def test_a_resumed_run_ends_as_the_uninterrupted_one(method, where):
 
     g, dim = linear(3.5, 4), 4
     move = "acs" if method == "acs" else "metropolis"
-    run = (lambda **kw: ss.subset_simulation(g if "g" not in kw else kw.pop("g"), dim, n=200,
-                                             seed=3, move=move, **kw)) if method != "ce" else (
-           lambda **kw: ce.cross_entropy(g if "g" not in kw else kw.pop("g"), dim, n=200,
-                                         final=300, seed=3, **kw))  # fmt: skip
+    run = {
+        "subset": lambda g, **kw: ss.subset_simulation(g, dim, n=200, seed=3, move=move, **kw),
+        "ce": lambda g, **kw: ce.cross_entropy(g, dim, n=200, final=300, seed=3, **kw),
+        "subset-is": lambda g, **kw: mx.subset_importance(g, dim, n=200, final=300, seed=3,
+                                                          **kw),
+    }[method if method != "acs" else "subset"]  # fmt: skip
     counted = _Interrupt(g, -1)
-    whole = run(g=counted)
+    whole = run(counted)
     after = max(2, round(where * counted.calls))
     saved = []
     with pytest.raises(KeyboardInterrupt):
-        run(g=_Interrupt(g, after), save=saved.append)
+        run(_Interrupt(g, after), save=saved.append)
     assert saved  # the first state is saved before (ce) or after (subset) the first batch
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "progress.npz"
@@ -367,7 +501,7 @@ def test_a_resumed_run_ends_as_the_uninterrupted_one(method, where):
         state = load_progress(path, "f" * 16)
         with pytest.raises(ValueError, match="another config"):
             load_progress(path, "0" * 16)
-    _same(run(resume=state), whole)
+    _same(run(g, resume=state), whole)
 
 
 # ---------------------------------------------------------------- on the rollout (Case 1)
@@ -485,6 +619,42 @@ def test_iblf_probability_ce_folder(tmp_path):
     assert len(fails) > 0 and (fails["objective"] <= 0.31).all()
 
 
+def test_iblf_probability_subset_is_folder(tmp_path, capsys):
+    """`estimator = "subset-is"` from the command line: subset's levels, then the estimate
+    stage; the record and the report carry both estimates and the whole cost; every
+    failure row fails; `defensive = 0` is refused (it would leave the weights unbounded)."""
+    import json
+
+    import pandas as pd
+
+    from iblf_jax.cli import main
+    from iblf_jax.config import parse_config, to_toml
+
+    cfg = parse_config(case1_raw(estimator="subset-is", per_level=100, final_samples=200))
+    src = tmp_path / "c.toml"
+    src.write_text(to_toml(cfg))
+    out = tmp_path / "prob"
+    assert main(["probability", str(src), "--out", str(out), "--quiet"]) == 0
+    levels = pd.read_parquet(out / "levels.parquet")
+    meta = json.loads((out / "meta.json").read_text())
+    assert levels["threshold"].iloc[-1] == 0.31 and levels["samples"].iloc[-1] == 200
+    assert meta["simulations"] == meta["subset_simulations"] + 200 == levels["simulations"].sum()
+    assert meta["levels"] == len(levels) - 1 and meta["state"] == "complete"
+    assert meta["components"] >= 1 and meta["estimate"] > 0
+    text = (out / "probability.md").read_text()
+    assert "**Estimator `subset-is`**" in text and f"estimate: **{meta['estimate']:.3g}**" in text
+    assert f"subset's own estimate from the first stage: {meta['subset_estimate']:.3g}" in text
+    fails = pd.read_parquet(out / "failures.parquet")
+    assert len(fails) > 0 and (fails["objective"] <= 0.31).all()
+    capsys.readouterr()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(to_toml(cfg).replace("defensive = 0.1", "defensive = 0.0"))
+    assert main(["probability", str(bad), "--out", str(tmp_path / "never")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "probability.defensive = 0.0: must be in (0, 1) with estimator = 'subset-is'" in err
+    assert not (tmp_path / "never").exists()
+
+
 def test_iblf_probability_resume(tmp_path, capsys, monkeypatch):
     """Ctrl-C in the middle of a subset run leaves `progress.npz` and says how to resume;
     `--resume` writes the tables an uninterrupted run writes (the re-run lines name the
@@ -543,7 +713,8 @@ def test_iblf_probability_resume(tmp_path, capsys, monkeypatch):
 @pytest.mark.parametrize("key,value,match", [
     ("p0", 0.3, "probability.p0 = 0.3: must be 1 / an integer"),
     ("per_level", 105, "probability.per_level = 105: must be a multiple of 1 / p0 = 10"),
-    ("estimator", "is", "probability.estimator = 'is': allowed values are subset, ce, montecarlo"),
+    ("estimator", "is", "probability.estimator = 'is': allowed values are subset, subset-is, ce, "
+     "montecarlo"),
     ("defensive", 1.0, r"probability.defensive = 1.0: must be in \[0, 1\)"),
     ("final_samples", 1, "probability.final_samples = 1: must be an integer >= 2"),
     ("bogus", 1, "unknown key probability.bogus"),

@@ -1,7 +1,9 @@
 """How likely is failure: estimators of small failure probabilities over a unit-cube box.
 
-`montecarlo` (plain estimate), `subset` (subset simulation, Au and Beck 2001), `ce`
-(cross-entropy importance sampling, `crossentropy`); `run` is
+`montecarlo` (plain estimate), `subset` (subset simulation, Au and Beck 2001),
+`subset-is` (subset simulation, then importance sampling from a Gaussian mixture fitted
+to its failure samples, `mixture`), `ce` (cross-entropy importance sampling, `crossentropy`);
+`run` is
 `iblf probability` over a config's box. The binomial intervals (Clopper-Pearson, Wilson)
 are `iblf_jax/intervals.py`, which the sweep's summary uses too; the `[probability]` table
 is `iblf_jax/schema/probability.py`. Importing this package imports none of them.
@@ -11,6 +13,7 @@ _NAMES = {
     "MonteCarloResult": "montecarlo", "montecarlo": "montecarlo",
     "SubsetResult": "subset", "subset_simulation": "subset",
     "CrossEntropyResult": "crossentropy", "cross_entropy": "crossentropy",
+    "MixtureResult": "mixture", "subset_importance": "mixture",
     "ProbabilityResult": "run",
 }  # fmt: skip
 

@@ -8,9 +8,9 @@ objective is `robustness` at threshold 0: a failure is a sample that crosses a b
 
 The inputs are uniform on the `[sweep.vary]` box (log-uniform on log ranges); a
 parameter named in `[probability.normal]` is normal with that mean and standard
-deviation, truncated to its range. The estimators see the unit cube (`subset`, `ce`,
-`montecarlo`); `limit_state` maps it to parameters and runs the rollout in batches of
-`[probability] batch`.
+deviation, truncated to its range. The estimators see the unit cube (`subset`,
+`subset-is`, `ce`, `montecarlo`); `limit_state` maps it to parameters and runs the
+rollout in batches of `[probability] batch`.
 
 What is written to `results/NAME/probability/` (owned like a sweep's folder: the
 owner lock of `sweep.store.Store` is held while anything is written or deleted):
@@ -39,6 +39,7 @@ from iblf_jax.config import Config, to_toml
 from iblf_jax.errors import IblfError
 from iblf_jax.files import write_atomic, write_text_atomic
 from iblf_jax.probability.crossentropy import CrossEntropyResult, cross_entropy
+from iblf_jax.probability.mixture import MixtureResult, subset_importance
 from iblf_jax.probability.montecarlo import (
     MonteCarloResult,
     cov_of,
@@ -137,7 +138,7 @@ def limit_state(cfg: Config) -> LimitState:
 
 
 def levels_table(result) -> pd.DataFrame:
-    if isinstance(result, SubsetResult | CrossEntropyResult):
+    if isinstance(result, SubsetResult | CrossEntropyResult | MixtureResult):
         rows = [{"level": j, **lv.__dict__} for j, lv in enumerate(result.levels)]
         frame = pd.DataFrame(rows)
         frame["cumulative_simulations"] = frame["simulations"].cumsum()
@@ -205,6 +206,44 @@ def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
             f"- {100 * iv.level:g} % interval ({iv.method}): [{iv.low:.3g}, {iv.high:.3g}]",
             f"- simulations: {result.simulations} ({wall_s:.0f} s)",
         ]
+    elif isinstance(result, MixtureResult):
+        brute = samples_for_cov(p, result.cov) if p > 0 else math.inf
+        sub = result.subset
+        lines += [
+            f"**Estimator `subset-is`** (subset simulation, p0 = {s.p0:g}, {s.per_level} "
+            f"samples per level, move `{s.move}`, seed {s.seed}; then importance sampling "
+            f"from a mixture of {len(result.proposal.weights)} Gaussian(s) fitted to its "
+            f"{len(result.subset.failures)} failure samples, with a defensive share "
+            f"{s.defensive:g} of the input law, {s.final_samples} samples):",
+            "",
+            f"- estimate: **{p:.3g}**, c.o.v. **{result.cov:.3g}** (the sample c.o.v. of "
+            f"the {s.final_samples} importance-sampling terms; effective failure samples "
+            f"{result.effective_samples:.0f})",
+            f"- subset's own estimate from the first stage: {sub.estimate:.3g}, c.o.v. "
+            f"{sub.cov:.3g} (Au-Beck) in {sub.simulations} simulations: the two should agree "
+            "within their c.o.v.; an importance-sampling estimate far below it means the "
+            "mixture missed part of the failure region",
+            f"- simulations: **{result.simulations}** ({sub.simulations} + "
+            f"{s.final_samples}; {wall_s:.0f} s)",
+            f"- plain Monte Carlo would need about {brute:.3g} simulations for the same "
+            f"c.o.v. ({brute / result.simulations:.3g} times as many)",
+        ]
+        if not result.converged:
+            lines += [f"- **the subset stage did not converge**: {s.max_levels} levels did "
+                      "not reach the threshold, so the mixture is fitted to samples that do "
+                      "not fail; the estimate is unbiased but may have a large c.o.v. (raise "
+                      "probability.max_levels)"]  # fmt: skip
+        lines += ["", "| level | threshold | probability | simulations | acceptance | "
+                  "gamma | c.o.v. |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+        last = len(levels) - 1
+        for _, r in levels.iterrows():
+            if int(r.level) == last:
+                lines.append(f"| estimate | {r.threshold:.4g} | {r.probability:.3g} (failing)"
+                             f" | {int(r.simulations)} | | | {r['cov']:.3g} |")  # fmt: skip
+            else:
+                lines.append(f"| {int(r.level)} | {r.threshold:.4g} | {r.probability:.3g} | "
+                             f"{int(r.simulations)} | {r.acceptance:.2f} | {r.gamma:.2f} | "
+                             f"{r['cov']:.3g} |")  # fmt: skip
     elif isinstance(result, CrossEntropyResult):
         brute = samples_for_cov(p, result.cov) if p > 0 else math.inf
         lines += [
@@ -369,6 +408,12 @@ def _meta(cfg: Config, started: str, wall_s: float, result, lim: LimitState) -> 
     elif isinstance(result, CrossEntropyResult):
         meta |= {"levels": len(result.levels) - 1, "converged": result.converged,
                  "effective_samples": result.effective_samples}  # fmt: skip
+    elif isinstance(result, MixtureResult):
+        meta |= {"levels": len(result.levels) - 1, "converged": result.converged,
+                 "effective_samples": result.effective_samples,
+                 "components": len(result.proposal.weights),
+                 "subset_estimate": result.subset.estimate, "subset_cov": result.subset.cov,
+                 "subset_simulations": result.subset.simulations}  # fmt: skip
     else:
         meta |= {"levels": len(result.levels), "converged": result.converged}
     return meta
@@ -380,7 +425,7 @@ class ProbabilityResult:
     estimate: float
     cov: float
     simulations: int
-    result: object  # SubsetResult, CrossEntropyResult or MonteCarloResult
+    result: object  # SubsetResult, MixtureResult, CrossEntropyResult or MonteCarloResult
     levels: pd.DataFrame
     failures: pd.DataFrame
     markdown: str
@@ -411,9 +456,10 @@ def load_progress(path: Path, fp: str) -> dict:
 
 
 def estimate(cfg: Config, lim: LimitState, quiet: bool = True, save=None, resume=None):
-    """Run the config's estimator on `lim`: a `SubsetResult`, `CrossEntropyResult` or
-    `MonteCarloResult`. `save` and `resume` (`subset` and `ce`): the level checkpoints of
-    `subset_simulation` and `cross_entropy`."""
+    """Run the config's estimator on `lim`: a `SubsetResult`, `MixtureResult`,
+    `CrossEntropyResult` or `MonteCarloResult`. `save` and `resume` (all but
+    `montecarlo`): the level checkpoints of `subset_simulation`, `subset_importance` and
+    `cross_entropy`."""
     s = cfg.probability or Probability()
     _, target, _ = failure_event(cfg)
     dim = lim.ev.box.dim
@@ -443,6 +489,22 @@ def estimate(cfg: Config, lim: LimitState, quiet: bool = True, save=None, resume
                   f" acceptance {lv.acceptance:.2f}, {lim.simulations} simulations "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
 
+    if s.estimator == "subset-is":
+
+        def mixture_line(lv):  # subset's levels, then the estimate stage (gamma NaN)
+            if not quiet and math.isnan(lv.gamma):
+                print(f"probability subset-is: estimate from {lv.samples} importance samples,"
+                      f" {lv.probability:.3g} of them failing, c.o.v. {lv.cov:.3g}, "
+                      f"{lim.simulations} simulations ({time.perf_counter() - t0:.0f} s)",
+                      flush=True)  # fmt: skip
+            elif not quiet:
+                level_line(lv)
+
+        return subset_importance(lim, dim, threshold=target, n=s.per_level, p0=s.p0,
+                                 seed=s.seed, proposal_std=s.proposal_std,
+                                 max_levels=s.max_levels, move=s.move, final=s.final_samples,
+                                 defensive=s.defensive,
+                                 progress=mixture_line, save=save, resume=resume)  # fmt: skip
     if s.estimator == "ce":
         return cross_entropy(lim, dim, threshold=target, n=s.per_level, rho=s.p0,
                              final=s.final_samples, defensive=s.defensive, seed=s.seed,
@@ -481,9 +543,9 @@ def probability(cfg: Config, out: str | Path | None = None, *, overwrite: bool =
     """`iblf probability`: estimate how likely the config's box fails; write to `out`.
 
     `out` defaults to `results/NAME/probability`; a non-empty folder is refused unless
-    `overwrite` (which deletes only what this command writes) or `resume`. The `subset`
-    and `ce` estimators write their state at every level to `progress.npz`; `resume`
-    goes on from it and ends with what the uninterrupted run would have written.
+    `overwrite` (which deletes only what this command writes) or `resume`. The `subset`,
+    `subset-is` and `ce` estimators write their state at every level to `progress.npz`;
+    `resume` goes on from it and ends with what the uninterrupted run would have written.
     """
     if resume and overwrite:
         raise IblfError("--resume and --overwrite exclude each other")
@@ -548,7 +610,7 @@ def summary_line(r: ProbabilityResult) -> str:
 
         what = describe(res.interval, res.failed, res.simulations)
     else:
-        n_levels = len(res.levels) - isinstance(res, CrossEntropyResult)
+        n_levels = len(res.levels) - isinstance(res, CrossEntropyResult | MixtureResult)
         what = (f"P = {r.estimate:.3g}, c.o.v. {r.cov:.3g}, {n_levels} levels, "
                 f"{r.simulations} simulations")  # fmt: skip
     return f"probability of failure: {what}; wrote {r.out}/probability.md"

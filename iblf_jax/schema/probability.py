@@ -18,9 +18,10 @@ from typing import Any
 from iblf_jax.errors import IblfError
 from iblf_jax.schema.values import check_table, finite, integer
 
-ESTIMATORS = ("subset", "ce", "montecarlo")
+ESTIMATORS = ("subset", "subset-is", "ce", "montecarlo")
 MOVES = ("metropolis", "acs")  # subset's chain moves (`probability.subset.MOVES`)
 INTERVALS = ("clopper-pearson", "wilson")
+LATE = ("move",)  # keys added after runs were made: written only when set
 
 
 @dataclass(frozen=True)
@@ -38,8 +39,8 @@ class Probability:
     per_level: int = 1000  # subset, ce: samples per level (N)
     p0: float = 0.1  # subset: conditional probability of a level; ce: the elite fraction
     max_levels: int = 16  # subset, ce: at most this many levels
-    final_samples: int = 1000  # ce: samples of the importance-sampling estimate
-    defensive: float = 0.1  # ce: weight of the input law in the proposal mixture
+    final_samples: int = 1000  # ce, subset-is: samples of the importance-sampling estimate
+    defensive: float = 0.1  # ce, subset-is: weight of the input law in the proposal mixture
     proposal_std: float = 1.0  # subset: componentwise Metropolis step in normal space
     move: str = "metropolis"  # subset: the chains' move, "metropolis" or "acs" (adaptive)
     seed: int = 0
@@ -123,6 +124,13 @@ def parse_probability(table: Mapping, vary: Mapping) -> Probability:
         level=_number(table, "level", d.level, 0.0, 1.0),
         normal=_normal(table.get("normal"), vary),
     )
+    if p.estimator == "subset-is" and p.defensive == 0:
+        raise _fail(
+            "defensive",
+            p.defensive,
+            "must be in (0, 1) with estimator = 'subset-is' "
+            "(the input law's share bounds every weight by 1 / defensive), e.g. 0.1",
+        )
     inverse = 1.0 / p.p0
     if abs(inverse - round(inverse)) > 1e-9:
         raise _fail("p0", p.p0, "must be 1 / an integer (0.1, 0.2, 0.25, 0.5)")
@@ -133,10 +141,12 @@ def parse_probability(table: Mapping, vary: Mapping) -> Probability:
 
 def probability_items(p: Probability) -> list[tuple[str, Any]]:
     """The `[probability]` keys to write back (`config.to_toml`), `normal` left out (it is
-    written as `[probability.normal]` by `normal_items`; `move` only when not the default,
-    so that the texts, and the fingerprints, of runs from before it are unchanged)."""
+    written as `[probability.normal]` by `normal_items`; `move` only when not the default, so
+    that the texts, and the fingerprints,
+    of runs from before them are unchanged)."""
+    d = Probability()
     return [(k, getattr(p, k)) for k in Probability.__dataclass_fields__
-            if k != "normal" and not (k == "move" and p.move == "metropolis")]  # fmt: skip
+            if k != "normal" and not (k in LATE and getattr(p, k) == getattr(d, k))]  # fmt: skip
 
 
 def normal_items(p: Probability) -> list[tuple[str, str]]:
