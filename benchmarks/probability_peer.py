@@ -1,5 +1,6 @@
-"""OpenTURNS beside `iblf probability`, same event: `SubsetSampling` beside our `subset`,
-`StandardSpaceCrossEntropyImportanceSampling` beside our `ce` (`[probability] estimator`).
+"""OpenTURNS beside `iblf probability`, same event: `SubsetSampling` beside our `subset`
+(with its `move`) or `subset-is`, `StandardSpaceCrossEntropyImportanceSampling` beside our
+`ce` (`[probability] estimator`).
 
     python benchmarks/probability_peer.py CONFIG [--set NAME=VALUE ...] [--runs R]
         [--out DIR] [--analytic BETA]
@@ -81,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from iblf_jax.config import load_config
     from iblf_jax.probability.crossentropy import cross_entropy
+    from iblf_jax.probability.mixture import subset_importance
     from iblf_jax.probability.run import failure_event, limit_state
     from iblf_jax.probability.subset import subset_simulation
     from iblf_jax.schema.probability import Probability
@@ -111,8 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for r in range(args.runs):
         seed = s.seed + r
-        names = (("iblf ce", "openturns CrossEntropy") if s.estimator == "ce"
-                 else ("iblf subset", "openturns SubsetSampling"))  # fmt: skip
+        names = {"ce": ("iblf ce", "openturns CrossEntropy"),
+                 "subset-is": ("iblf subset-is", "openturns SubsetSampling")}.get(
+            s.estimator, ("iblf subset", "openturns SubsetSampling"))  # fmt: skip
         for name in names:
             if args.only and not name.startswith(args.only):
                 continue
@@ -120,8 +123,15 @@ def main(argv: list[str] | None = None) -> int:
             if name == "iblf subset":
                 res = subset_simulation(lim, dim, threshold=target, n=s.per_level, p0=s.p0,
                                         seed=seed, proposal_std=s.proposal_std,
-                                        max_levels=s.max_levels)  # fmt: skip
+                                        max_levels=s.max_levels, move=s.move)  # fmt: skip
                 est, cov, levels = res.estimate, res.cov, len(res.levels)
+            elif name == "iblf subset-is":
+                res = subset_importance(lim, dim, threshold=target, n=s.per_level, p0=s.p0,
+                                        seed=seed, proposal_std=s.proposal_std,
+                                        max_levels=s.max_levels, move=s.move,
+                                        final=s.final_samples,
+                                        defensive=s.defensive)  # fmt: skip
+                est, cov, levels = res.estimate, res.cov, len(res.levels) - 1
             elif name == "iblf ce":
                 res = cross_entropy(lim, dim, threshold=target, n=s.per_level, rho=s.p0,
                                     final=s.final_samples, defensive=s.defensive, seed=seed,
