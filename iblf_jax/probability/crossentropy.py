@@ -100,6 +100,18 @@ def fit(u: np.ndarray, log_w: np.ndarray, defensive: float) -> Proposal:
     return Proposal(mean, w @ (r * r) + RIDGE, defensive)
 
 
+def importance_estimate(fail: np.ndarray, log_weight: np.ndarray) -> tuple[float, float, float]:
+    """`(P, c.o.v., effective failure samples)` of i.i.d. draws of a fixed proposal:
+    `P = mean(1{fail} phi / q)`, its sample c.o.v., and Kish's effective sample size of
+    the failures' weights (`ce` and `subset-is` share it)."""
+    terms = np.where(fail, np.exp(log_weight), 0.0)
+    p = float(terms.mean())
+    cov = float(terms.std(ddof=1) / (math.sqrt(len(terms)) * p)) if p > 0 else math.inf
+    w = terms[fail]
+    ess = float(w.sum() ** 2 / np.sum(w * w)) if len(w) else 0.0
+    return p, cov, ess
+
+
 @dataclass(frozen=True)
 class CrossEntropyResult:
     estimate: float
@@ -198,11 +210,7 @@ def cross_entropy(
     if save is not None and start < max_levels:
         save(state(max_levels))  # the estimate stage
     u, _, fail = draw(final)
-    terms = np.where(fail, np.exp(q.log_weight(u)), 0.0)
-    p = float(terms.mean())
-    cov = float(terms.std(ddof=1) / (math.sqrt(final) * p)) if p > 0 else math.inf
-    w = terms[fail]
-    ess = float(w.sum() ** 2 / np.sum(w * w)) if len(w) else 0.0
+    p, cov, ess = importance_estimate(fail, q.log_weight(u))
     levels.append(Level(threshold, float(fail.mean()), final, final, float("nan"),
                         float("nan"), cov))  # fmt: skip
     if progress is not None:

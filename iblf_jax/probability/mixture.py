@@ -48,6 +48,7 @@ import numpy as np
 from scipy import special
 
 from iblf_jax.errors import IblfError
+from iblf_jax.probability.crossentropy import importance_estimate
 from iblf_jax.probability.subset import (
     Level,
     LimitState,
@@ -221,11 +222,7 @@ def subset_importance(
     u = q.sample(final, rng)
     y = values_at(g, u)
     fail = y <= threshold
-    terms = np.where(fail, np.exp(q.log_weight(u)), 0.0)
-    p = float(terms.mean())
-    cov = float(terms.std(ddof=1) / (math.sqrt(final) * p)) if p > 0 else math.inf
-    w = terms[fail]
-    ess = float(w.sum() ** 2 / np.sum(w * w)) if len(w) else 0.0
+    p, cov, ess = importance_estimate(fail, q.log_weight(u))
     stage = Level(threshold, float(fail.mean()), final, final, float("nan"), float("nan"), cov)
     if progress is not None:
         progress(stage)

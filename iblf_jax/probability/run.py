@@ -178,6 +178,17 @@ def _what(search: Search, obj: ob.Objective, target: float) -> str:
             + f" at or below {target:g} (what `iblf search` calls falsified)")  # fmt: skip
 
 
+def subset_table(levels: pd.DataFrame) -> list[str]:
+    """The markdown table of subset simulation's levels."""
+    lines = ["", "| level | threshold | probability | simulations | acceptance | gamma | "
+             "c.o.v. |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for _, r in levels.iterrows():
+        lines.append(f"| {int(r.level)} | {r.threshold:.4g} | {r.probability:.3g} | "
+                     f"{int(r.simulations)} | {r.acceptance:.2f} | {r.gamma:.2f} | "
+                     f"{r['cov']:.3g} |")  # fmt: skip
+    return lines
+
+
 def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
              fails: pd.DataFrame, wall_s: float) -> str:  # fmt: skip
     s = cfg.probability or Probability()
@@ -233,17 +244,10 @@ def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
                       "not reach the threshold, so the mixture is fitted to samples that do "
                       "not fail; the estimate is unbiased but may have a large c.o.v. (raise "
                       "probability.max_levels)"]  # fmt: skip
-        lines += ["", "| level | threshold | probability | simulations | acceptance | "
-                  "gamma | c.o.v. |", "|---|---|---|---|---|---|---|"]  # fmt: skip
-        last = len(levels) - 1
-        for _, r in levels.iterrows():
-            if int(r.level) == last:
-                lines.append(f"| estimate | {r.threshold:.4g} | {r.probability:.3g} (failing)"
-                             f" | {int(r.simulations)} | | | {r['cov']:.3g} |")  # fmt: skip
-            else:
-                lines.append(f"| {int(r.level)} | {r.threshold:.4g} | {r.probability:.3g} | "
-                             f"{int(r.simulations)} | {r.acceptance:.2f} | {r.gamma:.2f} | "
-                             f"{r['cov']:.3g} |")  # fmt: skip
+        lines += subset_table(levels.iloc[:-1])
+        r = levels.iloc[-1]
+        lines.append(f"| estimate | {r.threshold:.4g} | {r.probability:.3g} (failing) | "
+                     f"{int(r.simulations)} | | | {r['cov']:.3g} |")  # fmt: skip
     elif isinstance(result, CrossEntropyResult):
         brute = samples_for_cov(p, result.cov) if p > 0 else math.inf
         lines += [
@@ -293,12 +297,7 @@ def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
             lines += [f"- **not converged**: {s.max_levels} levels did not reach the "
                       "threshold; the estimate is the last level's fraction times p0 per "
                       "level (raise probability.max_levels)"]  # fmt: skip
-        lines += ["", "| level | threshold | probability | simulations | acceptance | "
-                  "gamma | c.o.v. |", "|---|---|---|---|---|---|---|"]  # fmt: skip
-        for _, r in levels.iterrows():
-            lines.append(f"| {int(r.level)} | {r.threshold:.4g} | {r.probability:.3g} | "
-                         f"{int(r.simulations)} | {r.acceptance:.2f} | {r.gamma:.2f} | "
-                         f"{r['cov']:.3g} |")  # fmt: skip
+        lines += subset_table(levels)
     lines += ["", f"## Failure samples: {len(fails)}", ""]
     if len(fails):
         lines += [
