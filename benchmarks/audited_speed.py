@@ -1,7 +1,7 @@
 """Samples per second of the main job at audited accuracy: each step at its own
 largest passing `dt` (docs/studies/step-size.md), side by side in one process,
 and (`--segments`) the saving of dropping failed lanes between segments
-(`sweep/segments.py`, frozen projection only) alone.
+(`sweep/segments.py`, what `sweep.drop_failed` runs) alone.
 
 Runs the first `--samples` points of `configs/case1_robustness.toml` (40 s, factored
 fast path, one batch sharded over the CPU devices, as a sweep chunk runs), each timed
@@ -32,14 +32,16 @@ from iblf_jax.sweep.segments import segmented_rollout
 CONFIG = "configs/case1_robustness.toml"
 
 
-def timed(fn, repeats: int) -> tuple[float, dict]:
+def timed(fn, repeats: int) -> tuple[float, float, dict]:
+    t0 = time.perf_counter()
     out = fn()  # compile and warm up
+    first = time.perf_counter() - t0
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
         out = fn()
         best = min(best, time.perf_counter() - t0)
-    return best, out
+    return first, best, out
 
 
 def _one_scan(spec, params, sharding):
@@ -68,8 +70,8 @@ def main() -> None:
         f"{a.samples} samples of {CONFIG} (40 s, fast path), "
         f"{len(jax.local_devices())} CPU devices; best of {a.repeats} after a warm-up\n"
     )
-    print("| step | dtype | dt | rollout | s | samples/s | failed samples |")
-    print("|---|---|---|---|---|---|---|")
+    print("| step | dtype | dt | rollout | first call (compile), s | s | samples/s | failed |")
+    print("|---|---|---|---|---|---|---|---|")
     for run in a.runs.split(","):
         step, dt, _, c = parse_run(cfg, run)
         spec = c.spec()
@@ -77,13 +79,13 @@ def main() -> None:
         params = {n: np.asarray(rows[n].to_numpy()[pad], spec.jnp_dtype)
                   for n in spec.param_names}  # fmt: skip
         ways = {"one scan": _one_scan(spec, params, sharding)}
-        if a.segments and spec.projection != "located":
+        if a.segments:
             ways["segments, failed lanes dropped"] = _segmented(spec, params)
         for label, fn in ways.items():
-            seconds, cols = timed(fn, a.repeats)
+            first, seconds, cols = timed(fn, a.repeats)
             failed = int(np.sum(np.asarray(cols["status"])[: len(rows)] != 0))
             print(
-                f"| {step} | {spec.dtype} | {dt} | {label} | {seconds:.1f} | "
+                f"| {step} | {spec.dtype} | {dt} | {label} | {first:.1f} | {seconds:.1f} | "
                 f"{len(rows) / seconds:.1f} | {failed} |",
                 flush=True,
             )

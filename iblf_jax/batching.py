@@ -77,15 +77,27 @@ def pad_index(m: int, size: int) -> np.ndarray:
     return np.concatenate([np.arange(m), np.full(size - m, m - 1)])
 
 
-def run_padded(spec: Spec, params: dict, size: int, devices=None) -> dict[str, np.ndarray]:
+def run_padded(
+    spec: Spec, params: dict, size: int, devices=None, drop_failed: bool = False
+) -> dict[str, np.ndarray]:
     """Run `m <= size` samples (`params`: name -> `(m,)` array, cast to the spec's dtype)
     padded to `size` and to whole `LANES` per device; the raw output columns of the `m`
-    real samples, as numpy arrays."""
+    real samples, as numpy arrays.
+
+    `drop_failed`: run the horizon in segments with the failed samples dropped between
+    them (`sweep.segments.segmented_rollout`: the same rows, bit for bit, for the cost of
+    the survivors, and a compile per bucketed batch size).
+    """
     m = len(next(iter(params.values())))
     sharding, padded = batch_sharding(size, devices)
     pad = pad_index(m, padded)
     dtype = spec.jnp_dtype
     batch = {n: np.asarray(np.asarray(v)[pad], dtype=dtype) for n, v in params.items()}
-    batch = jax.device_put(batch, sharding)
-    cols = jax.device_get(batched_rollout(spec, mesh=sharding.mesh)(batch))
+    if drop_failed:
+        from iblf_jax.sweep.segments import segmented_rollout  # it runs batches as here
+
+        cols = segmented_rollout(spec, batch, lambda n: batch_sharding(n, devices))
+    else:
+        batch = jax.device_put(batch, sharding)
+        cols = jax.device_get(batched_rollout(spec, mesh=sharding.mesh)(batch))
     return {k: np.asarray(v)[:m] for k, v in cols.items()}

@@ -253,6 +253,11 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
     _check_values(params, sweep.vary if sweep else {}, plant)
     sens = parse_sensitivity(_table(raw, "sensitivity")) if "sensitivity" in raw else None
     execution = parse_execution(_table(raw, "execution"))
+    if sweep is not None and sweep.drop_failed and simulation.coarse_dt is not None:
+        raise IblfError(
+            "sweep.drop_failed = true segments a rollout of one step size; "
+            "leave out simulation.coarse_dt (a graded step) or drop_failed"
+        )
     search = None
     if "search" in raw:
         from iblf_jax.metrics import metric_names
@@ -349,6 +354,8 @@ def to_toml(cfg: Config) -> str:
             v = getattr(cfg.sweep, k)
             if v is not None:
                 lines.append(f"{k} = {_toml_value(v)}")
+        if cfg.sweep.drop_failed:  # left out when off: the texts of older configs stay
+            lines.append("drop_failed = true")
         lines += ["", "[sweep.vary]"]
         lines += [f"{k} = {_vary_entry(v)}" for k, v in cfg.sweep.vary.items()]
     if cfg.sensitivity is not None:

@@ -187,25 +187,45 @@ def simulate_batch(ps: Params, spec: Spec) -> dict[str, jnp.ndarray]:
     """
     if spec.projection != "located":
         return jax.vmap(lambda p: simulate(p, spec))(ps)
+    carry = batch_initial(ps, spec)
+    for piece, start, length in spec.phases():  # one scan per step size (§3.7)
+        carry = batch_steps(carry, ps, piece, start, length)
+    return batch_finish(carry, ps, spec.phases()[-1][0])
+
+
+# The batched rollout's pieces, `simulate_batch` as `batch_finish(batch_steps(...))`:
+# `sweep/segments.py` runs the horizon in several `batch_steps`, the failed lanes dropped
+# between them.
+
+
+def batch_initial(ps: Params, spec: Spec) -> Carry:
+    """`initial_carry` of every sample of a batch."""
+    return jax.vmap(lambda p: initial_carry(p, spec))(ps)
+
+
+def batch_steps(carry: Carry, ps: Params, spec: Spec, start, length: int) -> Carry:
+    """Steps `start .. start + length - 1` of a uniform `spec` over a batch: `run_steps`
+    per sample, or for `projection = "located"` one scan over the batch whose split step
+    runs only for the samples with an event (`located.located_batch_step`)."""
+    if spec.projection != "located":
+        return jax.vmap(lambda c, p: run_steps(c, p, spec, start, length))(carry, ps)
     substep = factored_substep if spec.step == "factored" else reference_substep
     dtype = spec.jnp_dtype
 
-    def located_steps(carry, piece: Spec, start: int, length: int):
-        def body(carry, k):
-            t = k.astype(dtype) * jnp.asarray(piece.dt, dtype)
-            alive = carry.status.code == mt.OK
-            result = located_batch_step(substep, t, carry.y, ps, alive, piece)
-            given = lambda c, p, r: advance(c, k, p, piece, lambda *_: r)  # noqa: E731
-            return jax.vmap(given)(carry, ps, result), None
+    def body(carry, k):
+        t = k.astype(dtype) * jnp.asarray(spec.dt, dtype)
+        alive = carry.status.code == mt.OK
+        result = located_batch_step(substep, t, carry.y, ps, alive, spec)
+        given = lambda c, p, r: advance(c, k, p, spec, lambda *_: r)  # noqa: E731
+        return jax.vmap(given)(carry, ps, result), None
 
-        carry, _ = jax.lax.scan(body, carry, start + jnp.arange(length))
-        return carry
+    carry, _ = jax.lax.scan(body, carry, start + jnp.arange(length))
+    return carry
 
-    carry = jax.vmap(lambda p: initial_carry(p, spec))(ps)
-    for piece, start, length in spec.phases():  # one scan per step size (§3.7)
-        carry = located_steps(carry, piece, start, length)
-    last = spec.phases()[-1][0]
-    return jax.vmap(lambda c, p: finish(c, p, last))(carry, ps)
+
+def batch_finish(carry: Carry, ps: Params, spec: Spec) -> dict[str, jnp.ndarray]:
+    """`finish` of every sample of a batch (`spec`: the last piece of a graded step)."""
+    return jax.vmap(lambda c, p: finish(c, p, spec))(carry, ps)
 
 
 class Record(NamedTuple):

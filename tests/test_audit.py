@@ -163,9 +163,11 @@ def test_the_audit_pool_of_a_large_sweep_keeps_its_worst_and_stiffest_picks(tmp_
     from iblf_jax.sweep import audit as audit_mod
     from iblf_jax.sweep.store import Store
 
+    # the smoke sweep's simulation and chunk size: its compiled rollout is reused
     raw = {"name": "pool", "plant": "case1",
-           "simulation": {"t_final": 0.5, "dt": 2e-3, "settle_time": 0.25, "audit": 0},
-           "sweep": {"samples": 256, "method": "sobol", "chunk_size": 128,
+           "simulation": {"t_final": 2.0, "dt": 1e-3, "settle_time": 1.0, "dtype": "float64",
+                          "audit": 0},
+           "sweep": {"samples": 256, "method": "sobol", "chunk_size": 16,
                      "vary": {"tau2": {"low": 0.005, "high": 0.2, "scale": "log"},
                               "x1_0": {"low": -0.7, "high": 0.7},
                               "k1": {"low": 0.1, "high": 6.0}}}}  # fmt: skip

@@ -10,7 +10,7 @@ from iblf_jax import cli, estimate
 from iblf_jax.config import parse_config, to_toml
 from iblf_jax.sensitivity.study import sensitivity_config
 
-SIM = {"t_final": 0.2, "dt": 2e-3, "settle_time": 0.1, "dtype": "float64", "audit": 0}
+SIM = {"t_final": 0.5, "dt": 2e-3, "settle_time": 0.25, "dtype": "float64", "audit": 0}
 
 
 def raw(samples=8, **extra):
@@ -22,16 +22,16 @@ def raw(samples=8, **extra):
 def test_the_estimate_counts_every_sample_step():
     cfg = parse_config(raw(samples=1000))
     est = estimate.sweep(cfg)
-    assert est.sample_steps == 1000 * 100
-    assert math.isclose(est.seconds, 1e5 / (estimate.CPU_RATE["float64"] * 2), rel_tol=0.6)
+    assert est.sample_steps == 1000 * 250
+    assert math.isclose(est.seconds, 2.5e5 / (estimate.CPU_RATE["float64"] * 2), rel_tol=0.6)
     sens = parse_config(raw(sensitivity={"base": 64}))
-    assert estimate.sweep(sensitivity_config(sens)).sample_steps == 64 * 3 * 100
+    assert estimate.sweep(sensitivity_config(sens)).sample_steps == 64 * 3 * 250
     search = parse_config(raw(search={"objective": "robustness", "budget": 50, "trials": 3,
                                       "sobol_starts": 8, "starts": 2,
                                       "methods": ["random", "gradient"]}))  # fmt: skip
     est = estimate.search(search)
-    assert est.sample_steps == 50 * 3 * 2 * 100
-    plain = estimate.of_sample_steps(50 * 3 * 2 * 100, "float64")
+    assert est.sample_steps == 50 * 3 * 2 * 250
+    plain = estimate.of_sample_steps(50 * 3 * 2 * 250, "float64")
     assert est.seconds > plain.seconds  # the gradient's steps cost more
 
 

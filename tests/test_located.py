@@ -90,25 +90,26 @@ def test_the_batch_has_events_of_both_kinds():
     assert np.sum(rows["theta1_ratio_max"][ok] >= 1 - 1e-9) >= 5  # caught
 
 
-def test_batched_rows_equal_single_runs():
-    """`integrate.simulate_batch` (the split step gathered 16 samples at a time) against
-    each sample run alone through `located.located_step` (the split step computed for
-    every step): the same step, so rows agree to rounding."""
+def test_batched_rows_equal_single_runs_of_the_reference_step():
+    """`integrate.simulate_batch` with the factored step (the split step gathered 16
+    samples at a time) against each sample run alone with the plain reference step
+    through `located.located_step` (the split step computed for every step): the same
+    instants, so status equal and every metric to the factored step's rounding."""
     spec = _spec()
     values = _batch()
     batched = _rows(spec, values)
-    factored = dataclasses.replace(spec, step="factored")
-    run = jax.jit(lambda p: ib.simulate(p, factored))
+    reference = dataclasses.replace(spec, step="reference")
+    run = jax.jit(lambda p: ib.simulate(p, reference))
     caught = np.flatnonzero(batched["theta1_ratio_max"] >= 1 - 1e-9)
     failed = np.flatnonzero(batched["status"] != OK_LABEL)
     assert len(caught) >= 4 and len(failed) >= 1
-    for i in [*caught[:4], *failed[:2]]:  # samples with switches, and failures
+    for i in range(len(batched["status"])):  # with switches, failures and neither
         one = run({k: v[i] for k, v in values.items()})
         one = mt.decode({k: np.asarray(v)[None] for k, v in one.items()}, spec.plant)
         assert one["status"][0] == batched["status"][i], i
         for name in mt.metric_names(spec.plant, "iblf"):
             want = float(one[name][0])
-            assert batched[name][i] == pytest.approx(want, rel=1e-9, abs=1e-12, nan_ok=True), (
+            assert batched[name][i] == pytest.approx(want, rel=1e-8, abs=1e-11, nan_ok=True), (
                 i,
                 name,
             )
@@ -137,19 +138,8 @@ def test_located_equals_frozen_where_no_network_reaches_its_ball():
         np.testing.assert_allclose(loc[name], frozen[name], rtol=1e-13, atol=1e-15, err_msg=name)
 
 
-def test_fast_located_equals_reference_located():
-    """The factored step and the plain one split at the same instants."""
-    spec = _spec()
-    values = _batch()
-    fast, ref = _rows(spec, values, fast=True), _rows(spec, values, fast=False)
-    np.testing.assert_array_equal(fast["status"], ref["status"])
-    ok = fast["status"] == OK_LABEL
-    for name in mt.metric_names(spec.plant, "iblf"):
-        np.testing.assert_allclose(fast[name][ok], ref[name][ok], rtol=1e-8, atol=1e-11)
-
-
 def test_float32_follows_float64():
-    """The main job's dtype: margins within 1e-4 of float64 on the samples ok in both."""
+    """float32: margins within 1e-4 of float64 on the samples ok in both."""
     values = _batch()
     f64 = _rows(_spec(), values)
     f32 = _rows(_spec(dtype="float32"), {k: v.astype(np.float32) for k, v in values.items()})

@@ -15,7 +15,7 @@ from iblf_jax.sweep.executors import Outcome
 from iblf_jax.sweep.runner import run_sweep
 from iblf_jax.sweep.store import Store
 
-SIM = {"t_final": 0.3, "dt": 2e-3, "settle_time": 0.1, "dtype": "float64", "audit": 0}
+SIM = {"t_final": 0.5, "dt": 2e-3, "settle_time": 0.25, "dtype": "float64", "audit": 0}
 
 
 def config(samples=16, chunk=4, **extra):

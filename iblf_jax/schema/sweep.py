@@ -8,11 +8,12 @@ from dataclasses import dataclass, field
 from iblf_jax.designs.sampling import METHODS, check_design
 from iblf_jax.designs.vary import VarySpec, parse_vary
 from iblf_jax.errors import IblfError
-from iblf_jax.schema.values import check_keys, choice, integer
+from iblf_jax.schema.values import boolean, check_keys, choice, integer
 
 STATIC_KEYS = (
     "plant", "dt", "t_final", "settle_time", "dtype", "projection", "record_dt",
-    "samples", "chunk_size", "method", "seed", "audit", "audit_tol", "controller", "integrator",
+    "samples", "chunk_size", "drop_failed", "method", "seed", "audit", "audit_tol", "controller",
+    "integrator",
 )  # fmt: skip
 
 
@@ -24,6 +25,9 @@ class Sweep:
     method: str = "sobol"
     seed: int = 0
     chunk_size: int = 1024
+    # Run each chunk's horizon in segments and drop its failed samples between them
+    # (sweep/segments.py): the cost of the survivors, a compile per bucketed batch size.
+    drop_failed: bool = False
     vary: Mapping[str, VarySpec] = field(default_factory=dict)
 
 
@@ -41,6 +45,7 @@ def parse_sweep(table: Mapping, allowed: Sequence[str]) -> Sweep:
         method=choice("sweep.method", table.get("method", d.method), METHODS),
         seed=integer("sweep.seed", table.get("seed", d.seed), minimum=0),
         chunk_size=integer("sweep.chunk_size", table.get("chunk_size", d.chunk_size), minimum=1),
+        drop_failed=boolean("sweep.drop_failed", table.get("drop_failed", d.drop_failed)),
         vary=parse_vary(vary_raw, allowed=allowed, static=STATIC_KEYS),
     )
     if sweep.method != "grid" and sweep.samples is None:

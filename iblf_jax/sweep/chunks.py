@@ -47,13 +47,16 @@ def sample_table(cfg: Config) -> pd.DataFrame:
     return chunk_table(cfg, 0, sample_count(cfg))
 
 
-def run_chunk(spec: Spec, chunk: pd.DataFrame, size: int, devices=None) -> pd.DataFrame:
-    """Run one chunk of samples padded to `size` (`batching.run_padded`); its rows."""
+def run_chunk(
+    spec: Spec, chunk: pd.DataFrame, size: int, devices=None, drop_failed: bool = False
+) -> pd.DataFrame:
+    """Run one chunk of samples padded to `size` (`batching.run_padded`; `drop_failed`:
+    the failed samples dropped between segments of the horizon); its rows."""
     m = len(chunk)
     if m > size:
         raise ValueError(f"chunk of {m} rows exceeds chunk_size {size}")
     params = {n: chunk[n].to_numpy() for n in spec.param_names}
-    decoded = mt.decode(run_padded(spec, params, size, devices), spec.plant)
+    decoded = mt.decode(run_padded(spec, params, size, devices, drop_failed), spec.plant)
     rows = chunk.reset_index(drop=True).copy()
     for key in ("status", "t_fail", "fail_var", *mt.metric_names(spec.plant, spec.controller)):
         rows[key] = decoded[key]
@@ -110,7 +113,8 @@ def execute(task: ChunkTask, devices=None) -> ChunkResult:
         return ChunkResult(task.index, task.stop - task.start, 0.0, reused=True)
     cfg = _config_from_text(text)
     t0 = time.perf_counter()
-    rows = run_chunk(cfg.spec(), chunk_table(cfg, task.start, task.stop), task.size, devices)
+    chunk = chunk_table(cfg, task.start, task.stop)
+    rows = run_chunk(cfg.spec(), chunk, task.size, devices, cfg.sweep.drop_failed)
     compute = time.perf_counter() - t0
     proof = PartProof(task.index, task.start, task.stop, task.fingerprint, task.invocation,
                       compute, now_iso())  # fmt: skip

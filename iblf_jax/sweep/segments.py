@@ -5,12 +5,17 @@ state, status and running metrics), so its carry at the end of the segment in wh
 failed is its carry at `t_final`. Between segments the host keeps those carries and
 compacts the surviving lanes into a smaller batch: a batch that mostly failed early
 costs what its survivors cost. Each segment runs the same steps with the same arithmetic
-as the one `lax.scan` of `integrate.simulate`, and the compacted sizes stay multiples of
-`LANES` per device, so every row is bit for bit the unsegmented one and does not depend
-on its slot or on its neighbours (`tests/test_integrator.py` holds them together).
+as the one scan of `integrate.simulate_batch` (`integrate.batch_steps`: for the located
+projection the scan over the batch, per device under `jax.shard_map` as
+`batching.batched_rollout` runs it; not a graded step), and the
+compacted sizes stay multiples of `LANES` per device, so every row is bit for bit the
+unsegmented one and does not depend on its slot or on its neighbours
+(`tests/test_integrator.py` holds them together).
 
 Sizes are bucketed (the full batch, then 7/8, 3/4, ... of it, rounded up to whole lane
-blocks), so a sweep compiles a segment for a few sizes only.
+blocks), so a sweep compiles a segment for a few sizes only; the segments of a piece
+have one length where a divisor of its step count allows it (a scan of another length
+is another compile).
 """
 
 from __future__ import annotations
@@ -34,8 +39,10 @@ BUCKETS = (1.0, 0.875, 0.75, 0.625, 0.5, 0.375, 0.25, 0.125, 0.0625)
 
 
 def segment_plan(n_steps: int, segments: int = SEGMENTS) -> list[tuple[int, int]]:
-    """`(start, length)` of each segment: equal lengths, the remainder last."""
-    length = math.ceil(n_steps / segments)
+    """`(start, length)` of each segment: equal lengths (a divisor of `n_steps` between
+    `segments` and twice as many segments, where there is one), the remainder last."""
+    count = next((k for k in range(segments, 2 * segments + 1) if n_steps % k == 0), segments)
+    length = math.ceil(n_steps / min(count, n_steps))
     return [(s, min(length, n_steps - s)) for s in range(0, n_steps, length)]
 
 
@@ -47,20 +54,27 @@ def bucket(alive: int, full: int, block: int) -> int:
 
 @functools.lru_cache(maxsize=16)
 def _initial(spec: Spec):
-    return jax.jit(jax.vmap(lambda p: integrate.initial_carry(p, spec)))
+    return jax.jit(lambda ps: integrate.batch_initial(ps, spec))
 
 
 @functools.lru_cache(maxsize=64)
-def _segment(spec: Spec, length: int):
-    def run(carry, p, start):
-        return integrate.run_steps(carry, p, spec, start, length)
+def _segment(spec: Spec, length: int, mesh=None):
+    """`integrate.batch_steps` of `length` steps from a traced `start`, jitted; for the
+    located projection per device (its split passes decided per device's share)."""
 
-    return jax.jit(jax.vmap(run, in_axes=(0, 0, None)))
+    def run(carry, ps, start):
+        return integrate.batch_steps(carry, ps, spec, start, length)
+
+    if spec.projection == "located" and mesh is not None:
+        axis, whole = jax.sharding.PartitionSpec("batch"), jax.sharding.PartitionSpec()
+        run = jax.shard_map(run, mesh=mesh, in_specs=(axis, axis, whole), out_specs=axis,
+                            check_vma=False)  # fmt: skip
+    return jax.jit(run)
 
 
 @functools.lru_cache(maxsize=16)
 def _finish(spec: Spec):
-    return jax.jit(jax.vmap(lambda c, p: integrate.finish(c, p, spec)))
+    return jax.jit(lambda carry, ps: integrate.batch_finish(carry, ps, spec))
 
 
 def _take(tree, idx: np.ndarray):
@@ -73,15 +87,16 @@ def segmented_rollout(
     shard: Callable[[int], tuple[object, int]],
     segments: int = SEGMENTS,
 ) -> dict[str, np.ndarray]:
-    """The metric columns of `jax.vmap(simulate)` over `params` (host arrays, one row
-    per lane, a whole number of lane blocks), with failed lanes dropped between segments.
+    """The metric columns of `integrate.simulate_batch` over `params` (host arrays, one
+    row per lane, a whole number of lane blocks), with failed lanes dropped between
+    segments.
 
     `shard(size)` returns `(sharding, padded size)` for a batch (`batching.batch_sharding`);
     `padded size - size` is the block granularity it rounds to.
     """
     if spec.coarse_dt is not None:
         raise IblfError("segmented_rollout: a graded step (simulation.coarse_dt) is not "
-                        "supported; run the one scan of integrate.simulate")  # fmt: skip
+                        "supported; run the one scan of integrate.simulate_batch")  # fmt: skip
     full = len(next(iter(params.values())))
     if shard(full)[1] != full:
         raise ValueError(f"segmented_rollout: a batch of {full} is not whole lane blocks")
@@ -90,6 +105,7 @@ def segmented_rollout(
     def put(tree, size):
         return jax.device_put(tree, shard(size)[0])
 
+    mesh = shard(full)[0].mesh
     carry = jax.device_get(_initial(spec)(put(params, full)))  # host copies from here on
     final = carry  # every lane's last carry; a lane's entry is final once it has failed
     lanes = np.arange(full)  # the original lane of each slot of the running batch
@@ -101,7 +117,7 @@ def segmented_rollout(
         if size < len(lanes):  # compact: survivors first, padded with the first survivor
             slots = np.concatenate([alive, np.full(size - len(alive), alive[0])])
             lanes, carry = lanes[slots], _take(carry, slots)
-        run = _segment(spec, length)
+        run = _segment(spec, length, mesh)
         carry = jax.device_get(run(put(carry, size), put(_take(params, lanes), size),
                                    np.int64(start)))  # fmt: skip
         final = _store(final, lanes, carry)
