@@ -18,13 +18,14 @@ from scipy.optimize import brentq
 import iblf_jax as ib
 from iblf_jax import located
 from iblf_jax import metrics as mt
-from iblf_jax.batching import batched_rollout
+from iblf_jax.batching import batched_rollout, run_padded
 from iblf_jax.status import OK_LABEL
+from iblf_jax.sweep import segments
 
 T_FINAL = 1.0
 
 
-def _batch(n=32, seed=3):
+def _batch(n=64, seed=3):
     """Case 1 samples whose networks reach and leave their balls early (small
     `c_theta`), with some that fail (large `x1_0`) and fast filters."""
     rng = np.random.default_rng(seed)
@@ -130,8 +131,8 @@ def test_located_equals_frozen_where_no_network_reaches_its_ball():
     step, and the rows are the frozen rollout's to rounding (the scan over the batch
     compiles apart from `vmap` of the scan; one ulp measured)."""
     values = _batch()
-    values["c_theta1"] = np.full(32, 1e3)
-    values["c_theta2"] = np.full(32, 1e3)
+    values["c_theta1"] = np.full(len(values["c_theta1"]), 1e3)
+    values["c_theta2"] = np.full(len(values["c_theta2"]), 1e3)
     frozen, loc = _rows(_spec("frozen"), values), _rows(_spec("located"), values)
     np.testing.assert_array_equal(loc["status"], frozen["status"])
     for name in mt.metric_names(ib.CASE1, "iblf"):
@@ -148,3 +149,38 @@ def test_float32_follows_float64():
     assert np.mean(f64["status"] == f32["status"]) >= 0.9
     for name in ("margin_x1", "margin_x2", "margin_u"):
         np.testing.assert_allclose(f32[name][ok], f64[name][ok], atol=1e-4, err_msg=name)
+
+
+# ---------------------------------------------------------------------------------------
+# Failed lanes dropped between segments (`sweep.drop_failed`, sweep/segments.py).
+
+
+def test_failed_lanes_dropped_give_the_one_scans_rows(monkeypatch):
+    """The batch above with 34 samples outside their barrier at t = 0 and 4 with small
+    input bounds (two of them fail later): the segmented rollout (two devices, per device under `shard_map`, as a
+    sweep runs it) runs the 30 left in 32 lanes, 16 per device, from the first segment
+    on, and gives the rows of the one scan of all 64 (on one device, as the tests above
+    run it). Status, `fail_var` and `t_fail` equal; the metrics to float64 rounding (a
+    sample in another slot or batch may round differently by an ulp, design §3.8)."""
+    spec = dataclasses.replace(_spec(), step="factored")
+    values = _batch()
+    values["x1_0"][:34] = 1.2 * values["kc1"][:34]  # fails at t = 0
+    values["uc"][34:38] = [2.0, 3.0, 2.0, 3.0]  # saturates early
+    one_scan = _rows(spec, values)
+    ok = one_scan["status"] == OK_LABEL
+    assert np.all(one_scan["t_fail"][:34] == 0) and np.any(one_scan["t_fail"][34:38] > 0)
+    assert 8 <= ok.sum() <= 30
+    sizes, real = [], segments._segment
+
+    def spy(s, length, mesh=None):
+        run = real(s, length, mesh)
+        return lambda carry, p, start: sizes.append(len(carry.status.code)) or run(carry, p, start)
+
+    monkeypatch.setattr(segments, "_segment", spy)
+    got = mt.decode(run_padded(spec, values, 64, drop_failed=True), spec.plant)
+    assert sizes and set(sizes) == {32}
+    for k in one_scan:
+        if k in ("status", "fail_var", "t_fail"):
+            np.testing.assert_array_equal(got[k], one_scan[k], err_msg=k)
+        else:
+            np.testing.assert_allclose(got[k], one_scan[k], rtol=1e-12, atol=1e-15, err_msg=k)

@@ -1,6 +1,6 @@
 """Failed lanes dropped between segments of the horizon (`sweep/segments.py`,
-`[sweep] drop_failed`): the segmented rollout against the one scan, row for row, for the
-frozen and the located projection, through the sweep, and the setting."""
+`[sweep] drop_failed`): the segmented rollout against the one scan, row for row, through
+the sweep, and the setting (the located projection: `test_located.py`)."""
 
 from __future__ import annotations
 
@@ -10,11 +10,10 @@ import pytest
 
 import iblf_jax as ib
 from iblf_jax import metrics as mt
-from iblf_jax.batching import batch_sharding, batched_rollout, run_padded
+from iblf_jax.batching import batch_sharding, batched_rollout
 from iblf_jax.config import parse_config, to_toml
 from iblf_jax.errors import IblfError
 from iblf_jax.sweep import segments
-from iblf_jax.sweep.chunks import sample_table
 from iblf_jax.sweep.runner import read_rows, run_sweep
 from iblf_jax.sweep.store import fingerprint
 
@@ -92,66 +91,47 @@ def test_segmented_rollout_equals_unsegmented_row_for_row(monkeypatch):
 
 
 # ---------------------------------------------------------------------------------------
-# The located projection, through the sweep (`sweep.drop_failed = true`).
+# Through the sweep (`sweep.drop_failed = true`); the located projection is in
+# `test_located.py`.
 
-SIM = {"t_final": 0.5, "dt": 2e-3, "settle_time": 0.25, "dtype": "float64",
-       "projection": "located", "audit": 0}  # fmt: skip
-# Small balls (the networks reach and leave them), fast filters, initial errors near the
-# barrier (kc1 varied with x1_0) and small input bounds: many samples fail early, some
-# later, the rest are ok.
+# The result-folder tests' simulation and chunk size (a compiled batch of 32 lanes).
+SIM = {"t_final": 0.5, "dt": 2e-3, "settle_time": 0.25, "dtype": "float64", "audit": 0}
+# Initial errors near the barrier (kc1 varied with x1_0) and small input bounds: many
+# samples fail early, some later, the rest are ok.
 VARY = {
-    "c_theta1": {"low": 0.05, "high": 0.6},
-    "p1": {"low": 5.0, "high": 40.0},
-    "tau2": {"low": 0.005, "high": 0.05},
     "x1_0": {"low": -0.78, "high": 0.78},
     "kc1": {"low": 0.55, "high": 1.0},
+    "tau1": {"low": 0.001, "high": 0.3, "scale": "log"},
     "uc": {"low": 1.0, "high": 10.0},
 }
 
 
-def located_config(drop_failed: bool, name="seg"):
-    sweep = {"samples": 64, "chunk_size": 64, "vary": VARY, "drop_failed": drop_failed}
-    return parse_config({"name": name, "plant": "case1", "simulation": SIM, "sweep": sweep})
+def sweep_config(drop_failed: bool, samples=64, chunk=4, simulation=SIM):
+    sweep = {"samples": samples, "chunk_size": chunk, "vary": VARY, "drop_failed": drop_failed}
+    return parse_config({"name": "seg", "plant": "case1", "simulation": simulation,
+                         "sweep": sweep})  # fmt: skip
 
 
-def test_a_located_sweep_with_failed_lanes_dropped_gives_the_one_scans_rows(tmp_path, monkeypatch):
-    """64 samples in one chunk (2 devices of 32 lanes), 35 of which fail (17 at t = 0,
-    the others by 0.13 s), so the batch is compacted to 32 lanes on the way: the sweep's
-    rows against `batching.run_padded`'s one scan of the same samples. Status,
-    `fail_var` and `t_fail` equal; the metrics to float64 rounding (here they are equal
-    bit for bit, but a sample in another slot of a smaller batch may round differently by
-    an ulp: measured on another located batch, one sample's `f_err1_tail_max`); and
-    uncompacted, the segments are the one scan bit for bit."""
-    cfg = located_config(True)
-    spec = cfg.spec()
-    table = sample_table(cfg)
-    params = {k: table[k].to_numpy() for k in spec.param_names}
-    one_scan = run_padded(spec, params, 64)
-    ok = one_scan["status"] == mt.OK
-    assert 8 <= ok.sum() <= 32  # some survive, few enough to fit 32 lanes
-    t_fail = one_scan["t_fail"][~ok]
-    assert np.any(t_fail == 0) and np.any(t_fail > 0.05)  # at t = 0 and later
-
+def test_a_sweep_with_failed_lanes_dropped_gives_the_same_rows(tmp_path, monkeypatch):
+    """16 chunks of 4 samples (32 lanes): every chunk runs in segments, and the rows equal
+    a plain sweep's (status, `fail_var`, `t_fail` exactly, the metrics to rounding)."""
+    plain = read_rows(run_sweep(sweep_config(False), tmp_path / "a", quiet=True, report=False))
+    assert 0 < (plain["status"] != "ok").sum() < len(plain)
     sizes = spy_sizes(monkeypatch)
-    rows = read_rows(run_sweep(cfg, tmp_path / "s", quiet=True, report=False))
-    assert sizes[0] == 64 and sizes[-1] == 32 and set(sizes) == {32, 64}  # compacted
-    decoded = mt.decode(one_scan, spec.plant)
-    for k in decoded:
-        got, want = rows[k].to_numpy(), np.asarray(decoded[k])
-        if k in EXACT or k == "status":
+    cfg = sweep_config(True)
+    rows = read_rows(run_sweep(cfg, tmp_path / "b", quiet=True, report=False))
+    chunks_run = len(plain) // 4
+    assert len(sizes) >= chunks_run and set(sizes) == {32}  # segments ran, in whole blocks
+    for k in plain.columns:
+        got, want = rows[k].to_numpy(), plain[k].to_numpy()
+        if k in (*EXACT, "sample_id") or got.dtype == object:
             np.testing.assert_array_equal(got, want, err_msg=k)
         else:
             np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15, err_msg=k)
 
-    with monkeypatch.context() as m:
-        m.setattr(segments, "BUCKETS", (1.0,))
-        whole = run_padded(spec, params, 64, drop_failed=True)
-    for k in one_scan:
-        np.testing.assert_array_equal(whole[k], one_scan[k], err_msg=f"uncompacted: {k}")
-
 
 def test_drop_failed_is_in_the_fingerprint_only_when_on(tmp_path):
-    off, on = located_config(False), located_config(True)
+    off, on = sweep_config(False), sweep_config(True)
     assert "drop_failed" not in to_toml(off)  # older configs keep their fingerprint
     assert "drop_failed = true" in to_toml(on)
     assert fingerprint(to_toml(on)) != fingerprint(to_toml(off))
