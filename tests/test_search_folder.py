@@ -32,7 +32,7 @@ from iblf_jax.search import run as sr
 from iblf_jax.search.run import search
 from iblf_jax.sweep.store import Store
 
-SIM = {"t_final": 0.2, "dt": 2e-3, "settle_time": 0.1, "dtype": "float64"}
+SIM = {"t_final": 0.5, "dt": 2e-3, "settle_time": 0.25, "dtype": "float64"}  # as other folder tests
 VARY = {"x1_0": {"low": 0.0, "high": 0.78}, "k1": {"low": 0.5, "high": 2.0}}
 TRIALS = 4  # 2 methods x 2 trials
 LAUNCH = (
