@@ -1,7 +1,7 @@
 """Samples per second of the main job at audited accuracy: each step at its own
 largest passing `dt` (docs/studies/step-size.md), side by side in one process,
 and (`--segments`) the saving of dropping failed lanes between segments
-(`sweep/segments.py`, what `sweep.drop_failed` runs) alone.
+(`segments.py`, what `sweep.drop_failed` runs) alone.
 
 Runs the first `--samples` points of `configs/case1_robustness.toml` (40 s, factored
 fast path, one batch sharded over the CPU devices, as a sweep chunk runs), each timed
@@ -26,8 +26,8 @@ from dt_study import parse_run
 
 from iblf_jax.batching import batch_sharding, batched_rollout
 from iblf_jax.config import load_config, with_samples
+from iblf_jax.segments import segmented_rollout
 from iblf_jax.sweep.chunks import sample_table
-from iblf_jax.sweep.segments import segmented_rollout
 
 CONFIG = "configs/case1_robustness.toml"
 
@@ -61,7 +61,7 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=1024)
     ap.add_argument("--runs", default="rk4:1e-3,etd4:1e-3")
     ap.add_argument("--repeats", type=int, default=1)
-    ap.add_argument("--segments", action="store_true", help="also time sweep/segments.py")
+    ap.add_argument("--segments", action="store_true", help="also time segments.py")
     a = ap.parse_args()
     cfg = with_samples(load_config(CONFIG), a.samples)
     rows = sample_table(cfg)

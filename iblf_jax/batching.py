@@ -26,6 +26,7 @@ import numpy as np
 
 from iblf_jax.integrate import simulate_batch
 from iblf_jax.params import Spec
+from iblf_jax.segments import segmented_rollout
 
 LANES = 16
 
@@ -85,8 +86,8 @@ def run_padded(
     real samples, as numpy arrays.
 
     `drop_failed`: run the horizon in segments with the failed samples dropped between
-    them (`sweep.segments.segmented_rollout`: the same rows, bit for bit, for the cost of
-    the survivors, and a compile per bucketed batch size).
+    them (`segments.segmented_rollout`: the same rows, to rounding once compacted, for
+    the cost of the survivors and a compile per bucketed batch size).
     """
     m = len(next(iter(params.values())))
     sharding, padded = batch_sharding(size, devices)
@@ -94,8 +95,6 @@ def run_padded(
     dtype = spec.jnp_dtype
     batch = {n: np.asarray(np.asarray(v)[pad], dtype=dtype) for n, v in params.items()}
     if drop_failed:
-        from iblf_jax.sweep.segments import segmented_rollout  # it runs batches as here
-
         cols = segmented_rollout(spec, batch, lambda n: batch_sharding(n, devices))
     else:
         batch = jax.device_put(batch, sharding)

@@ -194,7 +194,7 @@ def simulate_batch(ps: Params, spec: Spec) -> dict[str, jnp.ndarray]:
 
 
 # The batched rollout's pieces, `simulate_batch` as `batch_finish(batch_steps(...))`:
-# `sweep/segments.py` runs the horizon in several `batch_steps`, the failed lanes dropped
+# `segments.py` runs the horizon in several `batch_steps`, the failed lanes dropped
 # between them.
 
 

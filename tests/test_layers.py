@@ -19,8 +19,8 @@ PACKAGE = Path(__file__).resolve().parent.parent / "iblf_jax"
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("base", ("iblf_jax", "errors", "status", "bounds", "process", "references", "files",
               "intervals", "signals", "adaptation", "barrier", "rbf", "plants", "controllers",
-              "params", "closed_loop", "rk4", "rk4_factored", "integrate", "batching",
-              "metrics")),
+              "params", "closed_loop", "rk4", "rk4_factored", "integrate", "segments",
+              "batching", "metrics")),
     ("box and schema", ("designs", "schema")),
     ("config", ("config",)),
     ("figures of a run", ("report",)),

@@ -16,11 +16,10 @@ from hypothesis import strategies as st
 from scipy.optimize import brentq
 
 import iblf_jax as ib
-from iblf_jax import located
+from iblf_jax import located, segments
 from iblf_jax import metrics as mt
 from iblf_jax.batching import batched_rollout, run_padded
 from iblf_jax.status import OK_LABEL
-from iblf_jax.sweep import segments
 
 T_FINAL = 1.0
 
@@ -152,16 +151,17 @@ def test_float32_follows_float64():
 
 
 # ---------------------------------------------------------------------------------------
-# Failed lanes dropped between segments (`sweep.drop_failed`, sweep/segments.py).
+# Failed lanes dropped between segments (`sweep.drop_failed`, segments.py).
 
 
 def test_failed_lanes_dropped_give_the_one_scans_rows(monkeypatch):
     """The batch above with 34 samples outside their barrier at t = 0 and 4 with small
-    input bounds (two of them fail later): the segmented rollout (two devices, per device under `shard_map`, as a
-    sweep runs it) runs the 30 left in 32 lanes, 16 per device, from the first segment
-    on, and gives the rows of the one scan of all 64 (on one device, as the tests above
-    run it). Status, `fail_var` and `t_fail` equal; the metrics to float64 rounding (a
-    sample in another slot or batch may round differently by an ulp, design §3.8)."""
+    input bounds (two of them fail later): the segmented rollout (two devices, per device
+    under `shard_map`, as a sweep runs it) runs the 30 left in 32 lanes, 16 per device,
+    from the first segment on, and gives the rows of the one scan of all 64 (on one
+    device, as the tests above run it). Status, `fail_var` and `t_fail` equal; the
+    metrics to float64 rounding (a sample in another slot or batch may round differently
+    by an ulp, design §3.8)."""
     spec = dataclasses.replace(_spec(), step="factored")
     values = _batch()
     values["x1_0"][:34] = 1.2 * values["kc1"][:34]  # fails at t = 0

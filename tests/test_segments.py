@@ -1,4 +1,4 @@
-"""Failed lanes dropped between segments of the horizon (`sweep/segments.py`,
+"""Failed lanes dropped between segments of the horizon (`segments.py`,
 `[sweep] drop_failed`): the segmented rollout against the one scan, row for row, through
 the sweep, and the setting (the located projection: `test_located.py`)."""
 
@@ -10,10 +10,10 @@ import pytest
 
 import iblf_jax as ib
 from iblf_jax import metrics as mt
+from iblf_jax import segments
 from iblf_jax.batching import batch_sharding, batched_rollout
 from iblf_jax.config import parse_config, to_toml
 from iblf_jax.errors import IblfError
-from iblf_jax.sweep import segments
 from iblf_jax.sweep.runner import read_rows, run_sweep
 from iblf_jax.sweep.store import fingerprint
 

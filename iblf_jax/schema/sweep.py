@@ -26,7 +26,7 @@ class Sweep:
     seed: int = 0
     chunk_size: int = 1024
     # Run each chunk's horizon in segments and drop its failed samples between them
-    # (sweep/segments.py): the cost of the survivors, a compile per bucketed batch size.
+    # (segments.py): the cost of the survivors, a compile per bucketed batch size.
     drop_failed: bool = False
     vary: Mapping[str, VarySpec] = field(default_factory=dict)
 

@@ -13,7 +13,7 @@ unsegmented one and does not depend on its slot or on its neighbours
 (`tests/test_integrator.py` holds them together).
 
 Sizes are bucketed (the full batch, then 7/8, 3/4, ... of it, rounded up to whole lane
-blocks), so a sweep compiles a segment for a few sizes only; the segments of a piece
+blocks), so a sweep compiles a segment for a few sizes only; the segments of a horizon
 have one length where a divisor of its step count allows it (a scan of another length
 is another compile).
 """
