@@ -40,6 +40,26 @@ def pytest_configure(config):
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
+# The files that take longest (most of it XLA compiling their rollouts), longest first:
+# the two workers take files in collection order (`--dist loadfile`), so these start
+# first and the short files fill in at the end, instead of a long file starting last
+# while the other worker idles. Only the order matters; a file not named keeps its place
+# after these.
+LONGEST_FIRST = (
+    "test_graded.py", "test_located.py", "test_rollout.py", "test_baselines.py",
+    "test_search.py", "test_projection.py", "test_result_folder.py", "test_dask.py",
+    "test_sweep.py", "test_audit.py", "test_segments.py", "test_probability.py",
+    "test_fast.py", "test_integrator.py", "test_order3.py", "test_objective.py",
+    "test_user_models.py",
+)  # fmt: skip
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """The longest files first (`LONGEST_FIRST`), each file's tests in their own order."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 def pytest_unconfigure(config):
     folder = getattr(config, "_iblf_cache", None)
     if folder:

@@ -92,27 +92,23 @@ def test_the_batch_has_events_of_both_kinds():
 
 def test_batched_rows_equal_single_runs_of_the_reference_step():
     """`integrate.simulate_batch` with the factored step (the split step gathered 16
-    samples at a time) against each sample run alone with the plain reference step
-    through `located.located_step` (the split step computed for every step): the same
-    instants, so status equal and every metric to the factored step's rounding."""
+    samples at a time) against every sample run on its own with the plain reference step
+    through `located.located_step` (the split step computed for every step; `vmap` of
+    `simulate`, no gathering): the same instants, so status equal and every metric to the
+    factored step's rounding."""
     spec = _spec()
     values = _batch()
     batched = _rows(spec, values)
     reference = dataclasses.replace(spec, step="reference")
-    run = jax.jit(lambda p: ib.simulate(p, reference))
+    alone = jax.jit(jax.vmap(lambda p: ib.simulate(p, reference)))(values)
+    alone = mt.decode({k: np.asarray(v) for k, v in alone.items()}, spec.plant)
     caught = np.flatnonzero(batched["theta1_ratio_max"] >= 1 - 1e-9)
     failed = np.flatnonzero(batched["status"] != OK_LABEL)
     assert len(caught) >= 4 and len(failed) >= 1
-    for i in range(len(batched["status"])):  # with switches, failures and neither
-        one = run({k: v[i] for k, v in values.items()})
-        one = mt.decode({k: np.asarray(v)[None] for k, v in one.items()}, spec.plant)
-        assert one["status"][0] == batched["status"][i], i
-        for name in mt.metric_names(spec.plant, "iblf"):
-            want = float(one[name][0])
-            assert batched[name][i] == pytest.approx(want, rel=1e-8, abs=1e-11, nan_ok=True), (
-                i,
-                name,
-            )
+    np.testing.assert_array_equal(batched["status"], alone["status"])
+    for name in mt.metric_names(spec.plant, "iblf"):
+        np.testing.assert_allclose(batched[name], alone[name], rtol=1e-8, atol=1e-11,
+                                   err_msg=name)  # fmt: skip
 
 
 def test_a_row_does_not_depend_on_its_neighbours():
