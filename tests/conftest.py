@@ -50,7 +50,8 @@ LONGEST_FIRST = (
     "test_search.py", "test_projection.py", "test_result_folder.py", "test_dask.py",
     "test_sweep.py", "test_audit.py", "test_segments.py", "test_probability.py",
     "test_fast.py", "test_integrator.py", "test_order3.py", "test_objective.py",
-    "test_user_models.py",
+    "test_user_models.py", "test_search_folder.py", "test_docs.py", "test_sensitivity.py",
+    "test_search_units.py", "test_rbf.py", "test_process.py", "test_batching.py",
 )  # fmt: skip
 
 

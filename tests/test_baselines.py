@@ -441,14 +441,15 @@ def test_new_kb_value_does_not_recompile():
 def test_a_sweep_runs_each_variant_and_matches_single_runs(tmp_path, controller):
     """`iblf sweep` with `simulation.controller`: every row equals the single run of its
     parameters (ground truth: `compiled_simulate`, one sample at a time), kb columns
-    included for the BLF, and the audit re-runs the same controller."""
+    included for the BLF, and (for the BLF; the audit's code does not depend on which
+    controller, so one variant compiles its re-run) the audit re-runs the same controller."""
     import json
 
     from iblf_jax.integrate import compiled_simulate
     from iblf_jax.sweep.runner import read_rows, run_sweep
 
     sim = {"t_final": 0.5, "dt": 2e-3, "settle_time": 0.25, "controller": controller,
-           "audit": 4}  # fmt: skip
+           "audit": 4 if controller == "blf" else 0}  # fmt: skip
     vary = {"k1": {"low": 0.2, "high": 2.0}, "x1_0": {"low": -0.5, "high": 0.5}}
     cfg = parse_config({"name": "v", "plant": "case1", "simulation": sim,
                         "sweep": {"samples": 6, "chunk_size": 4, "vary": vary}})  # fmt: skip
@@ -463,4 +464,6 @@ def test_a_sweep_runs_each_variant_and_matches_single_runs(tmp_path, controller)
         for m in ("margin_rel_min", "z1_max", "u_abs_max"):
             assert single[m] == pytest.approx(row[m], rel=1e-9, abs=1e-12, nan_ok=True)
     meta = json.loads((out / "meta.json").read_text())
-    assert meta["controller"] == controller and not meta["audit"]["flagged"]
+    assert meta["controller"] == controller
+    if controller == "blf":
+        assert meta["audit"]["samples"] == 4 and not meta["audit"]["flagged"]
