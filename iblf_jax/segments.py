@@ -8,9 +8,11 @@ costs what its survivors cost. Each segment runs the same steps with the same ar
 as the one scan of `integrate.simulate_batch` (`integrate.batch_steps`: for the located
 projection the scan over the batch, per device under `jax.shard_map` as
 `batching.batched_rollout` runs it; not a graded step), and the
-compacted sizes stay multiples of `LANES` per device, so every row is bit for bit the
-unsegmented one and does not depend on its slot or on its neighbours
-(`tests/test_integrator.py` holds them together).
+compacted sizes stay multiples of `LANES` per device. Uncompacted, every row is the one
+scan's bit for bit; compacted, a sample sits in another slot of a smaller batch, where
+XLA:CPU may round it differently in the last bits, as the one scan itself may across
+batch sizes (docs/design.md §3.8; `tests/test_segments.py` and `tests/test_located.py`
+hold them together).
 
 Sizes are bucketed (the full batch, then 7/8, 3/4, ... of it, rounded up to whole lane
 blocks), so a sweep compiles a segment for a few sizes only; the segments of a horizon

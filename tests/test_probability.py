@@ -291,19 +291,28 @@ def test_ce_fit_is_the_weighted_moments():
                                rtol=0, atol=ce.RIDGE * 1.01)  # fmt: skip
 
 
-def test_ce_same_seed_same_estimate_and_points_in_the_box():
+def same_seed_runs(estimator):
+    """Seeds 4, 4 and 5 of `estimator(g, 5, n=200, final=300, seed=...)` on a linear
+    limit state at beta 3: the first result, after checking that the same seed gives the
+    same estimate and failures, another seed another estimate, and that every point `g`
+    saw lies in the unit box."""
     seen = []
 
     def g(x):
         seen.append(x.copy())
         return linear(3.0, 5)(x)
 
-    a, b = (ce.cross_entropy(g, 5, n=200, final=300, seed=4) for _ in range(2))
-    c = ce.cross_entropy(g, 5, n=200, final=300, seed=5)
+    a, b = (estimator(g, 5, n=200, final=300, seed=4) for _ in range(2))
+    c = estimator(g, 5, n=200, final=300, seed=5)
     assert a.estimate == b.estimate and np.array_equal(a.failures, b.failures)
     assert c.estimate != a.estimate
     pts = np.concatenate(seen)
     assert pts.min() >= 0.0 and pts.max() <= 1.0
+    return a
+
+
+def test_ce_same_seed_same_estimate_and_points_in_the_box():
+    a = same_seed_runs(ce.cross_entropy)
     assert a.simulations == 200 * (len(a.levels) - 1) + 300
     np.testing.assert_allclose(linear(3.0, 5)(a.failures), a.failure_values, atol=1e-9)
     assert (a.failure_values <= 0).all()
@@ -410,18 +419,7 @@ def test_mixture_fit_finds_two_clusters_and_shrinks_towards_the_input_law():
 
 
 def test_subset_is_same_seed_same_estimate_points_in_the_box_and_its_cost():
-    seen = []
-
-    def g(x):
-        seen.append(x.copy())
-        return linear(3.0, 5)(x)
-
-    a, b = (mx.subset_importance(g, 5, n=200, final=300, seed=4) for _ in range(2))
-    c = mx.subset_importance(g, 5, n=200, final=300, seed=5)
-    assert a.estimate == b.estimate and np.array_equal(a.failures, b.failures)
-    assert c.estimate != a.estimate
-    pts = np.concatenate(seen)
-    assert pts.min() >= 0.0 and pts.max() <= 1.0
+    a = same_seed_runs(mx.subset_importance)
     assert a.simulations == a.subset.simulations + 300 == sum(lv.simulations for lv in a.levels)
     assert a.levels[:-1] == a.subset.levels and a.levels[-1].samples == 300
     np.testing.assert_allclose(linear(3.0, 5)(a.failures), a.failure_values, atol=1e-9)
