@@ -246,3 +246,30 @@ def test_a_failure_kind_tie_is_reported_not_flagged():
     assert got["tie_ids"] == (2, 4, 9)
     assert got["flagged_ids"] == (6, 12)
     assert got["changed_ids"] == (2, 4, 6, 9, 12)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("dt", [1e-3, 2e-3, 5e-3, 0.02])
+def test_a_tie_exactly_two_steps_apart_is_a_tie_at_every_grid_time(dt, dtype):
+    """The sweep's `t_fail` is `(step + 1) * dt` rounded in its dtype (integrate.py), the
+    reference's `j * (dt / 2)` in float64: a change of failure kind shifted by at most
+    `TIE_STEPS` = 2 steps (4 half steps) is a tie at every step of a 40 s horizon, one of
+    2.5 or 3 steps is flagged (ground truth: the integer step counts)."""
+    cfg = parse_config({**STIFF, "simulation": {**STIFF["simulation"], "t_final": 40.0,
+                                                 "dt": dt, "dtype": dtype}})  # fmt: skip
+    steps = np.unique(np.geomspace(1, round(40.0 / dt), 120).astype(np.int64))
+    halves = np.array([-6, -5, -4, -3, -2, -1, 0, 1, 2, 3, 4, 5, 6])
+    k, h = (a.ravel() for a in np.meshgrid(steps, halves, indexing="ij"))
+    t = (k.astype(dtype) * np.asarray(dt, dtype)).astype(np.float64)  # as the rollout rounds
+    t_ref = (2 * k + h).astype(np.float64) * (dt / 2)  # the reference: float64 at dt / 2
+    rows = _rows(len(k))
+    ref = rows.copy()
+    rows[["status", "fail_var", "t_fail"]] = pd.DataFrame(
+        {"status": "input_violation", "fail_var": "u", "t_fail": t}
+    )
+    ref[["status", "fail_var", "t_fail"]] = pd.DataFrame(
+        {"status": "infeasible", "fail_var": "alpha2d", "t_fail": t_ref})  # fmt: skip
+    got = compare(rows, ref, cfg, 1e-3)
+    ids = rows["sample_id"].to_numpy()
+    assert set(got["tie_ids"]) == set(ids[np.abs(h) <= 4].tolist())
+    assert set(got["flagged_ids"]) == set(ids[np.abs(h) > 4].tolist())

@@ -167,6 +167,22 @@ def _scale(metric: str, rows: pd.DataFrame, ref: pd.DataFrame, n: int) -> np.nda
     return np.maximum(np.abs(ref[metric].to_numpy(float)), TINY)
 
 
+def within_tie(t: np.ndarray, t_ref: np.ndarray, dt: float, dtype: str) -> np.ndarray:
+    """Is each `t_fail` within `TIE_STEPS` steps `dt` of the reference's?
+
+    Both are step counts times a step, rounded: the sweep's `(step + 1) * dt` in its own
+    dtype (`integrate.py`), the reference's in float64 at `dt / 2`, so a shift of
+    exactly `TIE_STEPS` steps comes out a little above or below `TIE_STEPS * dt`. The
+    window's slack, 4 units in the last place of the later time in the sweep's dtype
+    (float32 rounds a time of 10 s by up to 1e-6 s) and 1e-9 of itself, counts it
+    whatever the rounding, and stays far below the half step `dt / 2` (the reference's
+    grid) that separates it from the next shift (for float32 up to t = dt / 8 ulp(1),
+    about 1000 s at dt = 1e-3).
+    """
+    slack = 4 * np.finfo(dtype).eps * np.fmax(np.abs(t), np.abs(t_ref))
+    return np.abs(t - t_ref) <= TIE_STEPS * dt * (1 + 1e-9) + slack
+
+
 def compare(rows: pd.DataFrame, ref: pd.DataFrame, cfg: Config, tol: float) -> dict:
     """The audit's numbers from the sweep's rows and the reference rows of the same samples."""
     rows, ref = rows.reset_index(drop=True), ref.reset_index(drop=True)
@@ -179,9 +195,9 @@ def compare(rows: pd.DataFrame, ref: pd.DataFrame, cfg: Config, tol: float) -> d
     var_changed = (rows["fail_var"] != ref["fail_var"]).to_numpy()
     both_ok = ((rows["status"] == OK_LABEL) & (ref["status"] == OK_LABEL)).to_numpy()
     both_failed = ((rows["status"] != OK_LABEL) & ~changed).to_numpy()
-    moved = np.abs(rows["t_fail"].to_numpy(float) - ref["t_fail"].to_numpy(float))
     kind = (changed | var_changed) & ~outcome  # failed in both, another kind
-    tie = kind & (moved <= TIE_STEPS * cfg.spec().dt_max * (1 + 1e-9))
+    tie = kind & within_tie(rows["t_fail"].to_numpy(float), ref["t_fail"].to_numpy(float),
+                            cfg.spec().dt_max, cfg.simulation.dtype)  # fmt: skip
     flagged = set(ids[outcome | (kind & ~tie)].tolist())
     diffs = []
     for metric in mt.metric_names(cfg.plant_model, cfg.spec().controller):
