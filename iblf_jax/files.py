@@ -1,11 +1,13 @@
-"""Atomic file writes (a reader never sees half a file) and output-folder checks."""
+"""Atomic file writes (a reader never sees half a file), output-folder checks, and the
+command lines a result file prints (shell-quoted, writing beside the folder)."""
 
 from __future__ import annotations
 
 import fnmatch
 import os
 import secrets
-from collections.abc import Callable
+import shlex
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import BinaryIO
 
@@ -135,3 +137,29 @@ def prepare_output(out: str | Path, patterns: tuple[str, ...], overwrite: bool, 
     for d in sorted((p for p in out.rglob("*") if p.is_dir()), key=lambda p: -len(p.parts)):
         d.rmdir()
     return out
+
+
+# ---------------------------------------------------------------- re-run lines
+
+
+def beside(out: str | Path, suffix: str) -> Path:
+    """The folder `NAME{suffix}` beside the folder `out`, never inside it: where a re-run
+    line of a result file writes. `.`, `..` (and a trailing `/`) name the folder they
+    resolve to, so `--out .` works as any folder does."""
+    out = Path(out)
+    base = out if out.name not in ("", ".", "..") else out.resolve()
+    return base.parent / f"{base.name or 'root'}{suffix}"
+
+
+def shell_line(words: Iterable[object]) -> str:
+    """`words` as one shell command line: each quoted (`shlex.quote`) so that a path with
+    a space, a quote or a non-ASCII letter pastes back as the same word."""
+    return " ".join(shlex.quote(str(w)) for w in words)
+
+
+def simulate_line(folder: str | Path, target: str | Path, params: Mapping[str, float],
+                  names: Iterable[str]) -> str:  # fmt: skip
+    """The `iblf simulate` line that re-runs one sample of the result folder `folder`
+    alone (its `config.toml`, the `names` set to `params`) into `target`."""
+    sets = [w for n in names for w in ("--set", f"{n}={float(params[n])!r}")]
+    return shell_line(["iblf", "simulate", Path(folder) / "config.toml", "--out", target, *sets])

@@ -659,6 +659,7 @@ def test_iblf_probability_resume(tmp_path, capsys, monkeypatch):
     folder, so compared without it); a complete run, a changed config and a folder with
     no run are refused in one line, exit 2."""
     import json
+    import shutil
 
     import pandas as pd
 
@@ -673,9 +674,13 @@ def test_iblf_probability_resume(tmp_path, capsys, monkeypatch):
     real, calls = prun.LimitState.__call__, []
 
     def interrupted(self, w):
-        calls.append(1)
+        calls.append(len(np.atleast_2d(w)))
         if len(calls) == 12:  # inside level 1's chains
             raise KeyboardInterrupt
+        return real(self, w)
+
+    def counted(self, w):
+        calls.append(len(np.atleast_2d(w)))
         return real(self, w)
 
     monkeypatch.setattr(prun.LimitState, "__call__", interrupted)
@@ -684,17 +689,39 @@ def test_iblf_probability_resume(tmp_path, capsys, monkeypatch):
     assert "--resume" in capsys.readouterr().err
     assert (out / "progress.npz").is_file()
     assert json.loads((out / "meta.json").read_text())["state"] == "interrupted"
-    monkeypatch.setattr(prun.LimitState, "__call__", real)
+    cut_sims, calls[:] = sum(calls[:11]), []  # the 12th call never ran
+    monkeypatch.setattr(prun.LimitState, "__call__", counted)
     assert main(["probability", str(src), "--out", str(out), "--quiet"]) == 2
     assert "use --resume to go on" in capsys.readouterr().err
+    damaged = tmp_path / "damaged"  # the same interrupted run, its meta.json damaged
+    shutil.copytree(out, damaged)
+    (damaged / "meta.json").write_text('{"command": "iblf probability", "sta')
     assert main(["probability", str(src), "--out", str(out), "--resume", "--quiet"]) == 0
     assert not (out / "progress.npz").exists()
-    for name in ("levels.parquet", "failures.parquet"):
-        a, b = pd.read_parquet(whole / name), pd.read_parquet(out / name)
-        pd.testing.assert_frame_equal(a.drop(columns=["command"], errors="ignore"),
-                                      b.drop(columns=["command"], errors="ignore"))  # fmt: skip
-    meta, ref = (json.loads((d / "meta.json").read_text()) for d in (out, whole))
-    assert (meta["estimate"], meta["simulations"]) == (ref["estimate"], ref["simulations"])
+    resumed_sims = sum(calls)
+    for folder in (out, damaged):
+        if folder is damaged:
+            capsys.readouterr()
+            assert main(["probability", str(src), "--out", str(folder), "--resume",
+                         "--quiet"]) == 0  # fmt: skip
+            (line,) = capsys.readouterr().err.strip().splitlines()
+            assert "meta.json was damaged" in line and "are not known" in line
+        for name in ("levels.parquet", "failures.parquet"):
+            a, b = pd.read_parquet(whole / name), pd.read_parquet(folder / name)
+            pd.testing.assert_frame_equal(a.drop(columns=["command"], errors="ignore"),
+                                          b.drop(columns=["command"], errors="ignore"))  # fmt: skip
+        meta, ref = (json.loads((d / "meta.json").read_text()) for d in (folder, whole))
+        assert (meta["estimate"], meta["simulations"]) == (ref["estimate"], ref["simulations"])
+    # every invocation is recorded, with the simulations it ran (counted above)
+    invs = json.loads((out / "meta.json").read_text())["invocations"]
+    assert [(i["state"], i["simulations"]) for i in invs] == [
+        ("interrupted", cut_sims), ("finished", resumed_sims)]  # fmt: skip
+    invs = json.loads((damaged / "meta.json").read_text())["invocations"]
+    assert [i["state"] for i in invs] == ["unknown", "finished"]
+    (kept,) = damaged.glob("meta.json.damaged-*")
+    assert kept.read_text() == '{"command": "iblf probability", "sta'
+    prun._prepare(prun.Store(damaged), overwrite=True)  # what --overwrite clears: all ours
+    assert not list(damaged.glob("meta.json.damaged-*"))
     for argv, match in (
         ([str(src), "--out", str(out), "--resume"], "is complete; nothing to resume"),
         ([str(src), "--out", str(out), "--resume", "--set", "probability.seed=5"],

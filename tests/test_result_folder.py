@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -429,3 +430,78 @@ def test_record_dt_rules():
     cfg = parse_config({**base, "simulation": sim, "sweep": sweep})
     assert cfg.simulation.record_dt == 0.02 and cfg.record_every == 1
     assert load_config(SMOKE).simulation.record_dt == 0.01
+
+
+# ---------------------------------------------------------------- 13. any folder name
+
+
+def shell_words(line: str, cwd: Path) -> list[str]:
+    """The words bash makes of a pasted command line (its `iblf` a shell function that
+    prints them, NUL-separated)."""
+    script = "iblf() { printf '%s\\0' iblf \"$@\"; }; " + line
+    done = subprocess.run(["bash", "-c", script], cwd=cwd, capture_output=True, check=True)
+    return done.stdout.decode().split("\0")[:-1]
+
+
+def test_dot_dotdot_and_a_path_with_a_space_work_as_any_folder(
+    tmp_path, reference, capsys, monkeypatch
+):
+    """`iblf sweep --out .` and `iblf summarize ..` in a folder whose name has a space and
+    a non-ASCII letter: the rows are the reference's, and the re-run line of
+    `summary.md`, pasted into bash, re-runs its sample beside the folder."""
+    home = tmp_path / "my résults"
+    home.mkdir()
+    cfg_path = write_config(tmp_path / "c.toml", config())
+    monkeypatch.chdir(home)
+    code, _, err = run_cli(["sweep", str(cfg_path), "--out", ".", "--quiet"], capsys)
+    assert code == 0, err
+    assert_frame_equal(read_rows(home), reference, check_exact=True)
+    md = (home / "summary.md").read_text()
+    line = md.split("```\n")[1].strip()
+    words = shell_words(line, home)
+    assert words == shlex.split(line)
+    sid = int(re.search(r"sample (\d+)\):", md).group(1))
+    assert words[:5] == ["iblf", "simulate", "config.toml", "--out",
+                         str(tmp_path / f"my résults-sample{sid}")]  # fmt: skip
+    (home / "summary.md").unlink()
+    (home / "sub").mkdir()
+    monkeypatch.chdir(home / "sub")
+    code, _, err = run_cli(["summarize", ".."], capsys)
+    assert code == 0, err
+    line = (home / "summary.md").read_text().split("```\n")[1].strip()
+    words = shell_words(line, home / "sub")
+    assert words[2] == "../config.toml"
+    code, _, err = run_cli(words[1:], capsys)  # the pasted line, run
+    assert code == 0, err
+    rerun = json.loads((tmp_path / f"my résults-sample{sid}" / "metrics.json").read_text())
+    row = reference.set_index("sample_id").loc[sid]
+    assert rerun["metrics"]["margin_x1"] == pytest.approx(row["margin_x1"], rel=1e-9)
+    assert rerun["params"]["k1"] == row["k1"] and rerun["params"]["x1_0"] == row["x1_0"]
+
+
+def test_the_other_commands_default_folders_are_ignored_by_a_sweep(
+    tmp_path, reference, monkeypatch
+):
+    """`results/NAME/probability`, `/search`, `/sensitivity` (and their re-run folders)
+    beside a sweep in `results/NAME`: a plain sweep, `--resume` and `--overwrite` all
+    work, and none of their files is touched; any other folder is still refused."""
+    monkeypatch.chdir(tmp_path)
+    out = Path("results") / "t"
+    theirs = {"probability/config.toml": "p", "probability/meta.json": "{}",
+              "search/trials/random-0.parquet": "s", "search-worst/metrics.json": "w",
+              "sensitivity/samples/part-00000.parquet": "x",
+              "probability-failure3/metrics.json": "f"}  # fmt: skip
+    for name, text in theirs.items():
+        (out / name).parent.mkdir(parents=True, exist_ok=True)
+        (out / name).write_text(text)
+    run_sweep(config(), None, quiet=True, report=False, max_parts=1)
+    run_sweep(config(), None, quiet=True, report=False, resume=True)
+    assert_frame_equal(read_rows(out), reference, check_exact=True)
+    run_sweep(config(), None, quiet=True, report=True, overwrite=True)
+    assert_frame_equal(read_rows(out), reference, check_exact=True)
+    assert {name: (out / name).read_text() for name in theirs} == theirs
+    (out / "notes").mkdir()
+    with pytest.raises(ValueError, match=r"did not write: \['notes'\]; nothing was deleted"):
+        run_sweep(config(), None, quiet=True, report=False, overwrite=True)
+    with pytest.raises(ValueError, match="is not empty"):
+        run_sweep(config(), None, quiet=True, report=False)

@@ -5,15 +5,21 @@ setting that was given."""
 from __future__ import annotations
 
 import json
+import re
+import subprocess
+import tomllib
+from datetime import datetime
 
 import pytest
 
 from iblf_jax import cli
 from iblf_jax.config import parse_config, to_toml
+from iblf_jax.errors import IblfError
 from iblf_jax.sweep import chunks
 from iblf_jax.sweep.executors import Outcome
 from iblf_jax.sweep.runner import run_sweep
-from iblf_jax.sweep.store import Store
+from iblf_jax.sweep.store import Store, fingerprint
+from iblf_jax.sweep.summary import summarize
 
 SIM = {"t_final": 0.5, "dt": 2e-3, "settle_time": 0.25, "dtype": "float64", "audit": 0}
 
@@ -150,3 +156,82 @@ def test_a_parameter_of_another_controller_names_its_owner():
         with pytest.raises(ValueError, match=r"kb1 .*controller = 'iblf' .*belongs to "
                            r"simulation\.controller = 'blf'"):  # fmt: skip
             parse_config(raw)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "a list", "no ids", "deleted"])
+def test_a_damaged_meta_json_is_kept_aside_and_its_record_rebuilt_from_the_proofs(
+    tmp_path, capsys, damage
+):
+    """`summarize` warns in one line and leaves `meta.json` as it is; `--resume` keeps
+    the damaged file aside and lists the earlier invocations again (ids, pids, start
+    times and samples of the record they wrote themselves); `--overwrite` removes it."""
+    out = tmp_path / "D"
+    run_sweep(config(), out, quiet=True, report=False, max_parts=1)
+    run_sweep(config(), out, quiet=True, report=False, resume=True, max_parts=2)
+    raw = (out / "meta.json").read_text()
+    before = json.loads(raw)["invocations"]  # as the two runs recorded themselves
+    text = {"truncated": raw[: len(raw) // 2], "a list": "[]", "deleted": None,
+            "no ids": json.dumps({"invocations": [{"pid": 1}]})}[damage]  # fmt: skip
+    if text is None:
+        (out / "meta.json").unlink()
+    else:
+        (out / "meta.json").write_text(text)
+    capsys.readouterr()
+    summarize(out, figures=False)  # a partial sweep: 12 of 16 samples
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert str(out / "meta.json") in line and "--resume" in line
+    assert ("is missing" if text is None else "is damaged") in line
+    assert (out / "meta.json").exists() is (text is not None)
+    run_sweep(config(), out, quiet=True, report=False, resume=True)
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "record of 2 earlier invocation(s) is rebuilt from the proofs of the 3 part(s)" in line
+    meta = json.loads((out / "meta.json").read_text())
+    invs = meta["invocations"]
+    assert [i["id"] for i in invs[:2]] == [i["id"] for i in before]
+    assert [i["samples_run"] for i in invs] == [4, 8, 4]
+    assert [i["state"] for i in invs] == ["recovered", "recovered", "finished"]
+    for got, want in zip(invs, before, strict=False):
+        assert got["pid"] == want["pid"]
+        start, t0 = (datetime.fromisoformat(i["start_time"]) for i in (got, want))
+        assert abs((start - t0).total_seconds()) < 5
+    assert meta["samples_run"] == 16 and meta["complete"] is True
+    kept = sorted(out.glob("meta.json.damaged-*"))
+    assert [p.read_text() for p in kept] == ([] if text is None else [text])
+    run_sweep(config(), out, quiet=True, report=False, overwrite=True)
+    assert not list(out.glob("meta.json.damaged-*"))
+
+
+def test_a_hand_edited_config_toml_is_named_and_the_fix_given(tmp_path, capsys):
+    """Every part proves the config they were written by, `config.toml` has another:
+    `summarize` says it changed (not "written by a different config"), a `--resume` with
+    the edited config is refused (it would re-run every part), and each fix offered
+    works: the line that puts it back from `meta.json`, run by bash, or `--resume` with
+    the config the sweep was run with."""
+    out = tmp_path / "D"
+    run_sweep(config(), out, quiet=True, report=False, max_parts=2)
+    original = (out / "config.toml").read_text()
+    edited = original.replace("x2_0 = 0.2\n", "x2_0 = 0.1\n")
+    assert edited != original
+    (out / "config.toml").write_text(edited)
+    with pytest.raises(IblfError) as refused:
+        summarize(out, figures=False)
+    msg = str(refused.value)
+    assert f"{out / 'config.toml'} was changed after its parts were written" in msg
+    assert "the 2 part(s) all prove" in msg and "different config" not in msg
+    assert fingerprint(original)[:12] in msg and fingerprint(edited)[:12] in msg
+    assert "'x2_0 = 0.2'" in msg and "'x2_0 = 0.1'" in msg  # what was edited
+    with pytest.raises(IblfError, match="was changed after its parts were written"):
+        run_sweep(parse_config(tomllib.loads(edited)), out, quiet=True, report=False,
+                  resume=True)  # fmt: skip
+    assert len(Store(out).part_files()) == 2
+    fix = re.search(r"put it back with `([^`]*)`", msg).group(1)
+    subprocess.run(["bash", "-c", fix], check=True, cwd=tmp_path)
+    assert (out / "config.toml").read_text() == original
+    summarize(out, figures=False)
+    (out / "config.toml").write_text(edited)
+    capsys.readouterr()
+    run_sweep(config(), out, quiet=True, report=False, resume=True)
+    assert "the given config, which wrote them, is put back" in capsys.readouterr().err
+    assert (out / "config.toml").read_text() == original
+    assert json.loads((out / "meta.json").read_text())["complete"] is True
+    summarize(out, figures=False)

@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import platform
+import socket
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -37,7 +39,7 @@ from scipy import special
 
 from iblf_jax.config import Config, to_toml
 from iblf_jax.errors import IblfError
-from iblf_jax.files import write_atomic, write_text_atomic
+from iblf_jax.files import beside, shell_line, simulate_line, write_atomic, write_text_atomic
 from iblf_jax.probability.crossentropy import CrossEntropyResult, cross_entropy
 from iblf_jax.probability.mixture import MixtureResult, subset_importance
 from iblf_jax.probability.montecarlo import (
@@ -52,7 +54,7 @@ from iblf_jax.schema.search import Search
 from iblf_jax.search import objective as ob
 from iblf_jax.search.box import Box
 from iblf_jax.search.rollout import Evaluator
-from iblf_jax.sweep.store import Store, fingerprint, now_iso
+from iblf_jax.sweep.store import DAMAGED_RE, Store, fingerprint, new_invocation_id, now_iso
 
 OUTPUTS = ("config.toml", "meta.json", "levels.parquet", "failures.parquet",
            "probability.md", "probability.png", "progress.npz")  # fmt: skip
@@ -152,10 +154,8 @@ def levels_table(result) -> pd.DataFrame:
 
 
 def rerun_command(out: Path, params: dict, names, index: int) -> str:
-    sets = " ".join(f"--set {n}={params[n]!r}" for n in names)
-    base = out if out.name not in ("", ".", "..") else out.resolve()
-    target = base.with_name(f"{base.name}-failure{index}")  # beside the folder, never inside
-    return f"iblf simulate {out / 'config.toml'} --out {target} {sets}"
+    """The `iblf simulate` line of failure `index`, into `DIR-failureN` beside the folder."""
+    return simulate_line(out, beside(out, f"-failure{index}"), params, names)
 
 
 def failures_table(result, lim: LimitState, out: Path) -> pd.DataFrame:
@@ -376,7 +376,7 @@ def _prepare(store: Store, overwrite: bool) -> None:
                          "probability wrote there")  # fmt: skip
     ours = set(OUTPUTS)
     foreign = [str(p.relative_to(out)) for p in present
-               if not (p.parent == out and (p.name in ours or
+               if not (p.parent == out and (p.name in ours or DAMAGED_RE.fullmatch(p.name) or
                        (p.name.startswith(".") and p.name.endswith(".tmp"))))]  # fmt: skip
     if foreign:
         raise IblfError(f"--overwrite: {out} holds files iblf probability did not write: "
@@ -537,6 +537,41 @@ def _check_resume(store: Store, text: str) -> None:
                          "again")  # fmt: skip
 
 
+def start_record(store: Store, resume: bool) -> tuple[str | None, list[dict], dict]:
+    """Under the lock: `(started, invocations, this one's record)` for `meta.json`.
+
+    On `resume` the earlier invocations are `meta.json`'s (one still `running` was
+    killed: we hold the lock); a damaged `meta.json` is kept aside as
+    `meta.json.damaged-TIME` and named in a one-line warning, and the record says that
+    the earlier invocations are not known (nothing else holds them).
+    """
+    earlier, started = [], now_iso()
+    if resume:
+        problem = store.meta_problem()
+        meta = store.read_meta() if problem is None else {}
+        if problem is not None or not meta:
+            aside = store.set_aside_meta() if problem is not None else None
+            what = (f"was damaged ({problem}) and is kept as {aside.name}" if aside
+                    else "was missing")  # fmt: skip
+            print(f"iblf probability: warning: {store.meta_path} {what}; the invocations "
+                  "before this one are not known", file=sys.stderr)  # fmt: skip
+            note = f"meta.json {what}: the invocations up to here are not known"
+            earlier = [{"id": None, "state": "unknown", "note": note}]
+            started = None
+        else:
+            started = meta.get("started")
+            earlier = meta.get("invocations") or [  # a record from before invocations
+                {"id": None, "start_time": started, "end_time": meta.get("ended"),
+                 "state": meta.get("state")}]  # fmt: skip
+            for inv in earlier:
+                if inv.get("state") == "running":  # its process is gone: we hold the lock
+                    inv["state"] = "killed"
+    record = {"id": new_invocation_id(), "pid": os.getpid(), "host": socket.gethostname(),
+              "start_time": now_iso(), "state": "running", "simulations": 0,
+              "wall_s": 0.0}  # fmt: skip
+    return started, [*earlier, record], record
+
+
 def probability(cfg: Config, out: str | Path | None = None, *, overwrite: bool = False,
                 resume: bool = False, quiet: bool = False) -> ProbabilityResult:  # fmt: skip
     """`iblf probability`: estimate how likely the config's box fails; write to `out`.
@@ -564,14 +599,14 @@ def probability(cfg: Config, out: str | Path | None = None, *, overwrite: bool =
         if resume:
             _check_resume(store, text)
             state = load_progress(out / PROGRESS, fp)
-            started = store.read_meta().get("started", now_iso())
         else:
             _prepare(store, overwrite)
-            state, started = None, now_iso()
+            state = None
             store.write_config(text)
+        started, invs, record = start_record(store, resume)
         t0 = time.perf_counter()
         store.write_meta({"command": "iblf probability", "started": started,
-                          "state": "running"})  # fmt: skip
+                          "state": "running", "invocations": invs})  # fmt: skip
         save = None
         if cfg.probability.estimator != "montecarlo":
             save = lambda st: save_progress(out / PROGRESS, st, fp)  # noqa: E731
@@ -579,11 +614,13 @@ def probability(cfg: Config, out: str | Path | None = None, *, overwrite: bool =
             result = estimate(cfg, lim, quiet, save=save, resume=state)
         except BaseException as err:  # Ctrl-C or a failure: the record says so, not "running"
             state = "interrupted" if isinstance(err, KeyboardInterrupt) else "failed"
+            record.update(state=state, end_time=now_iso(), simulations=lim.simulations,
+                          wall_s=time.perf_counter() - t0)  # fmt: skip
             store.write_meta({"command": "iblf probability", "started": started,
-                              "state": state, "ended": now_iso()})  # fmt: skip
+                              "state": state, "ended": now_iso(), "invocations": invs})  # fmt: skip
             if (out / PROGRESS).is_file():
-                print(f"{state}: {out} is resumable with `iblf probability CONFIG --resume "
-                      f"--out {out}`", file=sys.stderr)  # fmt: skip
+                line = shell_line(["iblf", "probability", "CONFIG", "--resume", "--out", out])
+                print(f"{state}: {out} is resumable with `{line}`", file=sys.stderr)
             raise
         wall = time.perf_counter() - t0
         levels = levels_table(result)
@@ -593,7 +630,10 @@ def probability(cfg: Config, out: str | Path | None = None, *, overwrite: bool =
         write_atomic(out / "failures.parquet", lambda f: fails.to_parquet(f, index=False))
         write_text_atomic(out / "probability.md", md)
         figure(levels, fails, lim, target, out / "probability.png")
-        store.write_meta(_meta(cfg, started, wall, result, lim) | {"state": "complete"})
+        record.update(state="finished", end_time=now_iso(), simulations=lim.simulations,
+                      wall_s=wall)  # fmt: skip
+        store.write_meta(_meta(cfg, started, wall, result, lim)
+                         | {"state": "complete", "invocations": invs})  # fmt: skip
         (out / PROGRESS).unlink(missing_ok=True)
     if not quiet:
         print(md)

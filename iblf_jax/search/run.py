@@ -40,7 +40,7 @@ import pandas as pd
 from iblf_jax.config import Config, to_toml
 from iblf_jax.errors import IblfError
 from iblf_jax.estimate import mem_available as _mem_available  # tests patch it here
-from iblf_jax.files import write_atomic, write_text_atomic
+from iblf_jax.files import beside, shell_line, simulate_line, write_atomic, write_text_atomic
 from iblf_jax.schema.execution import Execution
 from iblf_jax.search import objective as ob
 from iblf_jax.search import trials as tf
@@ -231,13 +231,11 @@ def table_markdown(tab: pd.DataFrame, cfg: Config, target: float) -> str:
 
 def worst_folder(out: Path) -> Path:
     """Where the re-run line of `worst.md` writes: beside the search folder, never inside."""
-    base = out if out.name not in ("", ".", "..") else out.resolve()
-    return base.with_name(f"{base.name}-worst")
+    return beside(out, "-worst")
 
 
 def _command(out: Path, params: Mapping[str, float], names) -> str:
-    sets = " ".join(f"--set {n}={params[n]!r}" for n in names)
-    return f"iblf simulate {out / 'config.toml'} --out {worst_folder(out)} {sets}"
+    return simulate_line(out, worst_folder(out), params, names)
 
 
 def worst_case(trials: list[Trial], ev: Evaluator, obj: ob.Objective, out: Path) -> dict:
@@ -442,7 +440,8 @@ def search(
             on_disk = sum(tf.path_of(out, p).is_file() for p in planned)
             raise SearchInterrupted(
                 f"{on_disk} of {len(planned)} trials kept in {out}; "
-                f"iblf search CONFIG --out {out} --resume completes it"
+                f"{shell_line(['iblf', 'search', 'CONFIG', '--out', out, '--resume'])} "
+                "completes it"
             ) from None
     if not quiet:
         print(result.markdown)

@@ -25,12 +25,13 @@ from iblf_jax.config import Config
 from iblf_jax.designs.sampling import design_bytes
 from iblf_jax.errors import IblfError
 from iblf_jax.estimate import mem_available as _mem_available  # tests patch it here
+from iblf_jax.files import shell_line
 from iblf_jax.process import require_x64
 from iblf_jax.schema.execution import parse_scheduler
 from iblf_jax.sweep.chunks import ChunkTask, run_chunk, sample_table
 from iblf_jax.sweep.executors import LocalExecutor, make_executor
 from iblf_jax.sweep.plan import SweepPlan, sample_count
-from iblf_jax.sweep.store import Store, new_invocation_id, now_iso
+from iblf_jax.sweep.store import Store, config_diff, fingerprint, new_invocation_id, now_iso
 
 __all__ = [
     "IncompleteSweep",
@@ -93,12 +94,11 @@ def _precheck(store: Store, resume: bool, overwrite: bool) -> None:
     store.check_shape()
     if resume and not store.ever_owned():
         raise IblfError(f"--resume: {store.out} holds no sweep (no config.toml); run without it")
-    if not resume and not overwrite and not store.is_empty():
-        if any(p.name != ".lock" for p in store.out.iterdir()):
-            raise IblfError(
-                f"{store.out} is not empty; use --resume to complete the sweep in it, "
-                "or --overwrite to replace it"
-            )
+    if not resume and not overwrite and store.contents():
+        raise IblfError(
+            f"{store.out} is not empty; use --resume to complete the sweep in it, "
+            "or --overwrite to replace it"
+        )
 
 
 def _prepare(store: Store, text: str, resume: bool, overwrite: bool, also=()) -> None:
@@ -110,14 +110,23 @@ def _prepare(store: Store, text: str, resume: bool, overwrite: bool, also=()) ->
                 f"--resume: {store.out} holds no sweep (no config.toml); run without it"
             )
         old = store.read_config_text()
-        if old != text:
+        edit = store.config_edit(fingerprint(old))
+        if old != text and edit is not None and edit.written == fingerprint(text):
+            diff = config_diff(text, old, ("written", "edited to"))
+            print(f"iblf sweep: {store.config_path} was changed after its parts were written "
+                  f"({diff}); the given config, which wrote them, is put back",
+                  file=sys.stderr)  # fmt: skip
+            store.write_config(text)
+        elif old != text:
             raise IblfError(
                 f"--resume: the config differs from the one in {store.config_path}: "
-                f"{_config_diff(old, text)}. Resume with the same config, or use --overwrite "
+                f"{config_diff(old, text)}. Resume with the same config, or use --overwrite "
                 "to start again"
             )
+        elif edit is not None:  # resuming would re-run every part under the edited config
+            raise IblfError(f"--resume: {edit.describe()}")
         return
-    others = [p for p in store.out.iterdir() if p.name != ".lock"]
+    others = store.contents()
     if others and not overwrite:
         raise IblfError(
             f"{store.out} is not empty; use --resume to complete the sweep in it, "
@@ -126,14 +135,6 @@ def _prepare(store: Store, text: str, resume: bool, overwrite: bool, also=()) ->
     if others:
         store.clear(also)
     store.write_config(text)
-
-
-def _config_diff(old: str, new: str) -> str:
-    a = [line for line in old.splitlines() if line.strip()]
-    b = [line for line in new.splitlines() if line.strip()]
-    gone = [line for line in a if line not in b]
-    added = [line for line in b if line not in a]
-    return f"on disk {gone[:4]} vs now {added[:4]}"
 
 
 def _versions() -> dict:
@@ -210,7 +211,8 @@ def _incomplete(failed: list, tried: int, out: Path) -> IncompleteSweep:
     return IncompleteSweep(
         f"{len(failed)} of {tried} chunks failed on every try ({names}"
         f"{', ...' if len(failed) > 3 else ''}); the other parts are written and "
-        f"`iblf sweep CONFIG --resume --out {out}` retries the failed ones"
+        f"`{shell_line(['iblf', 'sweep', 'CONFIG', '--resume', '--out', out])}` retries "
+        "the failed ones"
     )
 
 
@@ -227,7 +229,7 @@ def _meta(plan: SweepPlan, store: Store, meta: dict, complete: bool, failed) -> 
         "n_steps": spec.steps_total,
         "projection": spec.projection, "controller": spec.controller,
         "samples": plan.samples, "chunk_size": cfg.sweep.chunk_size,
-        "fingerprint": plan.fingerprint, "complete": complete,
+        "fingerprint": plan.fingerprint, "config_toml": plan.text, "complete": complete,
         "start_time": invs[0]["start_time"] if invs else now_iso(), "end_time": now_iso(),
         "wall_time_s": wall, "invocations": invs, "samples_run": ran,
         "samples_per_second": ran / wall if wall > 0 and ran else None,
@@ -319,8 +321,8 @@ def run_sweep(
             complete = rows == plan.samples
             store.write_meta(_meta(plan, store, meta, complete, tally.failed))
             if tally.state == "interrupted":
-                print(f"interrupted: {out} is resumable with "
-                      f"`iblf sweep CONFIG --resume --out {out}`", file=sys.stderr)  # fmt: skip
+                line = shell_line(["iblf", "sweep", "CONFIG", "--resume", "--out", out])
+                print(f"interrupted: {out} is resumable with `{line}`", file=sys.stderr)
         if tally.failed:
             raise _incomplete(tally.failed, len(tasks), out)
         if complete:  # the step-size audit (simulation.audit samples at dt / 2, float64)

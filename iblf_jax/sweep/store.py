@@ -66,6 +66,13 @@ META_KEY = b"iblf"  # parquet schema metadata key of a part's proof
 FORMAT = 2  # 2: the proof holds the data checksum (format-1 parts are re-run)
 TOP_FILES = ("config.toml", "meta.json", "summary.md", "summary.parquet", "summary_bins.parquet")
 TMP_RE = re.compile(r"\..+\.[A-Za-z0-9_]+\.tmp")  # `write_atomic`'s temporary names
+# The folders other commands write under `results/NAME/` by default (`iblf probability`,
+# `search`, `sensitivity`) and those their re-run lines write beside them (`search-worst`,
+# `probability-failure3`, `sensitivity-sample7`): a sweep in `results/NAME` neither
+# counts them as its content nor deletes them.
+DAMAGED = "meta.json.damaged-{}"  # a damaged meta.json, kept aside (`Store.set_aside_meta`)
+DAMAGED_RE = re.compile(r"meta\.json\.damaged-[0-9TZ-]+")
+NESTED_RE = re.compile(r"(probability|search|sensitivity)(-worst|-failure\d+|-sample\d+)?")
 
 
 def fingerprint(config_text: str) -> str:
@@ -165,6 +172,14 @@ class Store:
     def is_empty(self) -> bool:
         return not self.out.exists() or not any(self.out.iterdir())
 
+    def contents(self) -> list[Path]:
+        """What the folder holds, less its owner lock and the other commands' default
+        folders (`NESTED_RE`), which a sweep ignores."""
+        if not self.out.is_dir():
+            return []
+        return [p for p in self.out.iterdir()
+                if p.name != LOCK and not (p.is_dir() and NESTED_RE.fullmatch(p.name))]  # fmt: skip
+
     def check_shape(self) -> None:
         """Refuse a folder whose `samples/` or `figures/` is not a folder (before compute:
         no part could be written there)."""
@@ -247,8 +262,8 @@ class Store:
         """
         ours = (*TOP_FILES, *also)
         foreign = []
-        for p in self.out.iterdir():
-            if p.name in (*ours, LOCK) or TMP_RE.fullmatch(p.name):
+        for p in self.contents():
+            if p.name in ours or TMP_RE.fullmatch(p.name) or DAMAGED_RE.fullmatch(p.name):
                 continue
             if p.name == SAMPLES_DIR and p.is_dir():
                 foreign += [f"{SAMPLES_DIR}/{q.name}" for q in p.iterdir()
@@ -267,6 +282,9 @@ class Store:
             )
         for name in ours:
             (self.out / name).unlink(missing_ok=True)
+        for p in self.out.iterdir():
+            if DAMAGED_RE.fullmatch(p.name) and p.is_file():
+                p.unlink()
         for folder in (self.samples, self.figures):
             if folder.is_dir():
                 for q in folder.iterdir():
@@ -379,10 +397,44 @@ class Store:
         write_text_atomic(self.config_path, text)
 
     def read_meta(self) -> dict:
+        """`meta.json` as a dict; `{}` when it is missing or damaged (`meta_problem`)."""
         try:
-            return json.loads(self.meta_path.read_text())
+            meta = json.loads(self.meta_path.read_text())
         except (OSError, ValueError):
             return {}
+        return meta if isinstance(meta, dict) else {}
+
+    def meta_problem(self) -> str | None:
+        """Why `meta.json` is not a readable record: not JSON, not an object, a record of
+        invocations that is not a list of records with ids; `None` when it is one, or
+        when there is no `meta.json`."""
+        try:
+            meta = json.loads(self.meta_path.read_text())
+        except FileNotFoundError:
+            return None
+        except OSError as err:
+            return f"cannot read it: {err.strerror}"
+        except ValueError as err:  # UnicodeDecodeError included
+            return f"not JSON: {str(err).splitlines()[0][:80]}"
+        if not isinstance(meta, dict):
+            return "not a JSON object"
+        invs = meta.get("invocations", [])
+        if not (
+            isinstance(invs, list)
+            and all(isinstance(i, dict) and isinstance(i.get("id"), str) for i in invs)
+        ):
+            return "its record of invocations is not a list of records with ids"  # fmt: skip
+        return None
+
+    def set_aside_meta(self) -> Path:
+        """Rename `meta.json` to `meta.json.damaged-TIME` (kept, never overwritten; a
+        sweep's `--overwrite` removes it with the rest); returns the new path."""
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+        aside, k = self.out / DAMAGED.format(stamp), 1
+        while aside.exists():
+            aside, k = self.out / DAMAGED.format(f"{stamp}-{k}"), k + 1
+        os.replace(self.meta_path, aside)
+        return aside
 
     def write_meta(self, meta: dict) -> None:
         write_text_atomic(self.meta_path, json.dumps(meta, indent=2))
@@ -395,23 +447,46 @@ class Store:
                 counts[k] = counts.get(k, 0) + int(v)
         return counts
 
-    def invocation_records(self) -> dict[str, dict]:
-        """Per invocation id: the samples, compute seconds and last write time of its parts."""
+    def proofs(self) -> Iterator[PartProof]:
+        """The proof of every part on disk whose proof reads (its metadata only)."""
         import pyarrow.parquet as pq
 
-        out: dict[str, dict] = {}
         for path in self.part_files().values():
             try:
                 raw = (pq.read_schema(path).metadata or {}).get(META_KEY)
                 proof = PartProof.from_json(raw) if raw else None
             except (OSError, ValueError, KeyError, TypeError):
                 proof = None
-            if proof is None or not proof.invocation:
+            if proof is not None:
+                yield proof
+
+    def config_edit(self, fp: str) -> ConfigEdit | None:
+        """Was `config.toml` (fingerprint `fp`) changed after its parts were written? So
+        it was when every part whose proof reads names one other fingerprint and
+        `meta.json` records no other (a hand edit; parts of another sweep copied in would
+        not all agree with `meta.json`)."""
+        proofs = list(self.proofs())
+        written = {proof.fingerprint for proof in proofs}
+        meta = self.read_meta()
+        if len(written) != 1 or fp in written or meta.get("fingerprint") not in (None, *written):
+            return None
+        (old,) = written
+        text = meta.get("config_toml")
+        text = text if isinstance(text, str) and fingerprint(text) == old else None
+        return ConfigEdit(self, len(proofs), old, fp, text)
+
+    def invocation_records(self) -> dict[str, dict]:
+        """Per invocation id: the samples, compute seconds and last write time of its parts."""
+        out: dict[str, dict] = {}
+        for proof in self.proofs():
+            if not proof.invocation:
                 continue
-            rec = out.setdefault(proof.invocation, {"samples": 0, "compute_s": 0.0, "last": ""})
+            rec = out.setdefault(proof.invocation, {"samples": 0, "compute_s": 0.0, "last": "",
+                                                    "parts": 0})  # fmt: skip
             rec["samples"] += proof.rows
             rec["compute_s"] += proof.compute_s
             rec["last"] = max(rec["last"], proof.written)
+            rec["parts"] += 1
         return out
 
     # ------------------------------------------------------------ the record of invocations
@@ -419,14 +494,56 @@ class Store:
     def start_invocation(self, inv: str, executor: str) -> tuple[dict, dict]:
         """`meta.json` read back with a new invocation `inv` appended as running, after
         settling the ones whose process is gone (`settle_killed`); `(meta, its record)`.
-        Called under the lock; the caller writes the meta."""
-        meta = self.read_meta()
+        Called under the lock; the caller writes the meta. A damaged `meta.json` (or a
+        missing one beside parts) is kept aside and named in a one-line warning, and the
+        record of invocations is rebuilt from the part proofs (`rebuilt_meta`)."""
+        problem = self.meta_problem()
+        if problem is None and (self.meta_path.is_file() or not self.part_files()):
+            meta = self.read_meta()
+        else:
+            meta = self.rebuilt_meta(problem)
         self.settle_killed(meta)
         record = {"id": inv, "pid": os.getpid(), "host": socket.gethostname(),
                   "executor": executor, "start_time": now_iso(), "state": "running",
                   "samples_run": 0, "wall_time_s": 0.0}  # fmt: skip
         meta.setdefault("invocations", []).append(record)
         return meta, record
+
+    def rebuilt_meta(self, problem: str | None) -> dict:
+        """A record of invocations rebuilt from the part proofs, when `meta.json` is
+        damaged (`problem`: it is kept aside) or missing beside parts; warns in one line.
+
+        Each invocation that wrote a part on disk is listed with state `recovered`: its
+        id, its pid and start time (the id is `PID-NANOSECONDS` at its start), its last
+        part's write time, its samples and compute seconds. How it ended, its host and
+        executor, and any invocation whose parts were all replaced since, are not known.
+        """
+        records = self.invocation_records()
+        invs = []
+        for inv, rec in records.items():
+            pid, _, ns = inv.partition("-")
+            start = (datetime.fromtimestamp(int(ns) / 1e9, UTC).isoformat()
+                     if ns.isdigit() else rec["last"])  # fmt: skip
+            wall = (datetime.fromisoformat(rec["last"]) - datetime.fromisoformat(start)
+                    ).total_seconds() if rec["last"] and start else 0.0  # fmt: skip
+            invs.append({"id": inv, "pid": int(pid) if pid.isdigit() else None, "host": None,
+                         "executor": None, "start_time": start, "end_time": rec["last"],
+                         "state": "recovered", "samples_run": rec["samples"],
+                         "compute_s": rec["compute_s"], "wall_time_s": max(wall, 0.0)})  # fmt: skip
+        invs.sort(key=lambda i: i["start_time"])
+        if problem is not None:
+            aside = self.set_aside_meta()
+            what = f"{self.meta_path} is damaged ({problem}); it is kept as {aside.name}, and"
+        else:
+            aside, what = None, f"{self.meta_path} is missing;"
+        parts = sum(r["parts"] for r in records.values())
+        print(
+            f"iblf: warning: {what} its record of {len(invs)} earlier invocation(s) is "
+            f"rebuilt from the proofs of the {parts} part(s) on disk",
+            file=sys.stderr,
+        )
+        return {"invocations": invs, "rebuilt": {"time": now_iso(), "problem": problem or
+                "missing", "kept_as": aside.name if aside else None}}  # fmt: skip
 
     def settle_killed(self, meta: dict) -> None:
         """Invocations recorded as running whose process is gone (we hold the lock now):
@@ -456,6 +573,56 @@ class Store:
                 continue
             rec = records.get(inv["id"], {"samples": 0, "compute_s": 0.0})
             inv.update(samples_run=rec["samples"], compute_s=rec["compute_s"])
+
+
+@dataclass(frozen=True)
+class ConfigEdit:
+    """`config.toml` was changed after its parts were written (`Store.config_edit`)."""
+
+    store: Store
+    parts: int
+    written: str  # the fingerprint every part proves
+    now: str  # config.toml's
+    text: str | None  # the config that wrote them, as `meta.json` keeps it (if it does)
+
+    def restore_line(self) -> str | None:
+        """A shell line that puts the config that wrote the parts back (from
+        `meta.json`'s copy), or None when `meta.json` holds none."""
+        if self.text is None:
+            return None
+        from iblf_jax.files import shell_line
+
+        code = ("import json, pathlib, sys; d = pathlib.Path(sys.argv[1]); "
+                "(d / 'config.toml').write_text(json.loads((d / 'meta.json')"
+                ".read_text('utf-8'))['config_toml'], 'utf-8')")  # fmt: skip
+        return shell_line([sys.executable, "-c", code, self.store.out])
+
+    def describe(self) -> str:
+        """One line: what changed, and how to put it back."""
+        store = self.store
+        head = (f"{store.config_path} was changed after its parts were written: the "
+                f"{self.parts} part(s) all prove the config with SHA-256 {self.written[:12]}, "
+                f"config.toml's is {self.now[:12]}")  # fmt: skip
+        if self.text is not None:
+            head += f" ({config_diff(self.text, store.read_config_text(), ('written', 'now'))})"
+        from iblf_jax.files import shell_line
+
+        resume = shell_line(["iblf", "sweep", "CONFIG", "--resume", "--out", store.out])
+        back = f"`{resume}` with the config the sweep was run with puts it back"
+        if self.text is not None:
+            back = f"put it back with `{self.restore_line()}` (meta.json keeps it), or {back}"
+        return (f"{head}; {back}; --overwrite starts the sweep again under the edited "
+                "config")  # fmt: skip
+
+
+def config_diff(old: str, new: str, names: tuple[str, str] = ("on disk", "vs now")) -> str:
+    """The lines that differ between two config texts, briefly: `names` label the lines
+    only in `old` and those only in `new`."""
+    a = [line for line in old.splitlines() if line.strip()]
+    b = [line for line in new.splitlines() if line.strip()]
+    gone = [line for line in a if line not in b]
+    added = [line for line in b if line not in a]
+    return f"{names[0]} {gone[:4]} {names[1]} {added[:4]}"
 
 
 def data_checksum(table) -> str:

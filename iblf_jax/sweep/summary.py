@@ -22,7 +22,7 @@ from iblf_jax import metrics as mt
 from iblf_jax.config import Config, parse_config
 from iblf_jax.designs.vary import Choice, Range
 from iblf_jax.errors import IblfError
-from iblf_jax.files import write_atomic, write_text_atomic
+from iblf_jax.files import beside, shell_line, simulate_line, write_atomic, write_text_atomic
 from iblf_jax.status import OK_LABEL
 from iblf_jax.sweep.plan import SweepPlan
 from iblf_jax.sweep.store import Store
@@ -199,11 +199,10 @@ def _md_table(frame: pd.DataFrame) -> list[str]:
 
 
 def rerun_command(out: Path, row: pd.Series, varied) -> str:
-    """The `iblf simulate` command that re-runs one sample alone, as it works when printed."""
-    sets = " ".join(f"--set {p}={float(row[p])!r}" for p in varied)
-    sid = int(row["sample_id"])
-    rerun = out.with_name(f"{out.name}-sample{sid}")  # beside the sweep, never inside it
-    return f"iblf simulate {out / 'config.toml'} --out {rerun} {sets}"
+    """The `iblf simulate` command that re-runs one sample alone, as it works when pasted
+    (into `DIR-sampleID`, beside the sweep, never inside it)."""
+    target = beside(out, f"-sample{int(row['sample_id'])}")
+    return simulate_line(out, target, row, varied)
 
 
 def markdown(counts: dict, n_rows: int, plan: SweepPlan, worst: pd.DataFrame,
@@ -300,11 +299,11 @@ def _verified(store: Store, plan: SweepPlan) -> int:
     checks = store.check_parts(list(plan.parts()), plan.fingerprint)
     bad = [c for c in checks if c.problem]
     if bad:
+        resume = shell_line(["iblf", "sweep", store.config_path, "--resume", "--out", store.out])
         named = "; ".join(f"{c.path.name}: {c.problem}" for c in bad[:4])
         raise IblfError(
             f"{store.out}: {len(bad)} part(s) do not hold what they claim ({named}"
-            f"{'; ...' if len(bad) > 4 else ''}); `iblf sweep {store.config_path} --resume "
-            f"--out {store.out}` runs them again"
+            f"{'; ...' if len(bad) > 4 else ''}); `{resume}` runs them again"
         )
     return sum(c.proof.rows for c in checks)
 
@@ -338,7 +337,24 @@ def summarize(out: str | Path, figures: bool = True, store: Store | None = None)
         raise IblfError(f"{store.config_path}: no [sweep] table: not a sweep folder")
     plan = SweepPlan.of(cfg, text)  # the parts carry the fingerprint of the text on disk
     with store.lock("write its summary"):
-        return write_summary(store, plan, _verified(store, plan), figures)
+        edit = store.config_edit(plan.fingerprint)
+        if edit is not None:  # not "every part written by a different config"
+            raise IblfError(edit.describe())
+        n_rows = _verified(store, plan)
+        _warn_meta(store)
+        return write_summary(store, plan, n_rows, figures)
+
+
+def _warn_meta(store: Store) -> None:
+    """One line on stderr when `meta.json` is damaged or missing (it is left as it is)."""
+    problem = store.meta_problem()
+    if problem is None and store.meta_path.is_file():
+        return
+    what = f"is damaged ({problem})" if problem else "is missing"
+    resume = shell_line(["iblf", "sweep", store.config_path, "--resume", "--out", store.out])
+    print(f"iblf summarize: warning: {store.meta_path} {what}: the record of invocations "
+          f"and the step-size audit are not shown; `{resume}` keeps it aside and rebuilds "
+          "the record from the parts' proofs", file=sys.stderr)  # fmt: skip
 
 
 def write_summary(store: Store, plan: SweepPlan, n_rows: int, figures: bool = True) -> Summary:
