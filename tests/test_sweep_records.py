@@ -158,7 +158,7 @@ def test_a_parameter_of_another_controller_names_its_owner():
             parse_config(raw)
 
 
-@pytest.mark.parametrize("damage", ["truncated", "a list", "no ids", "deleted"])
+@pytest.mark.parametrize("damage", ["truncated", "a list", "no ids", "deleted", "emptied"])
 def test_a_damaged_meta_json_is_kept_aside_and_its_record_rebuilt_from_the_proofs(
     tmp_path, capsys, damage
 ):
@@ -170,7 +170,7 @@ def test_a_damaged_meta_json_is_kept_aside_and_its_record_rebuilt_from_the_proof
     run_sweep(config(), out, quiet=True, report=False, resume=True, max_parts=2)
     raw = (out / "meta.json").read_text()
     before = json.loads(raw)["invocations"]  # as the two runs recorded themselves
-    text = {"truncated": raw[: len(raw) // 2], "a list": "[]", "deleted": None,
+    text = {"truncated": raw[: len(raw) // 2], "a list": "[]", "deleted": None, "emptied": "{}",
             "no ids": json.dumps({"invocations": [{"pid": 1}]})}[damage]  # fmt: skip
     if text is None:
         (out / "meta.json").unlink()
@@ -180,11 +180,12 @@ def test_a_damaged_meta_json_is_kept_aside_and_its_record_rebuilt_from_the_proof
     summarize(out, figures=False)  # a partial sweep: 12 of 16 samples
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert str(out / "meta.json") in line and "--resume" in line
-    assert ("is missing" if text is None else "is damaged") in line
+    said = {None: "is missing", "{}": "does not list 2 invocation(s)"}.get(text, "is damaged")
+    assert said in line
     assert (out / "meta.json").exists() is (text is not None)
     run_sweep(config(), out, quiet=True, report=False, resume=True)
     (line,) = capsys.readouterr().err.strip().splitlines()
-    assert "record of 2 earlier invocation(s) is rebuilt from the proofs of the 3 part(s)" in line
+    assert "record of 2 earlier invocation(s) is rebuilt from the proofs of their 3 part(s)" in line
     meta = json.loads((out / "meta.json").read_text())
     invs = meta["invocations"]
     assert [i["id"] for i in invs[:2]] == [i["id"] for i in before]
@@ -196,7 +197,7 @@ def test_a_damaged_meta_json_is_kept_aside_and_its_record_rebuilt_from_the_proof
         assert abs((start - t0).total_seconds()) < 5
     assert meta["samples_run"] == 16 and meta["complete"] is True
     kept = sorted(out.glob("meta.json.damaged-*"))
-    assert [p.read_text() for p in kept] == ([] if text is None else [text])
+    assert [p.read_text() for p in kept] == ([] if text in (None, "{}") else [text])
     run_sweep(config(), out, quiet=True, report=False, overwrite=True)
     assert not list(out.glob("meta.json.damaged-*"))
 

@@ -419,11 +419,8 @@ class Store:
         if not isinstance(meta, dict):
             return "not a JSON object"
         invs = meta.get("invocations", [])
-        if not (
-            isinstance(invs, list)
-            and all(isinstance(i, dict) and isinstance(i.get("id"), str) for i in invs)
-        ):
-            return "its record of invocations is not a list of records with ids"  # fmt: skip
+        if not isinstance(invs, list) or not all(map(_is_record, invs)):
+            return "its record of invocations is not a list of records with ids"
         return None
 
     def set_aside_meta(self) -> Path:
@@ -494,14 +491,13 @@ class Store:
     def start_invocation(self, inv: str, executor: str) -> tuple[dict, dict]:
         """`meta.json` read back with a new invocation `inv` appended as running, after
         settling the ones whose process is gone (`settle_killed`); `(meta, its record)`.
-        Called under the lock; the caller writes the meta. A damaged `meta.json` (or a
-        missing one beside parts) is kept aside and named in a one-line warning, and the
-        record of invocations is rebuilt from the part proofs (`rebuilt_meta`)."""
+        Called under the lock; the caller writes the meta. A damaged `meta.json` is kept
+        aside; an invocation whose parts are on disk but which the record does not list
+        (a damaged, missing or truncated record) is listed again from its part proofs
+        (`recover_invocations`), with a one-line warning."""
         problem = self.meta_problem()
-        if problem is None and (self.meta_path.is_file() or not self.part_files()):
-            meta = self.read_meta()
-        else:
-            meta = self.rebuilt_meta(problem)
+        meta = self.read_meta() if problem is None else {}
+        self.recover_invocations(meta, problem)
         self.settle_killed(meta)
         record = {"id": inv, "pid": os.getpid(), "host": socket.gethostname(),
                   "executor": executor, "start_time": now_iso(), "state": "running",
@@ -509,18 +505,24 @@ class Store:
         meta.setdefault("invocations", []).append(record)
         return meta, record
 
-    def rebuilt_meta(self, problem: str | None) -> dict:
-        """A record of invocations rebuilt from the part proofs, when `meta.json` is
-        damaged (`problem`: it is kept aside) or missing beside parts; warns in one line.
+    def recover_invocations(self, meta: dict, problem: str | None) -> None:
+        """List again, in `meta`, every invocation that wrote a part on disk and that its
+        record of invocations lacks; `problem`: why `meta.json` was unreadable (it is then
+        kept aside as `meta.json.damaged-TIME`). Warns in one line when it does anything.
 
-        Each invocation that wrote a part on disk is listed with state `recovered`: its
-        id, its pid and start time (the id is `PID-NANOSECONDS` at its start), its last
-        part's write time, its samples and compute seconds. How it ended, its host and
-        executor, and any invocation whose parts were all replaced since, are not known.
+        A recovered invocation has state `recovered`: its id, its pid and start time (the
+        id is `PID-NANOSECONDS` at its start), its last part's write time, its samples and
+        compute seconds. How it ended, its host and executor, and any invocation whose
+        parts were all replaced since, are not known.
         """
         records = self.invocation_records()
-        invs = []
-        for inv, rec in records.items():
+        invs = meta.setdefault("invocations", [])
+        known = {i["id"] for i in invs}
+        lost = {k: v for k, v in records.items() if k not in known}
+        aside = self.set_aside_meta() if problem is not None else None
+        if not lost and aside is None:
+            return
+        for inv, rec in lost.items():
             pid, _, ns = inv.partition("-")
             start = (datetime.fromtimestamp(int(ns) / 1e9, UTC).isoformat()
                      if ns.isdigit() else rec["last"])  # fmt: skip
@@ -530,20 +532,22 @@ class Store:
                          "executor": None, "start_time": start, "end_time": rec["last"],
                          "state": "recovered", "samples_run": rec["samples"],
                          "compute_s": rec["compute_s"], "wall_time_s": max(wall, 0.0)})  # fmt: skip
-        invs.sort(key=lambda i: i["start_time"])
-        if problem is not None:
-            aside = self.set_aside_meta()
+        invs.sort(key=lambda i: _when(i.get("start_time")))
+        if aside is not None:
             what = f"{self.meta_path} is damaged ({problem}); it is kept as {aside.name}, and"
+        elif not self.meta_path.is_file():
+            what = f"{self.meta_path} is missing;"
         else:
-            aside, what = None, f"{self.meta_path} is missing;"
-        parts = sum(r["parts"] for r in records.values())
+            what = f"{self.meta_path} does not list every invocation that wrote a part;"
+        parts = sum(r["parts"] for r in lost.values())
         print(
-            f"iblf: warning: {what} its record of {len(invs)} earlier invocation(s) is "
-            f"rebuilt from the proofs of the {parts} part(s) on disk",
+            f"iblf: warning: {what} the record of {len(lost)} earlier invocation(s) is "
+            f"rebuilt from the proofs of their {parts} part(s) on disk",
             file=sys.stderr,
         )
-        return {"invocations": invs, "rebuilt": {"time": now_iso(), "problem": problem or
-                "missing", "kept_as": aside.name if aside else None}}  # fmt: skip
+        meta["rebuilt"] = {"time": now_iso(), "problem": problem or "missing invocations",
+                           "kept_as": aside.name if aside else None,
+                           "recovered": sorted(lost)}  # fmt: skip
 
     def settle_killed(self, meta: dict) -> None:
         """Invocations recorded as running whose process is gone (we hold the lock now):
@@ -623,6 +627,19 @@ def config_diff(old: str, new: str, names: tuple[str, str] = ("on disk", "vs now
     gone = [line for line in a if line not in b]
     added = [line for line in b if line not in a]
     return f"{names[0]} {gone[:4]} {names[1]} {added[:4]}"
+
+
+def _when(iso) -> datetime:
+    """An ISO time as a datetime for sorting (the earliest possible when not known)."""
+    try:
+        return datetime.fromisoformat(iso)
+    except (TypeError, ValueError):
+        return datetime.min.replace(tzinfo=UTC)
+
+
+def _is_record(inv) -> bool:
+    """An invocation's record: a JSON object with an `id` (a string, or null: not known)."""
+    return isinstance(inv, dict) and "id" in inv and isinstance(inv["id"], str | None)
 
 
 def data_checksum(table) -> str:

@@ -346,15 +346,23 @@ def summarize(out: str | Path, figures: bool = True, store: Store | None = None)
 
 
 def _warn_meta(store: Store) -> None:
-    """One line on stderr when `meta.json` is damaged or missing (it is left as it is)."""
+    """One line on stderr when `meta.json` is damaged, missing, or does not list an
+    invocation that wrote a part on disk (it is left as it is)."""
     problem = store.meta_problem()
-    if problem is None and store.meta_path.is_file():
-        return
-    what = f"is damaged ({problem})" if problem else "is missing"
+    if problem is not None:
+        what = f"is damaged ({problem})"
+    elif not store.meta_path.is_file():
+        what = "is missing"
+    else:
+        listed = {i["id"] for i in store.read_meta().get("invocations", [])}
+        lost = set(store.invocation_records()) - listed
+        if not lost:
+            return
+        what = f"does not list {len(lost)} invocation(s) that wrote parts on disk"
     resume = shell_line(["iblf", "sweep", store.config_path, "--resume", "--out", store.out])
-    print(f"iblf summarize: warning: {store.meta_path} {what}: the record of invocations "
-          f"and the step-size audit are not shown; `{resume}` keeps it aside and rebuilds "
-          "the record from the parts' proofs", file=sys.stderr)  # fmt: skip
+    print(f"iblf summarize: warning: {store.meta_path} {what}; `{resume}` rebuilds its "
+          "record of invocations from the parts' proofs (keeping a damaged file aside)",
+          file=sys.stderr)  # fmt: skip
 
 
 def write_summary(store: Store, plan: SweepPlan, n_rows: int, figures: bool = True) -> Summary:
