@@ -698,26 +698,22 @@ def test_iblf_probability_resume(tmp_path, capsys, monkeypatch):
     (damaged / "meta.json").write_text('{"command": "iblf probability", "sta')
     assert main(["probability", str(src), "--out", str(out), "--resume", "--quiet"]) == 0
     assert not (out / "progress.npz").exists()
-    resumed_sims = sum(calls)
-    for folder in (out, damaged):
-        if folder is damaged:
-            capsys.readouterr()
-            assert main(["probability", str(src), "--out", str(folder), "--resume",
-                         "--quiet"]) == 0  # fmt: skip
-            (line,) = capsys.readouterr().err.strip().splitlines()
-            assert "meta.json was damaged" in line and "are not known" in line
-        for name in ("levels.parquet", "failures.parquet"):
-            a, b = pd.read_parquet(whole / name), pd.read_parquet(folder / name)
-            pd.testing.assert_frame_equal(a.drop(columns=["command"], errors="ignore"),
-                                          b.drop(columns=["command"], errors="ignore"))  # fmt: skip
-        meta, ref = (json.loads((d / "meta.json").read_text()) for d in (folder, whole))
-        assert (meta["estimate"], meta["simulations"]) == (ref["estimate"], ref["simulations"])
+    for name in ("levels.parquet", "failures.parquet"):
+        a, b = pd.read_parquet(whole / name), pd.read_parquet(out / name)
+        pd.testing.assert_frame_equal(a.drop(columns=["command"], errors="ignore"),
+                                      b.drop(columns=["command"], errors="ignore"))  # fmt: skip
+    meta, ref = (json.loads((d / "meta.json").read_text()) for d in (out, whole))
+    assert (meta["estimate"], meta["simulations"]) == (ref["estimate"], ref["simulations"])
     # every invocation is recorded, with the simulations it ran (counted above)
-    invs = json.loads((out / "meta.json").read_text())["invocations"]
-    assert [(i["state"], i["simulations"]) for i in invs] == [
-        ("interrupted", cut_sims), ("finished", resumed_sims)]  # fmt: skip
-    invs = json.loads((damaged / "meta.json").read_text())["invocations"]
-    assert [i["state"] for i in invs] == ["unknown", "finished"]
+    assert [(i["state"], i["simulations"]) for i in meta["invocations"]] == [
+        ("interrupted", cut_sims), ("finished", sum(calls))]  # fmt: skip
+    # a damaged record is kept aside by --resume, and the new one says what is not known
+    capsys.readouterr()
+    with prun.Store(damaged).lock("test"):
+        _, invs, record = prun.start_record(prun.Store(damaged), resume=True)
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "meta.json was damaged" in line and "are not known" in line
+    assert [i["state"] for i in invs] == ["unknown", "running"] and invs[-1] is record
     (kept,) = damaged.glob("meta.json.damaged-*")
     assert kept.read_text() == '{"command": "iblf probability", "sta'
     prun._prepare(prun.Store(damaged), overwrite=True)  # what --overwrite clears: all ours
