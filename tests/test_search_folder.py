@@ -253,6 +253,31 @@ def test_resume_with_another_config_is_refused_in_one_line(tmp_path, reference, 
     assert not (tmp_path / "empty").exists() and files() == before
 
 
+def test_a_hand_edited_config_toml_is_named_and_resume_puts_it_back(
+    tmp_path, reference, capsys, counted
+):
+    """Every trial proves the config that wrote it; a `config.toml` edited since is not
+    a reason to run every trial again: `--resume` with it is refused in one line saying
+    so, and `--resume` with the config the search was run with puts it back and keeps
+    every trial (none is run)."""
+    out = tmp_path / "D"
+    shutil.copytree(reference, out)
+    original = (out / "config.toml").read_text()
+    edited = original.replace("k1 = 0.5\n", "k1 = 0.6\n")
+    assert edited != original
+    (out / "config.toml").write_text(edited)
+    code, _, err = run_cli(["search", out / "config.toml", "--out", out, "--resume",
+                            "--quiet"], capsys)  # fmt: skip
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "config.toml was changed after its trials were written" in err
+    assert (out / "config.toml").read_text() == edited and counted == []
+    cfg_path = write(tmp_path / "c.toml", parse_config(raw()))
+    code, _, err = run_cli(["search", cfg_path, "--out", out, "--resume", "--quiet"], capsys)
+    assert code == 0 and "is put back" in err, err
+    assert (out / "config.toml").read_text() == original and counted == []
+    assert_same_search(out, reference)
+
+
 def test_resume_reruns_an_edited_trial(tmp_path, reference, capsys, counted):
     import pyarrow as pa
     import pyarrow.parquet as pq

@@ -370,11 +370,27 @@ def _owned(out: Path, text: str, overwrite: bool, resume: bool) -> Iterator[Path
         if not store.exists():
             raise IblfError(f"--resume: {out} holds no search (no config.toml); run without it")
         old = store.read_config_text()
-        if old != text:
+        written = tf.fingerprints(out)
+        edited = len(set(written)) == 1 and written[0] != fingerprint(old)  # by hand
+        if old != text and edited and written[0] == fingerprint(text):
+            print(f"iblf search: {store.config_path} was changed after its trials were written "
+                  f"({_first_difference(text, old)}); the given config, which wrote them, is "
+                  "put back", file=sys.stderr)  # fmt: skip
+            store.write_config(text)
+        elif old != text:
             raise IblfError(
                 f"--resume: the config differs from the one in {store.config_path}: "
                 f"{_first_difference(old, text)}; resume with the same config, or use "
                 "--overwrite to start again"
+            )
+        elif edited:  # resuming would run every trial again under the edited config
+            line = shell_line(["iblf", "search", "CONFIG", "--out", out, "--resume"])
+            raise IblfError(
+                f"--resume: {store.config_path} was changed after its trials were written: "
+                f"the {len(written)} trial(s) all prove the config with SHA-256 "
+                f"{written[0][:12]}, config.toml's is {fingerprint(old)[:12]}; `{line}` with "
+                "the config the search was run with puts it back; --overwrite starts the "
+                "search again under the edited config"
             )
         yield out
 

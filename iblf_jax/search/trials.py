@@ -129,3 +129,17 @@ def remove_temporaries(out: Path) -> None:
     if folder.is_dir():
         for p in folder.glob(".*.tmp"):
             p.unlink(missing_ok=True)
+
+
+def fingerprints(out: Path) -> list[str]:
+    """The config fingerprint of every trial file under `out` whose proof reads."""
+    import pyarrow.parquet as pq
+
+    found = []
+    for path in sorted((Path(out) / DIR).glob("*-*.parquet")):
+        try:
+            proof = json.loads((pq.read_schema(path).metadata or {})[META_KEY])
+            found.append(str(proof["fingerprint"]))
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    return found
