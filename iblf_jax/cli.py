@@ -49,6 +49,10 @@ def _parser() -> argparse.ArgumentParser:
                     help="run the chunks on Dask: local:N (N worker processes) or a "
                     "scheduler address such as tcp://HOST:8786")  # fmt: skip
     sw.add_argument("--yes", action="store_true", help=YES_HELP)
+    sw.add_argument("--check", action="store_true",
+                    help="judge the finished sweep by the config's [expect] rules (exit 1 "
+                    "when one fails)")  # fmt: skip
+    sw.add_argument("--junit", metavar="FILE", help="with --check: a JUnit XML report")
     sw.add_argument(
         "--quiet",
         action="store_true",
@@ -91,6 +95,26 @@ def _parser() -> argparse.ArgumentParser:
     sm = sub.add_parser("summarize", help="worst-case tables of a (partial) sweep folder")
     sm.add_argument("dir")
 
+    ck = sub.add_parser("check", help="judge a finished result folder by [expect] rules")
+    ck.add_argument("dir")
+    ck.add_argument(
+        "--expect",
+        metavar="FILE",
+        help="the [expect] table of this TOML file (default: DIR/expect.toml)",
+    )
+    ck.add_argument("--junit", metavar="FILE", help="also write a JUnit XML report")
+
+    cp = sub.add_parser("compare", help="two sweep folders of the same design, sample by sample")
+    cp.add_argument("a", metavar="A")
+    cp.add_argument("b", metavar="B")
+    cp.add_argument("--out", help="output folder (default B-vs-NAME, beside B)")
+    cp.add_argument(
+        "--expect",
+        metavar="FILE",
+        help="judge B by the [expect] table of this TOML file (rules may name A)",
+    )
+    cp.add_argument("--junit", metavar="FILE", help="with --expect: a JUnit XML report")
+
     rp = sub.add_parser("reproduce", help="the paper's four runs, Figs. 1-13, claims.md")
     rp.add_argument("--out", default="results/reproduce")
     rp.add_argument("--overwrite", action="store_true", help="replace a previous reproduce in DIR")
@@ -120,12 +144,45 @@ def _sweep(args) -> None:
     cfg = load_config(args.config, args.overrides)
     if args.samples is not None:
         cfg = with_samples(cfg, args.samples)
+    if args.check or args.junit:  # refused before anything runs
+        from iblf_jax.gate.check import sweep_rules
+
+        rules = sweep_rules(cfg, args.check, args.junit)
     if not getattr(args, "resume", False):
         _confirm(args, cfg, "sweep")
     out = run_sweep(cfg, args.out, resume=args.resume, overwrite=args.overwrite,
                     quiet=args.quiet, scheduler=args.scheduler)  # fmt: skip
     print(written_headline(out))
     _audit_warning(out)
+    if args.check:
+        from iblf_jax.gate import check
+
+        result = check(out, rules, junit=args.junit)
+        print(result.text())
+        return 0 if result.passed else 1
+    return 0
+
+
+def _check(args) -> int:
+    from iblf_jax.gate import check
+
+    result = check(args.dir, args.expect, junit=args.junit)
+    print(result.text())
+    return 0 if result.passed else 1
+
+
+def _compare(args) -> int:
+    from iblf_jax.gate import compare
+
+    if args.junit and not args.expect:
+        from iblf_jax.errors import IblfError
+
+        raise IblfError("--junit reports the verdicts of --expect FILE: give both")
+    cmp = compare(args.a, args.b, args.out, expect=args.expect, junit=args.junit)
+    if cmp.check is not None:
+        print(cmp.check.text())
+    print(cmp.headline())
+    return 0 if cmp.check is None or cmp.check.passed else 1
 
 
 def _confirm(args, cfg, command: str) -> None:
@@ -211,7 +268,7 @@ def _reproduce(args) -> None:
 
 COMMANDS = {"simulate": _simulate, "sweep": _sweep, "summarize": _summarize,
             "reproduce": _reproduce, "sensitivity": _sensitivity, "search": _search,
-            "probability": _probability}  # fmt: skip
+            "probability": _probability, "check": _check, "compare": _compare}  # fmt: skip
 
 
 _INTERRUPTED = []  # set by `_interrupt`: a KeyboardInterrupt that some library swallowed
@@ -294,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
         try:
-            COMMANDS[args.command](args)
+            code = COMMANDS[args.command](args) or 0  # 1: an expectation failed (check)
             if _INTERRUPTED:  # the interrupt was swallowed on its way up: still an interrupt
                 raise KeyboardInterrupt
         except IblfError as err:
@@ -311,7 +368,7 @@ def main(argv: list[str] | None = None) -> int:
             sys.stderr.flush()
             os._exit(130)
         return 130
-    return 0
+    return code
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ from iblf_jax.errors import IblfError
 from iblf_jax.params import CONTROLLERS, Spec, default_params, param_names
 from iblf_jax.plants import Plant, get_plant
 from iblf_jax.schema.execution import Execution, parse_execution
+from iblf_jax.schema.expect import Expect, parse_expect
 from iblf_jax.schema.probability import (
     Probability,
     normal_items,
@@ -40,7 +41,7 @@ __all__ = [
 
 _NAME = re.compile(r"[A-Za-z0-9_\-][A-Za-z0-9_.\-]*")
 TOP_KEYS = ("name", "plant", "params", "simulation", "sweep", "sensitivity", "execution", "search",
-            "probability")  # fmt: skip
+            "probability", "expect")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,9 @@ class Config:
     execution: Execution = Execution()  # noqa: RUF009 (frozen, likewise)
     search: Search | None = None  # `iblf search` (iblf_jax/schema/search.py)
     probability: Probability | None = None  # `iblf probability` (iblf_jax/probability/)
+    # `iblf check` (iblf_jax/schema/expect.py): a judgement of the results, never written
+    # into config.toml (adding a rule changes no fingerprint)
+    expect: Expect | None = None
 
     @property
     def plant_model(self) -> Plant:
@@ -186,7 +190,7 @@ def apply_overrides(raw: Mapping, overrides: Sequence[str]) -> dict:
         elif "." in name:
             table, key = name.split(".", 1)
             tables = ("simulation", "sweep", "params", "sensitivity", "execution", "search",
-                      "probability")  # fmt: skip
+                      "probability", "expect")  # fmt: skip
             if table not in tables:
                 raise IblfError(f"--set {name}: tables are {', '.join(tables)}")
             out.setdefault(table, {})[key] = value
@@ -275,9 +279,14 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
         probability = parse_probability(raw["probability"], sweep.vary)
     if sweep is not None and (search or probability):  # their box: refused now, not at use
         check_box(sweep.vary)
+    expect = None
+    if "expect" in raw:
+        from iblf_jax.metrics import metric_names
+
+        expect = parse_expect(raw["expect"], metric_names(plant, controller))
     return Config(name=name, plant=raw["plant"], params=params, simulation=simulation, sweep=sweep,
                   sensitivity=sens, execution=execution, search=search,
-                  probability=probability)  # fmt: skip
+                  probability=probability, expect=expect)  # fmt: skip
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:

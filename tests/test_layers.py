@@ -25,7 +25,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("config", ("config",)),
     ("figures of a run", ("report",)),
     ("sweep", ("sweep", "estimate")),
-    ("studies", ("search", "sensitivity", "probability")),
+    ("studies", ("search", "sensitivity", "probability", "gate")),
     ("commands", ("run", "reproduce")),
     ("cli", ("cli",)),
 )  # fmt: skip

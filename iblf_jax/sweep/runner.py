@@ -128,6 +128,18 @@ def _prepare(store: Store, text: str, resume: bool, overwrite: bool, also=()) ->
     store.write_config(text)
 
 
+def _write_expect(store: Store, cfg: Config) -> None:
+    """The config's `[expect]` rules beside its `config.toml` (outside the fingerprint:
+    a rule judges the results, so adding one re-runs nothing), or none."""
+    if cfg.expect is None:
+        store.expect_path.unlink(missing_ok=True)
+        return
+    from iblf_jax.files import write_text_atomic
+    from iblf_jax.schema.expect import expect_toml
+
+    write_text_atomic(store.expect_path, expect_toml(cfg.expect))
+
+
 def _config_diff(old: str, new: str) -> str:
     a = [line for line in old.splitlines() if line.strip()]
     b = [line for line in new.splitlines() if line.strip()]
@@ -301,6 +313,7 @@ def run_sweep(
             outer.callback(executor.close)
         outer.enter_context(store.lock("run a sweep"))
         _prepare(store, plan.text, resume, overwrite, also_owned)
+        _write_expect(store, cfg)
         done = _valid_parts(store, plan, quiet)  # a part on disk is trusted once verified
         inv = new_invocation_id()
         tasks = _tasks(plan, out, inv, done, max_parts)

@@ -3,6 +3,7 @@
 A result folder `DIR` holds
 
     DIR/config.toml                 the resolved config (its SHA-256 is the fingerprint)
+    DIR/expect.toml                 the config's [expect] rules (not in the fingerprint)
     DIR/meta.json                   versions, devices, timing, invocations, status counts
     DIR/.lock                       the owner lock (see `Store.lock`)
     DIR/samples/part-NNNNN.parquet  one part per chunk
@@ -64,7 +65,14 @@ PART_RE = re.compile(r"part-(\d{5,})\.parquet")
 LOCK = ".lock"
 META_KEY = b"iblf"  # parquet schema metadata key of a part's proof
 FORMAT = 2  # 2: the proof holds the data checksum (format-1 parts are re-run)
-TOP_FILES = ("config.toml", "meta.json", "summary.md", "summary.parquet", "summary_bins.parquet")
+TOP_FILES = (
+    "config.toml",
+    "meta.json",
+    "summary.md",
+    "summary.parquet",
+    "summary_bins.parquet",
+    "expect.toml",
+)
 TMP_RE = re.compile(r"\..+\.[A-Za-z0-9_]+\.tmp")  # `write_atomic`'s temporary names
 
 
@@ -135,6 +143,11 @@ class Store:
     @property
     def config_path(self) -> Path:
         return self.out / "config.toml"
+
+    @property
+    def expect_path(self) -> Path:
+        """The `[expect]` rules of the last run (`iblf check`), beside `config.toml`."""
+        return self.out / "expect.toml"
 
     @property
     def meta_path(self) -> Path:

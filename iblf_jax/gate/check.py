@@ -1,0 +1,237 @@
+"""`iblf check DIR`: judge a finished result folder by its `[expect]` rules.
+
+One verdict per rule: the rule, the measured value with its interval, PASS or FAIL and,
+for a failing rule, the sample that decides it with the `iblf simulate` line that re-runs
+it alone. A sweep folder judges the metric, fraction and count rules
+(`iblf_jax.gate.measure`), an `iblf probability` folder `failure_probability`, an
+`iblf search` folder `falsified`. A rule the folder cannot judge, a partial or damaged
+folder, a bad rule: an `IblfError` (exit 2) before anything is judged.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+
+from iblf_jax.errors import IblfError
+from iblf_jax.gate.folders import Folder, folder_expect, open_folder, rerun_line, sweep_rows
+from iblf_jax.gate.measure import Measure, failed_mask, measure
+from iblf_jax.schema.expect import LEVEL, Expect, Rule, check_judgeable
+from iblf_jax.status import OK_LABEL
+
+MAX_LISTED = 10  # failing samples listed in a JUnit failure text
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """One rule judged: `passed`, what was measured, the deciding sample and its re-run."""
+
+    rule: Rule
+    passed: bool
+    measured: str  # the value with its interval, in words
+    sample: int | None = None  # the sample_id that decides it
+    rerun: str = ""  # the `iblf simulate` line of that sample (or the search's worst case)
+    failing: tuple[tuple[int, str], ...] = ()  # (sample_id, re-run) of failing samples
+
+    def line(self) -> str:
+        """`PASS margin: margin_rel_min >= 0.02: measured ...`, and for a failing rule a
+        second line with the deciding sample's re-run command."""
+        verdict = "PASS" if self.passed else "FAIL"
+        head = f"{verdict} {self.rule.name}: {self.rule.text}: {self.measured}"
+        if self.passed or not self.rerun:
+            return head
+        who = f"sample {self.sample}" if self.sample is not None else "the worst case"
+        return f"{head}\n  re-run {who}: {self.rerun}"
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    """The verdicts on a folder, in the order of the rules."""
+
+    out: Path
+    verdicts: tuple[Verdict, ...] = field(default_factory=tuple)
+
+    @property
+    def passed(self) -> bool:
+        return all(v.passed for v in self.verdicts)
+
+    @property
+    def failed(self) -> int:
+        return sum(not v.passed for v in self.verdicts)
+
+    def text(self) -> str:
+        lines = [v.line() for v in self.verdicts]
+        n = len(self.verdicts)
+        lines.append(f"{self.out}: {n - self.failed} of {n} expectations pass"
+                     + ("" if self.passed else f", {self.failed} fail"))  # fmt: skip
+        return "\n".join(lines)
+
+
+def _fmt(v: float) -> str:
+    if isinstance(v, float) and math.isinf(v):
+        return "-inf" if v < 0 else "inf"
+    return f"{v:.4g}"
+
+
+def describe(rule: Rule, m: Measure, reference: float | None = None) -> str:
+    """The measured value in words: `0.771 (95 % interval 0.62 .. 0.88; 37 of 48, judged
+    on the lower end)`, `0.0341 (worst over all samples, sample 12)`."""
+    if math.isnan(m.value):
+        return f"not measured ({m.note})"
+    what = f"{int(m.value)}" if rule.kind == "count" else _fmt(m.value)
+    bits = []
+    if m.has_interval:
+        bits.append(f"{100 * LEVEL:g} % interval {_fmt(m.low)} .. {_fmt(m.high)}")
+    bits.append(m.note)
+    if m.sample is not None:
+        bits.append(f"sample {m.sample}")
+    if reference is not None:
+        bits.append(f"A: {_fmt(reference)}, so the bound is {_fmt(reference + rule.value)}")
+    return f"{what} ({'; '.join(b for b in bits if b)})"
+
+
+def _failing_samples(rule: Rule, rows: pd.DataFrame, m: Measure, folder: Folder,
+                     bound: float) -> list[tuple[int, str]]:  # fmt: skip
+    """The samples on the wrong side of a failing rule (for the JUnit text), worst first."""
+    if rule.kind in ("feasible", "failed"):
+        bad = rows[rows["status"] != OK_LABEL]
+    elif rule.kind == "count":
+        bad = rows[failed_mask(rows, rule.status)] if rule.status != OK_LABEL else rows.iloc[:0]
+    else:
+        from iblf_jax.gate.measure import pool
+
+        sel = pool(rows, rule)
+        v = sel[rule.metric]
+        wrong = v < bound if rule.op in (">=", ">") else v > bound
+        if rule.op in (">", "<"):
+            wrong = wrong | (v == bound)
+        bad = sel[wrong.fillna(False)]
+        bad = bad.sort_values(rule.metric, ascending=rule.op in (">=", ">"), kind="stable")
+    return [
+        (int(r["sample_id"]), rerun_line(folder, r)) for _, r in bad.head(MAX_LISTED).iterrows()
+    ]
+
+
+def judge_rows(rule: Rule, rows: pd.DataFrame, folder: Folder,
+               reference: Measure | None = None) -> Verdict:  # fmt: skip
+    """One sweep rule on `rows` (of `folder`); `reference`: folder A's measure of a
+    relative rule (judged on point values: A and B hold the same samples)."""
+    m = measure(rule, rows)
+    if rule.relative:
+        if reference is None:
+            raise IblfError(f"expect.{rule.name} = {rule.text!r}: a rule against A needs "
+                            "`iblf compare A B`")  # fmt: skip
+        judged, ref = m.value, reference.value
+        passed = rule.passes(judged, ref)
+        bound = ref + rule.value
+    else:
+        passed, ref, bound = rule.passes(m.judged), None, rule.value
+    text = describe(rule, m, ref)
+    if passed:
+        return Verdict(rule, True, text, m.sample)
+    failing = tuple(_failing_samples(rule, rows, m, folder, bound))
+    sample = m.sample if m.sample is not None else (failing[0][0] if failing else None)
+    if sample is None:
+        return Verdict(rule, False, text, None, "", failing)
+    row = rows.loc[rows["sample_id"] == sample].iloc[0]
+    return Verdict(rule, False, text, sample, rerun_line(folder, row), failing)
+
+
+# ---------------------------------------------------------------- probability and search
+
+
+def _probability(rule: Rule, folder: Folder) -> Verdict:
+    """`failure_probability <= x` on the folder's upper 95 % bound: the exact interval of
+    plain Monte Carlo, else `P (1 + 1.96 c.o.v.)` (the normal approximation the c.o.v.
+    gives; a subset or importance-sampling estimate has no exact interval)."""
+    try:
+        meta = json.loads((folder.out / "meta.json").read_text())
+        estimate = float(meta["estimate"])
+    except (OSError, ValueError, KeyError, TypeError):
+        raise IblfError(f"{folder.out}/meta.json: unreadable or without the estimate: "
+                        "not a finished `iblf probability` folder") from None  # fmt: skip
+    if "interval" in meta:
+        upper, how = float(meta["interval"][1]), "exact (Clopper-Pearson) upper 95 % bound"
+    else:
+        cov = float(meta.get("cov", math.nan))
+        upper, how = (
+            estimate * (1 + 1.96 * cov),
+            f"upper bound P (1 + 1.96 c.o.v.), c.o.v. {cov:.3g}",
+        )
+    passed = rule.passes(upper)
+    text = f"{_fmt(upper)} ({how}; estimate {_fmt(estimate)})"
+    return Verdict(rule, passed, text, rerun="" if passed else _first_failure(folder))
+
+
+def _first_failure(folder: Folder) -> str:
+    path = folder.out / "failures.parquet"
+    try:
+        fails = pd.read_parquet(path)
+    except (OSError, ValueError):
+        return ""
+    return str(fails["command"].iloc[0]) if "command" in fails and len(fails) else ""
+
+
+def _search(rule: Rule, folder: Folder) -> Verdict:
+    """`falsified == false`: did any trial of any method reach the search's threshold?"""
+    try:
+        table = pd.read_parquet(folder.out / "table.parquet")
+        worst = json.loads((folder.out / "worst.json").read_text())
+    except (OSError, ValueError):
+        raise IblfError(f"{folder.out}: table.parquet or worst.json unreadable: not a finished "
+                        "`iblf search` folder") from None  # fmt: skip
+    reached = {str(r["method"]): float(r["reached"]) for _, r in table.iterrows()}
+    falsified = any(v > 0 for v in reached.values())
+    per = ", ".join(f"{k} {v:.0%} of trials" for k, v in reached.items())
+    text = (f"{'falsified' if falsified else 'not falsified'} (threshold reached by {per}; "
+            f"best value {_fmt(float(worst.get('value', math.nan)))})")  # fmt: skip
+    passed = rule.passes(falsified)
+    return Verdict(rule, passed, text, rerun="" if passed else str(worst.get("command", "")))
+
+
+# ---------------------------------------------------------------- the folder
+
+
+def judge(folder: Folder, expect: Expect) -> CheckResult:
+    """The verdicts of `expect` on an opened folder (the rules checked judgeable first)."""
+    check_judgeable(expect, folder.kind, "iblf check")
+    if folder.kind == "probability":
+        return CheckResult(folder.out, tuple(_probability(r, folder) for r in expect.rules))
+    if folder.kind == "search":
+        return CheckResult(folder.out, tuple(_search(r, folder) for r in expect.rules))
+    rows = sweep_rows(folder)
+    return CheckResult(folder.out, tuple(judge_rows(r, rows, folder) for r in expect.rules))
+
+
+def check(out: str | Path, expect: str | Path | Expect | None = None,
+          junit: str | Path | None = None) -> CheckResult:  # fmt: skip
+    """`iblf check DIR`: judge the finished folder `out` by `expect` (a TOML file with an
+    `[expect]` table, an `Expect`, or by default the folder's own `expect.toml`).
+
+    Returns the verdicts (`CheckResult.passed`: every rule passed); `junit` also writes
+    them as a JUnit XML report (`iblf_jax.gate.junit`). Raises `IblfError` for a bad
+    rule, a rule the folder cannot judge, or a partial, damaged or missing folder.
+    """
+    folder = open_folder(out)
+    result = judge(folder, folder_expect(folder, expect))
+    if junit is not None:
+        from iblf_jax.gate.junit import write_junit
+
+        write_junit(junit, f"iblf check {folder.out}", result.verdicts)
+    return result
+
+
+def sweep_rules(cfg, check: bool, junit) -> Expect:
+    """The rules `iblf sweep --check` judges at its end, refused before anything runs:
+    `--junit` without `--check`, a config without `[expect]`, a rule a sweep cannot judge."""
+    if junit and not check:
+        raise IblfError("--junit reports the verdicts of --check: give both")
+    if cfg.expect is None:
+        raise IblfError("--check: the config has no [expect] table (e.g. [expect] "
+                        'margin = "margin_rel_min >= 0.02")')  # fmt: skip
+    check_judgeable(cfg.expect, "sweep", "iblf sweep --check")
+    return cfg.expect
