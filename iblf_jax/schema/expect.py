@@ -47,7 +47,7 @@ FOLDERS = ("sweep", "probability", "search")  # what a rule can be judged on
 LEVEL = 0.95  # the level of every interval a rule is judged on
 _RULE = re.compile(r"\s*([A-Za-z_][A-Za-z0-9_.]*)\s*(>=|<=|==|>|<)\s*(.+?)\s*")
 _RELATIVE = re.compile(r"A(?:\s*([+-])\s*(.+))?")
-_QUANTILE = re.compile(r"q(\d{1,2}(?:\.\d+)?)")
+_QUANTILE = re.compile(r"q(\d+(?:\.\d+)?)")
 
 
 @dataclass(frozen=True)
@@ -163,7 +163,7 @@ def _metric_rule(name: str, text: str, parts: list[str], op: str,
         elif m := _QUANTILE.fullmatch(stat):
             q = float(m.group(1)) / 100
             if not 0 < q < 1:
-                raise _fail(name, text, f"quantile {stat!r}: must be between q0 and q100")
+                raise _fail(name, text, f"quantile {stat!r}: must be strictly between q0 and q100")
         elif stat != "worst":
             raise _fail(name, text, f"{'.'.join(parts)}: after the metric come a pool "
                         "(all, ok) and a statistic (worst, median, qNN such as q95)")  # fmt: skip
