@@ -65,6 +65,7 @@ nav:
       - Baseline controllers: guide/baselines.md
       - Your own plant and controller: guide/own-plant.md
       - Performance and benchmarks: guide/performance.md
+      - Robustness in CI: guide/ci.md
   - Studies:
       - studies/index.md
       - The main job: studies/main-job.md

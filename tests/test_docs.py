@@ -132,8 +132,17 @@ def test_every_study_page_names_the_command_that_reproduces_it():
     ids=lambda p: str(p.relative_to(ROOT)),
 )
 def test_study_and_example_configs_load(path, monkeypatch):
+    import tomllib
+
     from iblf_jax.config import load_config
 
+    if set(tomllib.loads(path.read_text())) == {"expect"}:  # rules only (examples/ci/)
+        from iblf_jax.gate.folders import read_expect
+        from iblf_jax.metrics import metric_names
+        from iblf_jax.plants import get_plant
+
+        read_expect(path, metric_names(get_plant("case1"), "iblf"))
+        return
     monkeypatch.syspath_prepend(str(ROOT))  # `examples.order3.plant:ORDER3`, as `iblf` finds it
     load_config(path).spec()
 

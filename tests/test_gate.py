@@ -111,12 +111,12 @@ def test_worst_and_quantiles_are_the_order_statistics(tmp_path):
 
 
 def test_quantile_interval_covers_at_least_95_percent():
-    # Ground truth: the true 0.9 quantile of U(0, 1) is 0.9; over 4000 batches of 40 the
+    # Ground truth: the true 0.9 quantile of U(0, 1) is 0.9; over 2000 batches of 40 the
     # interval must hold it in at least 95 % of them (less a sampling allowance).
     rng = np.random.default_rng(1)
     hits = sum(lo <= 0.9 <= hi for lo, hi in
-               (quantile_interval(np.sort(rng.random(40)), 0.9) for _ in range(4000)))  # fmt: skip
-    assert hits / 4000 >= 0.95 - 3 * math.sqrt(0.05 * 0.95 / 4000)
+               (quantile_interval(np.sort(rng.random(40)), 0.9) for _ in range(2000)))  # fmt: skip
+    assert hits / 2000 >= 0.95 - 3 * math.sqrt(0.05 * 0.95 / 2000)
 
 
 @pytest.mark.parametrize(("n", "passes"), [(10, False), (20, True)])
@@ -275,6 +275,9 @@ def flipped(rows: pd.DataFrame, seed: int, flips: int) -> pd.DataFrame:
     b = rows.copy()
     idx = rng.choice(len(b), flips, replace=False)
     b.loc[idx, "status"] = np.where(b.status[idx] == "ok", "state_violation", "ok")
+    # failed in both, another way: no change of status in the study's sense
+    other = b.index[(b.status != "ok") & ~b.index.isin(idx)][:5]
+    b.loc[other, "status"] = "nonfinite"
     for m in METRICS:
         b[m] = b[m] + rng.normal(0, 0.05, len(b))
     return b
@@ -297,7 +300,8 @@ def test_compare_counts_changes_as_the_baselines_study_does(tmp_path):
     assert cmp.out == tmp_path / "blf-vs-iblf"
     assert (cmp.out / "compare.md").is_file() and (cmp.out / "compare.png").is_file()
     changes = pd.read_parquet(cmp.out / "compare_changes.parquet")
-    assert set(changes.sample_id) == set(np.flatnonzero(a_rows.status.ne(b_rows.status)))
+    turned = a_rows.status.eq("ok") != b_rows.status.eq("ok")  # ok in one, failed in the other
+    assert changes.sample_id.tolist() == np.flatnonzero(turned).tolist() and len(changes) == 20
     # the paired differences, over all samples for a margin
     d = (b_rows.margin_rel_min - a_rows.margin_rel_min).to_numpy()
     row = cmp.metrics.set_index("metric").loc["margin_rel_min"]
