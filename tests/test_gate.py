@@ -361,3 +361,58 @@ def test_compare_refuses_other_samples_and_an_out_inside_a_folder(tmp_path, caps
     assert "sample 4: k1 = " in capsys.readouterr().err
     assert cli.main(["compare", str(a), str(a), "--out", str(a / "cmp")]) == 2
     assert "inside the sweep folder" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- probability and search
+
+
+def other_folder(out: Path, files: dict) -> Path:
+    """A finished `iblf probability` or `iblf search` folder: its config and `files`."""
+    out.mkdir()
+    cfg = load_config(ROOT / "configs" / "case1_falsify.toml")
+    (out / "config.toml").write_text(to_toml(cfg))
+    for name, content in files.items():
+        if isinstance(content, pd.DataFrame):
+            content.to_parquet(out / name)
+        else:
+            (out / name).write_text(content)
+    return out
+
+
+def test_failure_probability_is_judged_on_its_upper_bound(tmp_path):
+    import json
+
+    subset = other_folder(tmp_path / "subset", {"meta.json": json.dumps(
+        {"command": "iblf probability", "estimate": 1e-3, "cov": 0.25})})  # fmt: skip
+    mc = other_folder(tmp_path / "mc", {"meta.json": json.dumps(
+        {"command": "iblf probability", "estimate": 2e-3, "cov": 0.2,
+         "interval": [1e-3, 4e-3]})})  # fmt: skip
+    # subset: upper = 1e-3 (1 + 1.96 * 0.25) = 1.49e-3; plain Monte Carlo: the interval's 4e-3
+    v = verdicts(subset, a="failure_probability <= 1.5e-3", b="failure_probability <= 1.48e-3")
+    assert (v["a"].passed, v["b"].passed) == (True, False)
+    v = verdicts(mc, a="failure_probability <= 4.1e-3", b="failure_probability <= 3.9e-3")
+    assert (v["a"].passed, v["b"].passed) == (True, False)
+    with pytest.raises(IblfError, match="needs an `iblf sweep` result folder"):
+        verdicts(mc, m="margin_rel_min >= 0")
+
+
+def test_a_search_verdict(tmp_path):
+    worst = '{"value": -0.01, "command": "iblf simulate X --out Y --set k1=0.5"}'
+    table = pd.DataFrame({"method": ["random", "cmaes"], "reached": [0.0, 0.25]})
+    found = other_folder(tmp_path / "found", {"table.parquet": table, "worst.json": worst})
+    table["reached"] = 0.0
+    none = other_folder(tmp_path / "none", {"table.parquet": table, "worst.json": worst})
+    assert not verdicts(found, f="falsified == false")["f"].passed
+    assert verdicts(found, f="falsified == false")["f"].rerun.endswith("--set k1=0.5")
+    assert verdicts(none, f="falsified == false")["f"].passed
+    assert verdicts(found, f="falsified == true")["f"].passed
+
+
+def test_a_junit_path_that_cannot_be_written_is_refused_first(tmp_path, capsys):
+    folder = write_folder(tmp_path / "f", make_rows(8))
+    rules = rules_file(tmp_path / "r.toml", m="margin_rel_min >= 0")
+    (tmp_path / "file").write_text("")
+    for where in (tmp_path, tmp_path / "file" / "x.xml"):
+        assert cli.main(["check", str(folder), "--expect", str(rules), "--junit", str(where)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "--junit" in err

@@ -216,6 +216,8 @@ def check(out: str | Path, expect: str | Path | Expect | None = None,
     them as a JUnit XML report (`iblf_jax.gate.junit`). Raises `IblfError` for a bad
     rule, a rule the folder cannot judge, or a partial, damaged or missing folder.
     """
+    if junit is not None:
+        report_path(junit)
     folder = open_folder(out)
     result = judge(folder, folder_expect(folder, expect))
     if junit is not None:
@@ -225,11 +227,26 @@ def check(out: str | Path, expect: str | Path | Expect | None = None,
     return result
 
 
+def report_path(path: str | Path) -> Path:
+    """A JUnit report's path, refused now if it cannot be written there later."""
+    path = Path(path)
+    if path.is_dir():
+        raise IblfError(f"--junit {path}: a folder; give the report's file name")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise IblfError(f"--junit {path}: {parent} is a file, not a folder")
+            break
+    return path
+
+
 def sweep_rules(cfg, check: bool, junit) -> Expect:
     """The rules `iblf sweep --check` judges at its end, refused before anything runs:
     `--junit` without `--check`, a config without `[expect]`, a rule a sweep cannot judge."""
     if junit and not check:
         raise IblfError("--junit reports the verdicts of --check: give both")
+    if junit is not None:
+        report_path(junit)
     if cfg.expect is None:
         raise IblfError("--check: the config has no [expect] table (e.g. [expect] "
                         'margin = "margin_rel_min >= 0.02")')  # fmt: skip

@@ -251,6 +251,10 @@ def compare(a: str | Path, b: str | Path, out: str | Path | None = None,
     verdicts as JUnit XML. Raises `IblfError` for folders of different designs, a
     partial or damaged folder, a bad rule.
     """
+    if junit is not None:
+        from iblf_jax.gate.check import report_path
+
+        report_path(junit)
     fa, fb = open_folder(a), open_folder(b)
     same_design(fa, fb)
     rules = None if expect is None else folder_expect(fb, expect)

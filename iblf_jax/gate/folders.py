@@ -47,7 +47,7 @@ def _kind(out: Path) -> str:
         meta = json.loads((out / "meta.json").read_text())
     except (OSError, ValueError):
         meta = {}
-    if meta.get("command") == "iblf probability":
+    if meta.get("command") == "iblf probability" or (out / "levels.parquet").is_file():
         return "probability"
     return "sweep"
 
