@@ -212,8 +212,10 @@ def figure(rows_a, rows_b, path: Path) -> None:
               (~ok_a & ok_b, "ok in B only", "+", "#4daf4a")]  # fmt: skip
     for sel, label, marker, colour in groups:
         if sel.any():
+            hidden = int((sel & ~(np.isfinite(a) & np.isfinite(b))).sum())  # e.g. failed at t = 0
+            count = f"{int(sel.sum())}" + (f", {hidden} not shown: no value" if hidden else "")
             ax.scatter(a[sel], b[sel], s=14 if marker == "o" else 40, marker=marker,
-                       color=colour, label=f"{label} ({int(sel.sum())})",
+                       color=colour, label=f"{label} ({count})",
                        alpha=0.6 if marker == "o" else 1.0)  # fmt: skip
     finite = np.isfinite(a) & np.isfinite(b)
     if finite.any():
