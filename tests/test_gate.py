@@ -416,3 +416,27 @@ def test_a_junit_path_that_cannot_be_written_is_refused_first(tmp_path, capsys):
         assert cli.main(["check", str(folder), "--expect", str(rules), "--junit", str(where)]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "--junit" in err
+
+
+def test_sweep_check_is_refused_before_anything_runs(tmp_path, capsys):
+    out = tmp_path / "never"
+    cases = [
+        (["--check"], "--check: the config has no [expect] table"),
+        (["--junit", str(tmp_path / "r.xml")], "--junit reports the verdicts of --check"),
+        (["--check", "--set", 'expect.a="margin_rel_min >= A"'], "judged by `iblf compare A B`"),
+        (["--check", "--set", 'expect.f="falsified == false"'], "`iblf search` result folder"),
+    ]
+    for extra, why in cases:
+        assert cli.main(["sweep", str(SMOKE), "--out", str(out), *extra]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and why in err, err
+        assert not out.exists()
+
+
+def test_a_refused_comparison_leaves_nothing_behind(tmp_path, capsys):
+    a = write_folder(tmp_path / "a", make_rows(16))
+    b = write_folder(tmp_path / "b", make_rows(16))
+    Store(b).remove_part(0)  # a partial B
+    assert cli.main(["compare", str(a), str(b)]) == 2
+    assert "a partial sweep" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b"]

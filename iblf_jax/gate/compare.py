@@ -238,7 +238,8 @@ def _check_out(out: Path, a: Folder, b: Folder) -> None:
                             "it; write the comparison beside it (default B-vs-NAME)")  # fmt: skip
     if (out / "config.toml").exists():
         raise IblfError(f"--out {out}: a result folder (config.toml); choose another folder")
-    check_writable_dir(out)
+    if out.exists() and not out.is_dir():
+        raise IblfError(f"--out {out}: a file, not a folder")
 
 
 def compare(a: str | Path, b: str | Path, out: str | Path | None = None,
@@ -270,6 +271,7 @@ def compare(a: str | Path, b: str | Path, out: str | Path | None = None,
     _check_out(out, fa, fb)
     rows_a, rows_b = sweep_rows(fa), sweep_rows(fb)
     _paired(rows_a, rows_b, fa.varied)
+    check_writable_dir(out)  # only now: a refused comparison leaves nothing behind
     common = [m for m in fb.metric_names if m in fa.metric_names]
     metrics = metric_table(rows_a, rows_b, common)
     changes = changes_table(rows_a, rows_b, fa, fb)
