@@ -76,6 +76,12 @@ def _parser() -> argparse.ArgumentParser:
     sr_mode = sr.add_mutually_exclusive_group()
     sr_mode.add_argument("--resume", action="store_true", help="complete an interrupted search")
     sr_mode.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
+    sr.add_argument(
+        "--check",
+        action="store_true",
+        help="judge the result by the config's [expect] rules (exit 1 when one fails)",
+    )
+    sr.add_argument("--junit", metavar="FILE", help="with --check: a JUnit XML report")
     sr.add_argument("--quiet", action="store_true", help="no per-trial lines, no table")
     sr.add_argument("--yes", action="store_true", help=YES_HELP)
 
@@ -90,6 +96,12 @@ def _parser() -> argparse.ArgumentParser:
         help="go on with an interrupted run in DIR from its last level",
     )
     pr_mode.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
+    pr.add_argument(
+        "--check",
+        action="store_true",
+        help="judge the result by the config's [expect] rules (exit 1 when one fails)",
+    )
+    pr.add_argument("--junit", metavar="FILE", help="with --check: a JUnit XML report")
     pr.add_argument("--quiet", action="store_true", help="no per-level lines, no report")
 
     sm = sub.add_parser("summarize", help="worst-case tables of a (partial) sweep folder")
@@ -144,23 +156,14 @@ def _sweep(args) -> None:
     cfg = load_config(args.config, args.overrides)
     if args.samples is not None:
         cfg = with_samples(cfg, args.samples)
-    if args.check or args.junit:  # refused before anything runs
-        from iblf_jax.gate.check import sweep_rules
-
-        rules = sweep_rules(cfg, args.check, args.junit)
+    rules = _rules(args, cfg, "sweep")  # refused before anything runs
     if not getattr(args, "resume", False):
         _confirm(args, cfg, "sweep")
     out = run_sweep(cfg, args.out, resume=args.resume, overwrite=args.overwrite,
                     quiet=args.quiet, scheduler=args.scheduler)  # fmt: skip
     print(written_headline(out))
     _audit_warning(out)
-    if args.check:
-        from iblf_jax.gate import check
-
-        result = check(out, rules, junit=args.junit)
-        print(result.text())
-        return 0 if result.passed else 1
-    return 0
+    return _judge(args, out, rules)
 
 
 def _check(args) -> int:
@@ -238,10 +241,32 @@ def _search(args) -> None:
     from iblf_jax.search import search
 
     cfg = load_config(args.config, args.overrides)
+    rules = _rules(args, cfg, "search")
     if not getattr(args, "resume", False):
         _confirm(args, cfg, "search")
     result = search(cfg, args.out, overwrite=args.overwrite, resume=args.resume, quiet=args.quiet)
     print(f"wrote {result.out}/table.md, history.parquet, worst.md and best_so_far.png")
+    return _judge(args, result.out, rules)
+
+
+def _rules(args, cfg, command: str):
+    """`--check`'s rules, refused before the command runs (None without `--check`)."""
+    if not (args.check or args.junit):
+        return None
+    from iblf_jax.gate.check import sweep_rules
+
+    return sweep_rules(cfg, args.check, args.junit, command)
+
+
+def _judge(args, out, rules) -> int:
+    """`--check` at the end of a command: the verdicts, exit 1 when one fails."""
+    if rules is None:
+        return 0
+    from iblf_jax.gate import check
+
+    result = check(out, rules, junit=args.junit)
+    print(result.text())
+    return 0 if result.passed else 1
 
 
 def _probability(args) -> None:
@@ -250,8 +275,11 @@ def _probability(args) -> None:
     from iblf_jax.probability.run import summary_line
 
     cfg = load_config(args.config, args.overrides)
-    print(summary_line(probability(cfg, args.out, overwrite=args.overwrite, resume=args.resume,
-                                   quiet=args.quiet)))  # fmt: skip
+    rules = _rules(args, cfg, "probability")
+    result = probability(cfg, args.out, overwrite=args.overwrite, resume=args.resume,
+                         quiet=args.quiet)  # fmt: skip
+    print(summary_line(result))
+    return _judge(args, result.out, rules)
 
 
 def _summarize(args) -> None:

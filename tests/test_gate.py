@@ -426,8 +426,13 @@ def test_sweep_check_is_refused_before_anything_runs(tmp_path, capsys):
         (["--check", "--set", 'expect.a="margin_rel_min >= A"'], "judged by `iblf compare A B`"),
         (["--check", "--set", 'expect.f="falsified == false"'], "`iblf search` result folder"),
     ]
+    falsify = str(ROOT / "configs" / "case1_falsify.toml")
+    margin = ["--check", "--set", 'expect.m="margin_rel_min >= 0"']
+    for command, config in (("probability", falsify), ("search", falsify)):
+        cases.append(([command, config, *margin], "needs an `iblf sweep` result folder"))
     for extra, why in cases:
-        assert cli.main(["sweep", str(SMOKE), "--out", str(out), *extra]) == 2
+        argv = extra if extra[0] in ("probability", "search") else ["sweep", str(SMOKE), *extra]
+        assert cli.main([*argv, "--out", str(out)]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and why in err, err
         assert not out.exists()

@@ -240,9 +240,10 @@ def report_path(path: str | Path) -> Path:
     return path
 
 
-def sweep_rules(cfg, check: bool, junit) -> Expect:
-    """The rules `iblf sweep --check` judges at its end, refused before anything runs:
-    `--junit` without `--check`, a config without `[expect]`, a rule a sweep cannot judge."""
+def sweep_rules(cfg, check: bool, junit, command: str = "sweep") -> Expect:
+    """The rules `iblf COMMAND --check` judges at its end (`sweep`, `probability`,
+    `search`), refused before anything runs: `--junit` without `--check`, a config
+    without `[expect]`, a rule that command's folder cannot judge."""
     if junit and not check:
         raise IblfError("--junit reports the verdicts of --check: give both")
     if junit is not None:
@@ -250,5 +251,5 @@ def sweep_rules(cfg, check: bool, junit) -> Expect:
     if cfg.expect is None:
         raise IblfError("--check: the config has no [expect] table (e.g. [expect] "
                         'margin = "margin_rel_min >= 0.02")')  # fmt: skip
-    check_judgeable(cfg.expect, "sweep", "iblf sweep --check")
+    check_judgeable(cfg.expect, command, f"iblf {command} --check")
     return cfg.expect
