@@ -326,9 +326,13 @@ def test_compare_rules_against_a(tmp_path, capsys):
     b = write_folder(tmp_path / "b", b_rows)
     rules = rules_file(tmp_path / "r.toml", loose="margin_rel_min >= A - 0.03",
                        tight="margin_rel_min >= A - 0.01", same="feasible >= A")  # fmt: skip
-    cmp = compare(a, b, tmp_path / "cmp", expect=rules)
+    cmp = compare(a, b, tmp_path / "cmp", expect=rules, figures=False)
     assert {v.rule.name: v.passed for v in cmp.check.verdicts} == {
         "loose": True, "tight": False, "same": True}  # fmt: skip
+    tight = next(v for v in cmp.check.verdicts if v.rule.name == "tight")
+    bound = a_rows.margin_rel_min.min() - 0.01  # A's worst less the allowance
+    assert f"so the bound is {bound:.4g}" in tight.measured
+    assert f"sample {int((b_rows.margin_rel_min).idxmin())}" in tight.line()
     assert cli.main(["compare", str(a), str(b), "--out", str(tmp_path / "c2"),
                      "--expect", str(rules)]) == 1  # fmt: skip
     assert "FAIL tight" in capsys.readouterr().out

@@ -10,6 +10,7 @@ folder, a bad rule: an `IblfError` (exit 2) before anything is judged.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -127,6 +128,8 @@ def judge_rows(rule: Rule, rows: pd.DataFrame, folder: Folder,
                             "`iblf compare A B`")  # fmt: skip
         judged, ref = m.value, reference.value
         passed = rule.passes(judged, ref)
+        if rule.kind in ("feasible", "failed"):  # not an interval's end: A holds the same samples
+            m = dataclasses.replace(m, note=m.note.split(", judged")[0] + ", point values")
         bound = ref + rule.value
     else:
         passed, ref, bound = rule.passes(m.judged), None, rule.value
