@@ -13,7 +13,9 @@ config=$1 out=$2 baseline=${3:-} rules=${4:-}
 rc=0
 iblf sweep "$config" --out "$out" --overwrite --yes --quiet --check --junit "$out.check.xml" || rc=$?
 if [ "$rc" -le 1 ] && [ -n "$baseline" ]; then
-  iblf compare "$baseline" "$out" --out "$out-vs-baseline" --expect "$rules" \
-    --junit "$out.compare.xml" || { r=$?; [ "$r" -gt "$rc" ] && rc=$r; }
+  judged=()  # without RULES the comparison is written, not judged
+  [ -n "$rules" ] && judged=(--expect "$rules" --junit "$out.compare.xml")
+  iblf compare "$baseline" "$out" --out "$out-vs-baseline" "${judged[@]}" \
+    || { r=$?; [ "$r" -gt "$rc" ] && rc=$r; }
 fi
 exit "$rc"
