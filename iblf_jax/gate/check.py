@@ -206,7 +206,9 @@ def judge(folder: Folder, expect: Expect) -> CheckResult:
         return CheckResult(folder.out, tuple(_probability(r, folder) for r in expect.rules))
     if folder.kind == "search":
         return CheckResult(folder.out, tuple(_search(r, folder) for r in expect.rules))
-    rows = sweep_rows(folder)
+    used = [r.metric for r in expect.rules if r.kind == "metric"]  # bounded memory: the
+    columns = dict.fromkeys(["sample_id", "status", "fail_var", *folder.varied, *used])  # rest
+    rows = sweep_rows(folder, list(columns))  # of the columns stays on disk
     return CheckResult(folder.out, tuple(judge_rows(r, rows, folder) for r in expect.rules))
 
 
