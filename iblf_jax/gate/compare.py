@@ -251,8 +251,9 @@ def compare(a: str | Path, b: str | Path, out: str | Path | None = None,
     into `out` (default: beside B, `B-vs-NAME_OF_A`). `expect` (a TOML file with an
     `[expect]` table, or an `Expect`): rules judged on B, those written against `A`
     (`margin_rel_min >= A - 0.01`) against A's same quantity; `junit` writes their
-    verdicts as JUnit XML. Raises `IblfError` for folders of different designs, a
-    partial or damaged folder, a bad rule.
+    verdicts as JUnit XML; `figures=False` leaves out `compare.png`. Raises `IblfError`
+    for folders of different designs, a partial or damaged folder, a bad rule (before
+    anything is written).
     """
     if junit is not None:
         from iblf_jax.gate.check import report_path
