@@ -17,6 +17,7 @@ from typing import Any
 from iblf_jax.designs.sampling import check_design
 from iblf_jax.designs.vary import Choice, Range, VarySpec
 from iblf_jax.errors import IblfError
+from iblf_jax.model_checks import check_model
 from iblf_jax.params import CONTROLLERS, Spec, default_params, param_names
 from iblf_jax.plants import Plant, get_plant
 from iblf_jax.schema.execution import Execution, parse_execution
@@ -41,6 +42,15 @@ __all__ = [
 _NAME = re.compile(r"[A-Za-z0-9_\-][A-Za-z0-9_.\-]*")
 TOP_KEYS = ("name", "plant", "params", "simulation", "sweep", "sensitivity", "execution", "search",
             "probability")  # fmt: skip
+
+
+# Names no parameter may have: a static setting ([params] refuses it, so the written
+# config.toml would not load back) and the top-level keys (`--set name=...` sets those).
+_RESERVED = {
+    **{key: "a static setting, which [params] and [sweep.vary] refuse" for key in STATIC_KEYS},
+    "name": "the config's name (--set name=... sets that)",
+    "plant": "the config's plant (--set plant=... sets that)",
+}
 
 
 @dataclass(frozen=True)
@@ -232,6 +242,8 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
     sim_table = _table(raw, "simulation")
     controller = controller_name(sim_table.get("controller", "iblf"))  # first: it decides the
     # parameter names
+    simulation = parse_simulation(sim_table)
+    check_model(plant, controller, simulation.dtype, _RESERVED)  # before any default is computed
     allowed = param_names(plant, controller)
     given = _table(raw, "params")
     params = default_params(plant, controller)
@@ -247,7 +259,6 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
                 "; allowed: " + ", ".join(allowed)
             )
         params[key] = finite(f"params.{key}", value)
-    simulation = parse_simulation(_table(raw, "simulation"))
     _check_vary_names(raw, plant, controller, allowed)
     sweep = parse_sweep(_table(raw, "sweep"), allowed) if "sweep" in raw else None
     _check_values(params, sweep.vary if sweep else {}, plant)

@@ -62,6 +62,9 @@ def param_names(plant: Plant, controller: str = "iblf") -> tuple[str, ...]:
     names += [f"x{i}_0" for i in range(1, n + 1)]
     names += ["u_0", "yd_amp", "yd_freq", "d_amp", "d_freq", "d_phase"]
     names += [name for name, _ in plant.constants]
+    if len(set(names)) < len(names):  # `model_checks.check_names` says which clash with what
+        twice = next(name for name in names if names.count(name) > 1)
+        raise IblfError(f"plant {plant.name!r} with controller {controller!r}: {twice!r} twice")
     return tuple(names)
 
 

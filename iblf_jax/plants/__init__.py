@@ -7,10 +7,18 @@ from iblf_jax.plants.manipulator import MANIPULATOR
 from iblf_jax.references import is_reference, load
 
 PLANTS: dict[str, Plant] = {CASE1.name: CASE1, MANIPULATOR.name: MANIPULATOR}
+BUILTIN = dict(PLANTS)
 
 
 def register(plant: Plant) -> Plant:
-    """Make a user-defined plant available to configs as `plant = "NAME"`."""
+    """Make a user-defined plant available to configs as `plant = "NAME"` (a plant
+    registered under the same name before is replaced; a built-in plant's name is refused)."""
+    if not isinstance(plant, Plant):
+        raise IblfError(f"register({plant!r}): a {type(plant).__name__}, not an iblf_jax.Plant")
+    if plant.name in BUILTIN and plant is not BUILTIN[plant.name]:
+        raise IblfError(
+            f"register: plant name {plant.name!r} is a built-in plant's; give yours another name"
+        )
     PLANTS[plant.name] = plant
     return plant
 

@@ -41,6 +41,10 @@ class Plant:
     description: str = ""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.order, int) or isinstance(self.order, bool):
+            raise IblfError(f"plant {self.name!r}: order must be an int, got {self.order!r}")
+        if not isinstance(self.networks, tuple):
+            raise IblfError(f"plant {self.name!r}: networks must be a tuple, got {self.networks!r}")
         if self.order < 1:
             raise IblfError(f"plant {self.name!r}: order must be >= 1, got {self.order}")
         if len(self.networks) != self.order:
