@@ -2,7 +2,10 @@
 order-3 example (`examples/order3/plant.py`, `examples/order3/controller.py`, its
 `examples/order3/sweep.toml`) swept from the command line, the reference really
 used (its input-rate limit holds on a recorded run, and with the limit out of reach the
-input moves faster), and a one-line error for each way a reference can be wrong."""
+input moves faster), and a one-line error for each way a reference can be wrong; then a
+module of users' plants and controllers, one per mistake (a constant named like a gain
+or a column, a drift of the wrong shape or dtype, a controller returning the wrong
+thing), each refused at load in one line (`iblf_jax/model_checks.py`)."""
 
 from __future__ import annotations
 
