@@ -25,6 +25,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("config", ("config",)),
     ("figures of a run", ("report",)),
     ("sweep", ("sweep", "estimate")),
+    ("failure event", ("failure",)),
     ("studies", ("search", "sensitivity", "probability")),
     ("commands", ("run", "reproduce")),
     ("cli", ("cli",)),

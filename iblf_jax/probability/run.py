@@ -1,10 +1,12 @@
 """`iblf probability`: how likely the `[sweep.vary]` box is to fail, and which samples fail.
 
-The failure event is the search's: a sample fails when its `[search]` objective
-(`iblf_jax.search.objective`) is at or below the search's threshold, so `robustness`
-(any constraint crossed), `tracking` with `z1_bound` (the paper's specification) and
-`metric` mean here what they mean to `iblf search`. Without a `[search]` table the
-objective is `robustness` at threshold 0: a failure is a sample that crosses a bound.
+The failure event is the search's (`iblf_jax.failure`): a sample fails when it crosses
+a constraint (its status is not `ok`) or its `[search]` objective is at or below the
+search's threshold, so `robustness` (any constraint crossed), `tracking` with `z1_bound`
+(the paper's specification) and `metric` mean here what they mean to `iblf search`.
+Without a `[search]` table the objective is `robustness` at threshold 0: a failure is a
+sample that crosses a bound. `search.require_ok = true` (the worst *feasible* sample) is
+refused: a crossed constraint is a failure of every event.
 
 The inputs are uniform on the `[sweep.vary]` box (log-uniform on log ranges); a
 parameter named in `[probability.normal]` is normal with that mean and standard
@@ -35,8 +37,10 @@ import numpy as np
 import pandas as pd
 from scipy import special
 
+from iblf_jax import failure as ob
 from iblf_jax.config import Config, to_toml
 from iblf_jax.errors import IblfError
+from iblf_jax.failure import Box, Evaluator, objective_of
 from iblf_jax.files import write_atomic, write_text_atomic
 from iblf_jax.probability.crossentropy import CrossEntropyResult, cross_entropy
 from iblf_jax.probability.mixture import MixtureResult, subset_importance
@@ -49,9 +53,6 @@ from iblf_jax.probability.montecarlo import (
 from iblf_jax.probability.subset import SubsetResult, subset_simulation
 from iblf_jax.schema.probability import Probability
 from iblf_jax.schema.search import Search
-from iblf_jax.search import objective as ob
-from iblf_jax.search.box import Box
-from iblf_jax.search.rollout import Evaluator
 from iblf_jax.sweep.store import Store, fingerprint, now_iso
 
 OUTPUTS = ("config.toml", "meta.json", "levels.parquet", "failures.parquet",
@@ -64,16 +65,23 @@ LOCK = ".lock"
 
 
 def failure_event(cfg: Config) -> tuple[ob.Objective, float, Search]:
-    """`(objective, threshold in objective units, the [search] settings used)`."""
-    from iblf_jax.search.run import objective_of
-
+    """`(objective, threshold in objective units, the [search] settings used)`; refuses
+    an event with no threshold, and one of feasible samples only (`require_ok`)."""
     search = cfg.search or Search()
-    obj = objective_of(replace(cfg, search=search))
     if not math.isfinite(search.target):
         raise IblfError(
             "search.threshold: missing; iblf probability with objective = 'metric' needs a "
             "threshold (a failure is a value at or beyond it)"
         )
+    if search.require_ok:
+        raise IblfError(
+            f"search.require_ok = true: iblf probability counts every sample that crosses a "
+            f"constraint as a failure, so an event of feasible samples only is not one it "
+            f"estimates (with objective = {search.objective!r} it could "
+            f"{'never fail' if search.objective == 'robustness' else 'miss every crossing'});"
+            " leave require_ok out, or --set search.require_ok=false"
+        )
+    obj = objective_of(replace(cfg, search=search))
     return obj, float(search.target), search
 
 
@@ -646,14 +654,14 @@ def from_sweep(
     if bad:
         raise IblfError(f"{store.out}: {len(bad)} part(s) do not hold what they claim "
                          f"({bad[0].path.name}: {bad[0].problem})")  # fmt: skip
-    obj, target, _ = failure_event(cfg)
+    obj, _, _ = failure_event(cfg)
     failed, n, rows = 0, 0, []
     for part in store.iter_parts():
         cols = {k: np.full(len(part), v, dtype=np.float64) for k, v in cfg.params.items()}
         for c in part.columns:
             v = part[c].to_numpy()
             cols[c] = v if v.dtype == object else v.astype(np.float64, copy=False)
-        fail = np.asarray(ob.evaluate(obj, cols)) <= target
+        fail = np.asarray(ob.falsified(obj, cols))
         failed, n = failed + int(fail.sum()), n + len(part)
         rows.append(part[fail])
     if n == 0:

@@ -37,16 +37,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from iblf_jax import failure as ob
 from iblf_jax.config import Config, to_toml
 from iblf_jax.errors import IblfError
 from iblf_jax.estimate import mem_available as _mem_available  # tests patch it here
+from iblf_jax.failure import Box, Evaluator, objective_of
 from iblf_jax.files import write_atomic, write_text_atomic
 from iblf_jax.schema.execution import Execution
-from iblf_jax.search import objective as ob
 from iblf_jax.search import trials as tf
-from iblf_jax.search.box import Box
 from iblf_jax.search.methods import make_method
-from iblf_jax.search.rollout import Evaluator
 from iblf_jax.search.trials import Planned, Trial
 from iblf_jax.sweep.store import Store, fingerprint, owned_output
 
@@ -57,14 +56,6 @@ ROW_BYTES = 256  # host memory per history row at its peak (benchmarks/search_me
 
 # A peer: (evaluator, seed, budget, target, stop) -> (objective per simulation, units).
 Peer = Callable[[Evaluator, int, int, float, bool], tuple[np.ndarray, np.ndarray]]
-
-
-def objective_of(cfg: Config) -> ob.Objective:
-    s = cfg.search
-    return ob.Objective(kind=s.objective, t_final=cfg.spec().t_final,
-                        order=cfg.plant_model.order, z1_bound=s.z1_bound, metric=s.metric,
-                        direction=s.direction, require_ok=s.require_ok,
-                        controller=cfg.spec().controller)  # fmt: skip
 
 
 def _names(cfg: Config) -> tuple[str, ...]:
