@@ -962,6 +962,53 @@ def test_a_normal_input_is_scipys_truncated_normal():
     np.testing.assert_array_equal(got[:, 1], w[:, 1])
 
 
+@pytest.mark.parametrize(("mean", "std"), [
+    (-1.3, 0.1), (50.0, 1.0), (-50.0, 1.0), (1.3, 0.1), (-40.0, 1.0), (0.39, 1e-3),
+    (0.0, 0.1), (0.5, 0.1), (-0.4, 0.01), (1e4, 1.0),
+])  # fmt: skip
+def test_a_normal_input_far_in_a_tail_is_its_truncated_law(mean, std):
+    """A mean many standard deviations outside [-0.4, 0.4] (both CDF values rounding to 0
+    or to 1): every quantile is scipy.stats.truncnorm's (tail-stable, log space), the
+    samples lie at the end nearer the mean, and their mean is the truncated law's
+    (scipy's, and far out the closed form of the exponential tail, `std^2 / distance`
+    from the end)."""
+    from iblf_jax.probability.inputs import truncated_normal_unit
+
+    lo, hi = -0.4, 0.4
+    a, b = (lo - mean) / std, (hi - mean) / std
+    w = np.array([0.0, 1e-12, 1e-6, 0.01, 0.1, 0.3, 0.5, 0.7, 0.9, 0.99, 1 - 1e-6, 1.0])
+    got = truncated_normal_unit(w, mean, std, lo, hi)
+    ref = (stats.truncnorm.ppf(w, a, b) - a) / (b - a)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+    assert np.all(np.diff(got) >= 0) and got[0] == 0.0 and got[-1] == 1.0
+    # the law's mean from a fine grid of quantiles (midpoint rule in w) is scipy's
+    grid = (np.arange(20000) + 0.5) / 20000
+    x = lo + (hi - lo) * truncated_normal_unit(grid, mean, std, lo, hi)
+    if abs(mean) < 100:  # (scipy's own mean is off by 3e-5 at 1e4 standard deviations)
+        assert x.mean() == pytest.approx(stats.truncnorm.mean(a, b, loc=mean, scale=std),
+                                         abs=1e-5)  # fmt: skip
+    if abs(mean) > 1:  # far outside: an exponential tail of mean std^2 / distance at the end
+        end = lo if mean < lo else hi
+        assert x.mean() == pytest.approx(
+            end + np.sign(-end) * std**2 / abs(mean - end),
+            rel=0,
+            abs=3 * std**4 / abs(mean - end) ** 3 + 1e-3 * std**2 / abs(mean - end),
+        )  # and the grid's
+
+
+def test_a_normal_input_that_is_numerically_a_point_mass_is_refused(tmp_path, capsys):
+    from iblf_jax.cli import main
+    from iblf_jax.config import parse_config, to_toml
+
+    src = tmp_path / "c.toml"
+    src.write_text(to_toml(parse_config(case1_raw())) + "\n[probability.normal]\n"
+                   "x1_0 = { mean = -3e6, std = 1.0 }\n")  # fmt: skip
+    assert main(["probability", str(src), "--out", str(tmp_path / "never")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "probability.normal.x1_0" in err
+    assert "numerically a point mass at -0.4" in err and not (tmp_path / "never").exists()
+
+
 @pytest.mark.parametrize("max_levels", [1, 2])
 def test_subset_stops_at_max_levels_with_the_threshold_as_its_last_level(max_levels):
     """`P = 3.4e-6` cannot be reached in 1 or 2 levels of 100 samples: the last level is

@@ -35,7 +35,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy import special
 
 from iblf_jax import failure as ob
 from iblf_jax.config import Config, to_toml
@@ -43,6 +42,7 @@ from iblf_jax.errors import IblfError
 from iblf_jax.failure import Box, Evaluator, objective_of
 from iblf_jax.files import write_atomic, write_text_atomic
 from iblf_jax.probability.crossentropy import CrossEntropyResult, cross_entropy
+from iblf_jax.probability.inputs import input_map
 from iblf_jax.probability.mixture import MixtureResult, subset_importance
 from iblf_jax.probability.montecarlo import (
     MonteCarloResult,
@@ -83,27 +83,6 @@ def failure_event(cfg: Config) -> tuple[ob.Objective, float, Search]:
         )
     obj = objective_of(replace(cfg, search=search))
     return obj, float(search.target), search
-
-
-def input_map(box: Box, settings: Probability):
-    """Unit cube of the input law -> unit cube of the box (identity for uniform inputs;
-    the truncated-normal quantile for the parameters of `[probability.normal]`)."""
-    normal = settings.normal or {}
-    cols = []
-    for j, name in enumerate(box.names):
-        if name in normal:
-            lo, hi, n = box.low[j], box.high[j], normal[name]
-            a, b = special.ndtr((lo - n.mean) / n.std), special.ndtr((hi - n.mean) / n.std)
-            cols.append((j, lo, hi, n.mean, n.std, a, b))
-
-    def to_box(w: np.ndarray) -> np.ndarray:
-        x = np.array(w, dtype=np.float64, copy=True)
-        for j, lo, hi, mean, std, a, b in cols:
-            v = mean + std * special.ndtri(a + w[:, j] * (b - a))
-            x[:, j] = np.clip((v - lo) / (hi - lo), 0.0, 1.0)
-        return x
-
-    return to_box
 
 
 @dataclass

@@ -22,6 +22,7 @@ ESTIMATORS = ("subset", "subset-is", "ce", "montecarlo")
 MOVES = ("metropolis", "acs")  # subset's chain moves (`probability.subset.MOVES`)
 INTERVALS = ("clopper-pearson", "wilson")
 LATE = ("move",)  # keys added after runs were made: written only when set
+MAX_DISTANCE = 1e6  # normal: standard deviations from the mean to the nearer end of the range
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,14 @@ def _normal(table: Any, vary: Mapping) -> dict[str, Normal] | None:
             finite(f"probability.{key}.{k}", v)
         if not std > 0:
             raise _fail(f"{key}.std", std, "must be > 0")
+        lo, hi = vary[name].low, vary[name].high
+        far = max(lo - mean, mean - hi, 0.0) / std
+        if far > MAX_DISTANCE:
+            end = lo if mean < lo else hi
+            raise _fail(key, spec, f"the range [{lo:g}, {hi:g}] lies {far:.3g} standard "
+                        f"deviations from the mean: truncated to it, the law is numerically "
+                        f"a point mass at {end:g} (at most {MAX_DISTANCE:g} allowed); fix "
+                        f"the parameter in [params] instead, or give a larger std")  # fmt: skip
         out[name] = Normal(float(mean), float(std))
     return out
 
