@@ -889,6 +889,81 @@ def test_failure_event_defaults_and_refusals(tmp_path):
     assert not (tmp_path / "never").exists()
 
 
+def wide_raw(search: dict) -> dict:
+    """`case1_raw` with initial states and a disturbance wide enough that some samples end
+    `infeasible` (a filtered virtual control at its bound), some before `settle_time`."""
+    raw = case1_raw()
+    raw["sweep"]["vary"] |= {"x1_0": {"low": -0.79, "high": 0.79},
+                             "x2_0": {"low": -2.4, "high": 2.4},
+                             "d_amp": {"low": 0.0, "high": 8.0}}  # fmt: skip
+    raw["search"] = {"batch": 100, **search}
+    return raw
+
+
+@pytest.mark.parametrize("search", [
+    {"objective": "metric", "metric": "margin_rel_min", "threshold": 0.05},
+    {"objective": "metric", "metric": "z1_tail_max", "direction": "max", "threshold": 0.3},
+    {"objective": "robustness", "threshold": -0.9},
+], ids=["margin_rel_min", "z1_tail_max", "robustness below 0"])  # fmt: skip
+def test_a_crossed_constraint_is_a_failure_of_every_event(search):
+    """Real rollouts (0.5 s) of 100 points of a wide box: the failure event of `iblf
+    probability` (its limit state at or below the threshold) and of `iblf search` (its
+    evaluator, the same test) is exactly "status not ok, or the metric beyond its
+    threshold", recomputed here from the decoded rows: a sample that ended `infeasible`
+    with a positive `margin_rel_min`, one that failed before `settle_time` (its tail
+    metric NaN) and one that failed late (robustness above -0.9) all count."""
+    from iblf_jax.config import parse_config
+    from iblf_jax.probability.run import failure_event, limit_state
+    from iblf_jax.search.run import evaluator
+
+    cfg = parse_config(wide_raw(search))
+    lim = limit_state(cfg)
+    _, target, _ = failure_event(cfg)
+    w = np.random.default_rng(0).uniform(size=(100, 7))
+    values, rows = lim.ev.values(w)
+    crossed = rows["status"] != "ok"
+    assert 5 <= crossed.sum() <= 95  # the box is what the test is about
+    if search["objective"] == "metric":
+        m = rows[search["metric"]].astype(np.float64)
+        beyond = (m >= 0.3) if search.get("direction") == "max" else (m <= 0.05)
+        # the cases the event was missing: a crossing with a good (or no) metric
+        assert (crossed & ~(m <= 0.05) & np.isfinite(m)).any() or (crossed & np.isnan(m)).any()
+    else:
+        beyond = np.zeros(100, dtype=bool)  # robustness below 0: only crossings count
+        late = rows["t_fail"].astype(np.float64) > 0.05  # -(1 - t / t_final) > -0.9
+        assert (crossed & late).any()
+    expected = crossed | beyond
+    assert np.array_equal(lim(w) <= target, expected)
+    assert np.array_equal(evaluator(cfg).values(w)[0] <= target, expected)  # iblf search
+
+
+def test_a_feasible_samples_only_event_is_refused(tmp_path):
+    """`require_ok = true` (the worst feasible sample) could never fail with `robustness`:
+    refused in one line before anything is written, with every objective."""
+    from iblf_jax.config import parse_config
+    from iblf_jax.probability import probability
+
+    for search in ({"objective": "robustness", "require_ok": True},
+                   {"objective": "tracking", "z1_bound": 0.02, "require_ok": True},
+                   {"objective": "metric", "metric": "z1_max", "threshold": 0.1,
+                    "require_ok": True}):  # fmt: skip
+        with pytest.raises(ValueError, match=r"search\.require_ok = true: iblf probability "
+                           "counts every sample that crosses a constraint"):  # fmt: skip
+            probability(parse_config(wide_raw(search)), tmp_path / "never")
+    assert not (tmp_path / "never").exists()
+
+
+def test_falsified_on_decoded_rows():
+    """The event on a sweep's decoded rows (`from_sweep`): strings for the status."""
+    from iblf_jax.failure import Objective, falsified
+
+    cols = {"status": np.array(["ok", "infeasible", "ok", "state_violation"], dtype=object),
+            "t_fail": np.array([np.inf, 0.1, np.inf, 0.4]),
+            "margin_rel_min": np.array([0.3, 0.4, 0.01, np.nan])}  # fmt: skip
+    obj = Objective("metric", t_final=0.5, metric="margin_rel_min", target=0.05)
+    assert falsified(obj, cols).tolist() == [False, True, True, True]
+
+
 @pytest.mark.parametrize(
     ("settings", "converged", "estimate"),
     [
