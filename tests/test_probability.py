@@ -920,7 +920,7 @@ def test_a_crossed_constraint_is_a_failure_of_every_event(search):
     lim = limit_state(cfg)
     _, target, _ = failure_event(cfg)
     w = np.random.default_rng(0).uniform(size=(100, 7))
-    values, rows = lim.ev.values(w)
+    _, rows = lim.ev.values(w)
     crossed = rows["status"] != "ok"
     assert 5 <= crossed.sum() <= 95  # the box is what the test is about
     if search["objective"] == "metric":
