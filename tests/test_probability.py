@@ -998,6 +998,43 @@ def test_a_subset_run_at_its_limits_writes_its_record(tmp_path, capsys, settings
         assert "about 1 simulations" in text
 
 
+@pytest.mark.parametrize("estimator", ["subset", "subset-is", "ce"])
+def test_a_box_that_never_fails_states_a_bound(tmp_path, capsys, estimator):
+    """Nothing of this box crosses a constraint at 0.5 s or comes near a zero margin: the
+    report, the terminal line and `meta.json` give the bound of level 0's N i.i.d.
+    samples, `1 - 0.05^(1/N)` at 95 % (computed here), instead of "P = 0, c.o.v. inf"
+    with the advice to raise max_levels."""
+    import json
+
+    from iblf_jax.cli import main
+    from iblf_jax.config import parse_config, to_toml
+
+    raw = case1_raw(estimator=estimator, per_level=50, max_levels=2, final_samples=50)
+    raw["search"]["threshold"] = 0.0
+    src = tmp_path / "c.toml"
+    src.write_text(to_toml(parse_config(raw)))
+    out = tmp_path / "prob"
+    assert main(["probability", str(src), "--out", str(out), "--quiet"]) == 0
+    bound = 1 - 0.05 ** (1 / 50)  # 0.058
+    text = (out / "probability.md").read_text()
+    assert "**no failure found**" in text and f"**P < {bound:.2g} at 95 %**" in text
+    assert "raise probability.max_levels" not in text
+    assert json.loads((out / "meta.json").read_text())["upper_bound_95"] == pytest.approx(bound)
+    line = capsys.readouterr().out
+    assert "no failure found (2 levels" in line or "no failure found (1 level," in line
+    assert f"P below {bound:.2g} at 95 %" in line and "c.o.v. inf" not in line
+
+
+def test_one_level_is_one_level():
+    from iblf_jax.probability.run import plural
+
+    assert (plural(1, "level"), plural(0, "level"), plural(3, "level")) == (
+        "1 level",
+        "0 levels",
+        "3 levels",
+    )
+
+
 # ---------------------------------------------------------------- formulas on their own
 
 

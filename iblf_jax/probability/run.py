@@ -176,6 +176,38 @@ def subset_table(levels: pd.DataFrame) -> list[str]:
     return lines
 
 
+def upper_bound(n: int, level: float = 0.95) -> float:
+    """The one-sided upper bound on `P` at `level` when none of `n` i.i.d. samples failed:
+    `1 - (1 - level)^(1 / n)` (about 3 / n at 95 %)."""
+    return 1.0 - (1.0 - level) ** (1.0 / n)
+
+
+def plural(n: int, word: str) -> str:
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def no_failure_lines(result, target: float) -> list[str]:
+    """What a `subset`, `subset-is` or `ce` run that found no failure says instead of its
+    "P = 0, c.o.v. inf": the bound that its first level (i.i.d. samples of the input law)
+    gives, how far down the levels came, and what would help."""
+    n = result.levels[0].samples
+    falling = [lv.threshold for lv in result.levels if lv.threshold > target]
+    came = (f"; the levels came down to an objective of {falling[-1]:.4g} "
+            f"(the threshold is {target:g})" if falling else "")  # fmt: skip
+    last = (f" (the last two: {falling[-2]:.4g}, {falling[-1]:.4g})"
+            if len(falling) >= 2 else "")  # fmt: skip
+    return [
+        f"- **no failure found** in {result.simulations} simulations: P = 0 is not a "
+        f"measurement. The {n} i.i.d. samples of level 0 alone bound it: **P < "
+        f"{upper_bound(n):.2g} at 95 %** (one-sided, 1 - 0.05^(1/{n}), about 3 / {n})"
+        f"{came}",
+        f"- what would help: a tighter bound needs more i.i.d. samples (`--set "
+        f"probability.estimator=montecarlo --set probability.samples=M` bounds P by about "
+        f"3 / M) or a larger `probability.per_level`; more levels (`max_levels`) help only "
+        f"while the levels' thresholds still fall towards the threshold{last}",
+    ]
+
+
 def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
              fails: pd.DataFrame, wall_s: float) -> str:  # fmt: skip
     s = cfg.probability or Probability()
@@ -226,7 +258,7 @@ def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
             f"- plain Monte Carlo would need about {brute:.3g} simulations for the same "
             f"c.o.v. ({brute / result.simulations:.3g} times as many)",
         ]
-        if not result.converged:
+        if not result.converged and p > 0:  # (nothing found: no_failure_lines)
             lines += [f"- **the subset stage did not converge**: {s.max_levels} levels did "
                       "not reach the threshold, so the mixture is fitted to samples that do "
                       "not fail; the estimate is unbiased but may have a large c.o.v. (raise "
@@ -254,7 +286,7 @@ def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
             "cannot span, the proposal follows one of them, and the estimate is low with an "
             "optimistic c.o.v. (on the paper's Case 1 rare box: 4.2e-4 against 8.9e-4)",
         ]
-        if not result.converged:
+        if not result.converged and p > 0:  # (nothing found: no_failure_lines)
             lines += [f"- **not converged**: {s.max_levels} levels did not bring the "
                       "proposal's quantile to the threshold; the estimate is still "
                       "unbiased but its c.o.v. may be unreliable (raise "
@@ -280,11 +312,13 @@ def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
             f"- plain Monte Carlo would need about {brute:.3g} simulations for the same "
             f"c.o.v. ({brute / result.simulations:.3g} times as many)",
         ]
-        if not result.converged:
+        if not result.converged and p > 0:  # (nothing found: no_failure_lines)
             lines += [f"- **not converged**: {s.max_levels} levels did not reach the "
                       "threshold; the estimate is the last level's fraction times p0 per "
                       "level (raise probability.max_levels)"]  # fmt: skip
         lines += subset_table(levels)
+    if p == 0 and not isinstance(result, MonteCarloResult):
+        lines += no_failure_lines(result, target)
     lines += ["", f"## Failure samples: {len(fails)}", ""]
     if len(fails):
         lines += [
@@ -402,6 +436,8 @@ def _meta(cfg: Config, started: str, wall_s: float, result, lim: LimitState) -> 
                  "subset_simulations": result.subset.simulations}  # fmt: skip
     else:
         meta |= {"levels": len(result.levels), "converged": result.converged}
+    if result.estimate == 0 and not isinstance(result, MonteCarloResult):
+        meta["upper_bound_95"] = upper_bound(result.levels[0].samples)  # one-sided
     return meta
 
 
@@ -597,8 +633,13 @@ def summary_line(r: ProbabilityResult) -> str:
         what = describe(res.interval, res.failed, res.simulations)
     else:
         n_levels = len(res.levels) - isinstance(res, CrossEntropyResult | MixtureResult)
-        what = (f"P = {r.estimate:.3g}, c.o.v. {r.cov:.3g}, {n_levels} levels, "
+        what = (f"P = {r.estimate:.3g}, c.o.v. {r.cov:.3g}, {plural(n_levels, 'level')}, "
                 f"{r.simulations} simulations")  # fmt: skip
+        if r.estimate == 0:
+            n = res.levels[0].samples
+            what = (f"no failure found ({plural(n_levels, 'level')}, {r.simulations} "
+                    f"simulations): P below {upper_bound(n):.2g} at 95 % (one-sided, from "
+                    f"level 0's {n} i.i.d. samples)")  # fmt: skip
     return f"probability of failure: {what}; wrote {r.out}/probability.md"
 
 
