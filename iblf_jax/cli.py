@@ -87,6 +87,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     pr_mode.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
     pr.add_argument("--quiet", action="store_true", help="no per-level lines, no report")
+    pr.add_argument("--yes", action="store_true", help=YES_HELP)
 
     sm = sub.add_parser("summarize", help="worst-case tables of a (partial) sweep folder")
     sm.add_argument("dir")
@@ -135,6 +136,8 @@ def _confirm(args, cfg, command: str) -> None:
 
     if command == "search":
         est = estimate.search(cfg) if cfg.search is not None else None
+    elif command == "probability":
+        est = estimate.probability(cfg) if cfg.sweep is not None else None
     elif command == "sensitivity":
         from iblf_jax.sensitivity.study import sensitivity_config
 
@@ -193,6 +196,8 @@ def _probability(args) -> None:
     from iblf_jax.probability.run import summary_line
 
     cfg = load_config(args.config, args.overrides)
+    if not args.resume:
+        _confirm(args, cfg, "probability")
     print(summary_line(probability(cfg, args.out, overwrite=args.overwrite, resume=args.resume,
                                    quiet=args.quiet)))  # fmt: skip
 

@@ -13,7 +13,7 @@ what a run computes.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from iblf_jax.errors import IblfError
 
@@ -27,8 +27,10 @@ class Estimate:
     sample_steps: float
     basis: str  # how it was estimated, for the message
 
-    def describe(self) -> str:
-        return f"about {human(self.seconds)} ({self.sample_steps:.3g} sample-steps; {self.basis})"
+    def describe(self, shown: str | None = None) -> str:
+        """`about TIME (N sample-steps; basis)`; `shown` replaces the rounded TIME."""
+        shown = human(self.seconds) if shown is None else shown
+        return f"about {shown} ({self.sample_steps:.3g} sample-steps; {self.basis})"
 
 
 def mem_available() -> int | None:
@@ -45,6 +47,9 @@ def mem_available() -> int | None:
 
 
 def human(seconds: float) -> str:
+    """`0.042 s`, `3.4 s`, `42 s`, `12 min`, `2.0 h`."""
+    if seconds < 10:
+        return f"{seconds:.2g} s"
     if seconds < 90:
         return f"{seconds:.0f} s"
     if seconds < 5400:
@@ -88,6 +93,31 @@ def search(cfg) -> Estimate | None:
     return of_sample_steps(forward * spec.steps_total, spec.dtype, gradient * spec.steps_total)
 
 
+def probability(cfg) -> Estimate | None:
+    """`iblf probability` of `cfg` at the most simulations its settings allow: `samples`
+    (montecarlo); `N + (max_levels - 1)(1 - p0) N` (subset: every level run, every chain
+    step moved), plus `final_samples` (subset-is); `max_levels N + final_samples` (ce)."""
+    from iblf_jax.schema.probability import Probability
+
+    s, spec = cfg.probability or Probability(), cfg.spec()
+    n, levels = s.per_level, s.max_levels
+    if s.estimator == "montecarlo":
+        sims, how = s.samples, f"{s.samples} samples"
+    elif s.estimator == "ce":
+        sims = levels * n + s.final_samples
+        how = f"{levels} levels of {n} and {s.final_samples} for the estimate"
+    else:
+        sims = n + (levels - 1) * (n - round(s.p0 * n))
+        how = f"{levels} levels of {n}"
+        if s.estimator == "subset-is":
+            sims += s.final_samples
+            how += f" and {s.final_samples} importance samples"
+    est = of_sample_steps(float(sims) * spec.steps_total, spec.dtype)
+    if est is None:
+        return None
+    return replace(est, basis=f"at most {sims} simulations: {how}; {est.basis}")
+
+
 def check(estimate: Estimate | None, limit: float, yes: bool, command: str, ask=None) -> str:
     """Refuse (or ask) before a run estimated above `limit` seconds.
 
@@ -98,7 +128,10 @@ def check(estimate: Estimate | None, limit: float, yes: bool, command: str, ask=
     """
     if estimate is None or not math.isfinite(limit) or estimate.seconds <= limit:
         return ""
-    what = f"this run is estimated at {estimate.describe()}"
+    shown = human(estimate.seconds)
+    if shown == human(limit):  # rounded alike: the digits that say which is larger
+        shown = f"{estimate.seconds:.6g} s"
+    what = f"this run is estimated at {estimate.describe(shown)}"
     if yes or (ask is not None and ask(f"{command}: {what}; run it? [y/N] ")):
         return f"{command}: {what}; running it"
     raise IblfError(

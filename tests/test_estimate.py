@@ -35,6 +35,39 @@ def test_the_estimate_counts_every_sample_step():
     assert est.seconds > plain.seconds  # the gradient's steps cost more
 
 
+@pytest.mark.parametrize(("settings", "sims"), [
+    ({"estimator": "montecarlo", "samples": 10**8}, 10**8),
+    ({"estimator": "subset", "per_level": 500, "p0": 0.2, "max_levels": 6}, 500 + 5 * 400),
+    ({"estimator": "subset-is", "per_level": 1000, "final_samples": 3000},
+     1000 + 15 * 900 + 3000),
+    ({"estimator": "ce", "per_level": 500, "max_levels": 4, "final_samples": 700},
+     4 * 500 + 700),
+])  # fmt: skip
+def test_a_probability_run_is_estimated_at_its_most_simulations(settings, sims):
+    """Every level run and every chain step moved (subset: `(1 - p0) N` new samples a
+    level after the first), counted by hand; 10^8 Monte Carlo samples of 40 s are days."""
+    cfg = parse_config(raw(probability=settings))
+    est = estimate.probability(cfg)
+    assert est.sample_steps == sims * 250
+    assert f"at most {sims} simulations" in est.basis
+    if settings["estimator"] == "montecarlo":
+        long = parse_config(raw(probability=settings, simulation={**SIM, "t_final": 40.0}))
+        assert estimate.probability(long).seconds > 100 * 3600
+
+
+def test_small_and_close_times_read_right():
+    """No "about 0 s, above confirm_above_s = 0 s": small times keep two digits, and an
+    estimate that rounds like the limit is shown with the digits that tell them apart."""
+    assert [estimate.human(s) for s in (0.0042, 3.44, 42.0, 600.0, 7200.0)] == [
+        "0.0042 s", "3.4 s", "42 s", "10 min", "2.0 h"]  # fmt: skip
+    with pytest.raises(
+        ValueError, match=r"about 0\.0042 s .*above execution\.confirm_above_s = 0 s"
+    ):
+        estimate.check(estimate.Estimate(0.0042, 1e3, "test"), 0.0, False, "iblf sweep")
+    with pytest.raises(ValueError, match=r"about 3601 s .*= 3600 s"):
+        estimate.check(estimate.Estimate(3601.0, 1e9, "test"), 3600.0, False, "iblf sweep")
+
+
 def test_check_refuses_asks_or_goes_on():
     est = estimate.Estimate(7200.0, 1e10, "test")
     with pytest.raises(ValueError, match=r"about 2\.0 h .*--yes"):
@@ -50,7 +83,7 @@ def test_check_refuses_asks_or_goes_on():
     assert estimate.check(None, 0.0, False, "iblf sweep") == ""
 
 
-@pytest.mark.parametrize("command", ["sweep", "sensitivity", "search"])
+@pytest.mark.parametrize("command", ["sweep", "sensitivity", "search", "probability"])
 def test_a_long_run_is_refused_without_yes_and_leaves_nothing(tmp_path, capsys, command):
     extra = {"search": {"objective": "robustness", "budget": 8, "trials": 1, "batch": 8,
                         "methods": ["random"]}} if command == "search" else {}  # fmt: skip
