@@ -8,6 +8,8 @@ law for the intervals' coverage.
 from __future__ import annotations
 
 import math
+import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +21,7 @@ from iblf_jax.probability import crossentropy as ce
 from iblf_jax.probability import mixture as mx
 from iblf_jax.probability import subset as ss
 from iblf_jax.probability.montecarlo import montecarlo
+from iblf_jax.schema.probability import Probability
 
 
 def linear(beta: float, dim: int):
@@ -507,7 +510,7 @@ def test_a_resumed_run_ends_as_the_uninterrupted_one(method, where):
 
 def case1_raw(**probability) -> dict:
     """The rare falsification box at a 0.5 s horizon; failure: a relative margin <= 0.31
-    (about 1 sample in 100 of this box)."""
+    (about 1 sample in 100 of this box). `subset` with Metropolis unless told."""
     return {
         "name": "prob_test",
         "plant": "case1",
@@ -519,7 +522,8 @@ def case1_raw(**probability) -> dict:
             "d_freq": {"low": 0.1, "high": 1.0}, "x1_0": {"low": -0.4, "high": 0.4},
             "x2_0": {"low": -0.5, "high": 0.5}}},
         "search": {"objective": "robustness", "threshold": 0.31},
-        "probability": {"batch": 100, **probability},
+        # subset with Metropolis unless told (the default estimator is subset-is)
+        "probability": {"batch": 100, "estimator": "subset", "move": "metropolis", **probability},
     }  # fmt: skip
 
 
@@ -887,6 +891,46 @@ def test_failure_event_defaults_and_refusals(tmp_path):
     with pytest.raises(ValueError, match=r"search\.threshold: missing"):
         probability(parse_config(raw), tmp_path / "never")
     assert not (tmp_path / "never").exists()
+
+
+def test_the_default_estimator_and_an_old_folder_of_the_former_one(tmp_path, capsys):
+    """No estimator named: `subset-is` with `acs` and 3000 importance samples, written out
+    in full. A folder the former default wrote (`subset`, Metropolis, 1000; its text has no
+    `move` line) is refused by `--resume` with the usual message, whether the config names
+    no estimator or names `subset` and 1000 (its move is now `acs`: the text would be the
+    old one, were `move` not written out), never continued."""
+    import re
+
+    from iblf_jax.cli import main
+    from iblf_jax.config import parse_config, to_toml
+
+    raw = case1_raw()
+    del raw["probability"]
+    cfg = parse_config(raw)
+    p = Probability()
+    assert (p.estimator, p.move, p.final_samples, p.per_level) == ("subset-is", "acs", 3000, 1000)
+    text = to_toml(replace(cfg, probability=p))
+    for line in ('estimator = "subset-is"', 'move = "acs"', "final_samples = 3000"):
+        assert line in text
+    old = re.sub(r'move = "acs"\n', "", text).replace('"subset-is"', '"subset"')
+    old = old.replace("final_samples = 3000", "final_samples = 1000")
+    assert parse_config(tomllib.loads(old)).probability.move == "acs"  # what it would mean now
+    named = tmp_path / "named.toml"
+    named.write_text(re.sub(r"\n\[probability\][^\[]*", "\n", old, flags=re.S)
+                     + '\n[probability]\nestimator = "subset"\nfinal_samples = 1000\n')  # fmt: skip
+    plain = tmp_path / "plain.toml"
+    plain.write_text(to_toml(cfg))
+    out = tmp_path / "old"
+    out.mkdir()
+    (out / "config.toml").write_text(old)
+    (out / "meta.json").write_text('{"command": "iblf probability", "state": "running"}')
+    (out / "progress.npz").write_bytes(b"")
+    for src in (plain, named):
+        capsys.readouterr()
+        assert main(["probability", str(src), "--out", str(out), "--resume"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "the config differs" in err, err
+    assert (out / "config.toml").read_text() == old
 
 
 def wide_raw(search: dict) -> dict:

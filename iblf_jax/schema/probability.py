@@ -21,7 +21,7 @@ from iblf_jax.schema.values import check_table, finite, integer
 ESTIMATORS = ("subset", "subset-is", "ce", "montecarlo")
 MOVES = ("metropolis", "acs")  # subset's chain moves (`probability.subset.MOVES`)
 INTERVALS = ("clopper-pearson", "wilson")
-LATE = ("move",)  # keys added after runs were made: written only when set
+LATE = ()  # keys added after runs were made: written only when set (none now: see below)
 MAX_DISTANCE = 1e6  # normal: standard deviations from the mean to the nearer end of the range
 
 
@@ -35,15 +35,15 @@ class Normal:
 
 @dataclass(frozen=True)
 class Probability:
-    estimator: str = "subset"
+    estimator: str = "subset-is"  # the best measured (docs/studies/probability.md)
     samples: int = 10000  # montecarlo: i.i.d. samples
     per_level: int = 1000  # subset, ce: samples per level (N)
     p0: float = 0.1  # subset: conditional probability of a level; ce: the elite fraction
     max_levels: int = 16  # subset, ce: at most this many levels
-    final_samples: int = 1000  # ce, subset-is: samples of the importance-sampling estimate
+    final_samples: int = 3000  # ce, subset-is: samples of the importance-sampling estimate
     defensive: float = 0.1  # ce, subset-is: weight of the input law in the proposal mixture
     proposal_std: float = 1.0  # subset: componentwise Metropolis step in normal space
-    move: str = "metropolis"  # subset: the chains' move, "metropolis" or "acs" (adaptive)
+    move: str = "acs"  # subset: the chains' move, "acs" (adaptive) or "metropolis"
     seed: int = 0
     batch: int = 100  # rollouts per vmapped call
     interval: str = "clopper-pearson"  # montecarlo: the interval of k / n
@@ -150,9 +150,11 @@ def parse_probability(table: Mapping, vary: Mapping) -> Probability:
 
 def probability_items(p: Probability) -> list[tuple[str, Any]]:
     """The `[probability]` keys to write back (`config.to_toml`), `normal` left out (it is
-    written as `[probability.normal]` by `normal_items`; `move` only when not the default, so
-    that the texts, and the fingerprints,
-    of runs from before them are unchanged)."""
+    written as `[probability.normal]` by `normal_items`). `move` is always written: its
+    default changed (from "metropolis" to "acs", with `estimator` from "subset" to
+    "subset-is" and `final_samples` from 1000 to 3000), so a folder written before, whose
+    text has no `move` line, no longer matches a config resolved now and is refused
+    (`--resume`: "the config differs") instead of being continued with another move."""
     d = Probability()
     return [(k, getattr(p, k)) for k in Probability.__dataclass_fields__
             if k != "normal" and not (k in LATE and getattr(p, k) == getattr(d, k))]  # fmt: skip
