@@ -110,6 +110,59 @@ def test_correlation_factor_closed_forms():
     assert abs(ss.correlation_factor(iid, float(iid.mean()))) < 0.1
 
 
+def test_correlation_factor_by_hand_on_a_known_chain_layout():
+    """Chains in columns, states down: chain 0 = (1, 1, 0), chain 1 = (0, 0, 0). By hand:
+    p = 1/3, R(0) = p(1 - p) = 2/9, R(1) = (1 + 0) / 4 - 1/9 = 5/36, R(2) = 0 / 2 - 1/9,
+    gamma = 2 [(2/3)(5/36) + (1/3)(-1/9)] / (2/9) = 1/2 (read along the other axis, as
+    chains (1, 0), (1, 0), (0, 0), it would be -1/2). And a second layout, chains (1, 0,
+    1, 0) and (1, 1, 1, 1): p = 3/4, R(0) = 3/16, R(1) = (0 + 3) / 6 - 9/16 = -1/16,
+    R(2) = (1 + 2) / 4 - 9/16 = 3/16, R(3) = (0 + 1) / 2 - 9/16 = -1/16, gamma =
+    2 [(3/4)(-1/16) + (1/2)(3/16) + (1/4)(-1/16)] / (3/16) = 1/3."""
+    one = np.array([[1, 0], [1, 0], [0, 0]], dtype=bool)
+    assert ss.correlation_factor(one, 1 / 3) == pytest.approx(0.5, rel=1e-12)
+    two = np.array([[1, 1], [0, 1], [1, 1], [0, 1]], dtype=bool)
+    assert ss.correlation_factor(two, 0.75) == pytest.approx(1 / 3, rel=1e-12)
+
+
+@pytest.mark.parametrize("move", ["metropolis", "acs"])
+def test_each_level_of_a_run_holds_p0_and_its_chains_gamma(move):
+    """A real run (linear limit state, P = 1.3e-3, N = 500, p0 = 0.1), its samples caught
+    level by level through `save`: below each intermediate threshold lie exactly p0 N of
+    the level's samples (so each level's probability is p0 = 0.1, not 51 / 500), the
+    threshold lies between the p0 N-th and next smallest values, the next level's first
+    row of states is those seeds, and each level's gamma is Au-Beck's eq. 27-29 summed
+    here chain by chain (chain c = samples c, c + Nc, c + 2 Nc, ...)."""
+    n, p0, nc = 500, 0.1, 50
+    ns = n // nc
+    seen = []
+    res = ss.subset_simulation(linear(3.0, 4), 4, n=n, p0=p0, seed=3, move=move,
+                               save=lambda st: seen.append(np.array(st["y"])))  # fmt: skip
+    assert res.converged and len(res.levels) >= 3
+    for j, lv in enumerate(res.levels[:-1]):  # the intermediate levels
+        y = seen[j]
+        assert int(np.sum(y <= lv.threshold)) == nc and lv.probability == p0
+        low = np.sort(y)
+        assert low[nc - 1] < lv.threshold < low[nc]
+        nxt = seen[j + 1]
+        assert sorted(nxt[:nc]) == sorted(low[:nc].tolist())  # the seeds start the chains
+    for j, lv in enumerate(res.levels[1:], start=1):
+        below = seen[j] <= lv.threshold
+        p = below.mean()
+        gamma = 0.0
+        for k in range(1, ns):
+            r = (
+                sum(
+                    float(below[c + t * nc]) * float(below[c + (t + k) * nc])
+                    for c in range(nc)
+                    for t in range(ns - k)
+                )
+                / ((ns - k) * nc)
+                - p * p
+            )
+            gamma += 2 * (1 - k / ns) * r / (p * (1 - p))
+        assert lv.gamma == pytest.approx(gamma, rel=1e-9, abs=1e-12)
+
+
 @pytest.mark.parametrize("move", ["metropolis", "acs"])
 @pytest.mark.parametrize("beta,n,runs", [(2.0, 500, 60), (3.0, 500, 60), (4.5, 1000, 60)])
 def test_subset_linear_limit_state(beta, n, runs, move):
