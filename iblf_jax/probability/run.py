@@ -161,8 +161,8 @@ def _what(search: Search, obj: ob.Objective, target: float) -> str:
         kind += f" (z1_bound = {search.z1_bound:g})"
     if kind == "metric":
         kind += f" `{search.metric}` ({search.direction})"
-    return (f"objective `{kind}`" + (", feasible samples only" if search.require_ok else "")
-            + f" at or below {target:g} (what `iblf search` calls falsified)")  # fmt: skip
+    return (f"a crossed constraint (status not ok), or objective `{kind}` at or below "
+            f"{target:g} (what `iblf search` calls falsified)")  # fmt: skip
 
 
 def subset_table(levels: pd.DataFrame) -> list[str]:

@@ -206,7 +206,8 @@ def table_markdown(tab: pd.DataFrame, cfg: Config, target: float) -> str:
         f"Objective `{what}`"
         + (", feasible samples only" if s.require_ok else "")
         + f"; threshold {thr:g} (reached when the {'value >=' if ob.Objective(s.objective, direction=s.direction).sign < 0 else 'value <='} it);"  # noqa: E501
-        f" budget {s.budget} simulations per trial, {s.trials} trials per method.",
+        + (" a sample that crossed a constraint reaches it too;" if objective_of(cfg).event else "")
+        + f" budget {s.budget} simulations per trial, {s.trials} trials per method.",
         "",
         "| " + " | ".join(tab.columns) + " |",
         "|" + "---|" * len(tab.columns),
