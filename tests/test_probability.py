@@ -1116,6 +1116,7 @@ def test_a_box_that_never_fails_states_a_bound(tmp_path, capsys, estimator):
     text = (out / "probability.md").read_text()
     assert "**no failure found**" in text and f"**P < {bound:.2g} at 95 %**" in text
     assert "raise probability.max_levels" not in text
+    assert "c.o.v. **inf**" not in text and "about inf simulations" not in text
     assert json.loads((out / "meta.json").read_text())["upper_bound_95"] == pytest.approx(bound)
     line = capsys.readouterr().out
     assert "no failure found (2 levels" in line or "no failure found (1 level," in line

@@ -197,7 +197,13 @@ def no_failure_lines(result, target: float) -> list[str]:
     last = (f" (the last two: {falling[-2]:.4g}, {falling[-1]:.4g})"
             if len(falling) >= 2 else "")  # fmt: skip
     return [
-        f"- **no failure found** in {result.simulations} simulations: P = 0 is not a "
+        f"- **no failure found** in {result.simulations} simulations"
+        + (
+            ""
+            if result.converged
+            else " (not converged: no level's quantile reached the threshold)"
+        )
+        + ": P = 0 is not a "
         f"measurement. The {n} i.i.d. samples of level 0 alone bound it: **P < "
         f"{upper_bound(n):.2g} at 95 %** (one-sided, 1 - 0.05^(1/{n}), about 3 / {n})"
         f"{came}",
@@ -317,8 +323,10 @@ def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
                       "threshold; the estimate is the last level's fraction times p0 per "
                       "level (raise probability.max_levels)"]  # fmt: skip
         lines += subset_table(levels)
-    if p == 0 and not isinstance(result, MonteCarloResult):
-        lines += no_failure_lines(result, target)
+    if p == 0 and not isinstance(result, MonteCarloResult):  # not "P = 0, c.o.v. inf"
+        at = next(i for i, line in enumerate(lines) if line.startswith("- estimate: "))
+        lines[at : at + 1] = no_failure_lines(result, target)
+        lines = [line for line in lines if not line.startswith("- plain Monte Carlo would")]
     lines += ["", f"## Failure samples: {len(fails)}", ""]
     if len(fails):
         lines += [
