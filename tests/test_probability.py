@@ -1017,7 +1017,7 @@ def test_a_crossed_constraint_is_a_failure_of_every_event(search):
     lim = limit_state(cfg)
     _, target, _ = failure_event(cfg)
     w = np.random.default_rng(0).uniform(size=(100, 7))
-    _, rows = lim.ev.values(w)
+    searched, rows = evaluator(cfg).values(w)  # iblf search's evaluator, and the rows
     crossed = rows["status"] != "ok"
     assert 5 <= crossed.sum() <= 95  # the box is what the test is about
     if search["objective"] == "metric":
@@ -1030,8 +1030,8 @@ def test_a_crossed_constraint_is_a_failure_of_every_event(search):
         late = rows["t_fail"].astype(np.float64) > 0.05  # -(1 - t / t_final) > -0.9
         assert (crossed & late).any()
     expected = crossed | beyond
-    assert np.array_equal(lim(w) <= target, expected)
-    assert np.array_equal(evaluator(cfg).values(w)[0] <= target, expected)  # iblf search
+    assert np.array_equal(lim(w) <= target, expected)  # iblf probability's limit state
+    assert np.array_equal(searched <= target, expected)
 
 
 def test_a_feasible_samples_only_event_is_refused(tmp_path):
