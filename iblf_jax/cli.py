@@ -103,6 +103,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     pr.add_argument("--junit", metavar="FILE", help="with --check: a JUnit XML report")
     pr.add_argument("--quiet", action="store_true", help="no per-level lines, no report")
+    pr.add_argument("--yes", action="store_true", help=YES_HELP)
 
     sm = sub.add_parser("summarize", help="worst-case tables of a (partial) sweep folder")
     sm.add_argument("dir")
@@ -195,6 +196,8 @@ def _confirm(args, cfg, command: str) -> None:
 
     if command == "search":
         est = estimate.search(cfg) if cfg.search is not None else None
+    elif command == "probability":
+        est = estimate.probability(cfg) if cfg.sweep is not None else None
     elif command == "sensitivity":
         from iblf_jax.sensitivity.study import sensitivity_config
 
@@ -276,6 +279,8 @@ def _probability(args) -> None:
 
     cfg = load_config(args.config, args.overrides)
     rules = _rules(args, cfg, "probability")
+    if not args.resume:
+        _confirm(args, cfg, "probability")
     result = probability(cfg, args.out, overwrite=args.overwrite, resume=args.resume,
                          quiet=args.quiet)  # fmt: skip
     print(summary_line(result))

@@ -8,6 +8,8 @@ law for the intervals' coverage.
 from __future__ import annotations
 
 import math
+import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +21,7 @@ from iblf_jax.probability import crossentropy as ce
 from iblf_jax.probability import mixture as mx
 from iblf_jax.probability import subset as ss
 from iblf_jax.probability.montecarlo import montecarlo
+from iblf_jax.schema.probability import Probability
 
 
 def linear(beta: float, dim: int):
@@ -105,6 +108,59 @@ def test_correlation_factor_closed_forms():
     # independent states: gamma is 0 up to sampling noise
     iid = np.random.default_rng(0).uniform(size=(ns, 20000)) < 0.1
     assert abs(ss.correlation_factor(iid, float(iid.mean()))) < 0.1
+
+
+def test_correlation_factor_by_hand_on_a_known_chain_layout():
+    """Chains in columns, states down: chain 0 = (1, 1, 0), chain 1 = (0, 0, 0). By hand:
+    p = 1/3, R(0) = p(1 - p) = 2/9, R(1) = (1 + 0) / 4 - 1/9 = 5/36, R(2) = 0 / 2 - 1/9,
+    gamma = 2 [(2/3)(5/36) + (1/3)(-1/9)] / (2/9) = 1/2 (read along the other axis, as
+    chains (1, 0), (1, 0), (0, 0), it would be -1/2). And a second layout, chains (1, 0,
+    1, 0) and (1, 1, 1, 1): p = 3/4, R(0) = 3/16, R(1) = (0 + 3) / 6 - 9/16 = -1/16,
+    R(2) = (1 + 2) / 4 - 9/16 = 3/16, R(3) = (0 + 1) / 2 - 9/16 = -1/16, gamma =
+    2 [(3/4)(-1/16) + (1/2)(3/16) + (1/4)(-1/16)] / (3/16) = 1/3."""
+    one = np.array([[1, 0], [1, 0], [0, 0]], dtype=bool)
+    assert ss.correlation_factor(one, 1 / 3) == pytest.approx(0.5, rel=1e-12)
+    two = np.array([[1, 1], [0, 1], [1, 1], [0, 1]], dtype=bool)
+    assert ss.correlation_factor(two, 0.75) == pytest.approx(1 / 3, rel=1e-12)
+
+
+@pytest.mark.parametrize("move", ["metropolis", "acs"])
+def test_each_level_of_a_run_holds_p0_and_its_chains_gamma(move):
+    """A real run (linear limit state, P = 1.3e-3, N = 500, p0 = 0.1), its samples caught
+    level by level through `save`: below each intermediate threshold lie exactly p0 N of
+    the level's samples (so each level's probability is p0 = 0.1, not 51 / 500), the
+    threshold lies between the p0 N-th and next smallest values, the next level's first
+    row of states is those seeds, and each level's gamma is Au-Beck's eq. 27-29 summed
+    here chain by chain (chain c = samples c, c + Nc, c + 2 Nc, ...)."""
+    n, p0, nc = 500, 0.1, 50
+    ns = n // nc
+    seen = []
+    res = ss.subset_simulation(linear(3.0, 4), 4, n=n, p0=p0, seed=3, move=move,
+                               save=lambda st: seen.append(np.array(st["y"])))  # fmt: skip
+    assert res.converged and len(res.levels) >= 3
+    for j, lv in enumerate(res.levels[:-1]):  # the intermediate levels
+        y = seen[j]
+        assert int(np.sum(y <= lv.threshold)) == nc and lv.probability == p0
+        low = np.sort(y)
+        assert low[nc - 1] < lv.threshold < low[nc]
+        nxt = seen[j + 1]
+        assert sorted(nxt[:nc]) == sorted(low[:nc].tolist())  # the seeds start the chains
+    for j, lv in enumerate(res.levels[1:], start=1):
+        below = seen[j] <= lv.threshold
+        p = below.mean()
+        gamma = 0.0
+        for k in range(1, ns):
+            r = (
+                sum(
+                    float(below[c + t * nc]) * float(below[c + (t + k) * nc])
+                    for c in range(nc)
+                    for t in range(ns - k)
+                )
+                / ((ns - k) * nc)
+                - p * p
+            )
+            gamma += 2 * (1 - k / ns) * r / (p * (1 - p))
+        assert lv.gamma == pytest.approx(gamma, rel=1e-9, abs=1e-12)
 
 
 @pytest.mark.parametrize("move", ["metropolis", "acs"])
@@ -507,7 +563,7 @@ def test_a_resumed_run_ends_as_the_uninterrupted_one(method, where):
 
 def case1_raw(**probability) -> dict:
     """The rare falsification box at a 0.5 s horizon; failure: a relative margin <= 0.31
-    (about 1 sample in 100 of this box)."""
+    (about 1 sample in 100 of this box). `subset` with Metropolis unless told."""
     return {
         "name": "prob_test",
         "plant": "case1",
@@ -519,7 +575,8 @@ def case1_raw(**probability) -> dict:
             "d_freq": {"low": 0.1, "high": 1.0}, "x1_0": {"low": -0.4, "high": 0.4},
             "x2_0": {"low": -0.5, "high": 0.5}}},
         "search": {"objective": "robustness", "threshold": 0.31},
-        "probability": {"batch": 100, **probability},
+        # subset with Metropolis unless told (the default estimator is subset-is)
+        "probability": {"batch": 100, "estimator": "subset", "move": "metropolis", **probability},
     }  # fmt: skip
 
 
@@ -889,6 +946,121 @@ def test_failure_event_defaults_and_refusals(tmp_path):
     assert not (tmp_path / "never").exists()
 
 
+def test_the_default_estimator_and_an_old_folder_of_the_former_one(tmp_path, capsys):
+    """No estimator named: `subset-is` with `acs` and 3000 importance samples, written out
+    in full. A folder the former default wrote (`subset`, Metropolis, 1000; its text has no
+    `move` line) is refused by `--resume` with the usual message, whether the config names
+    no estimator or names `subset` and 1000 (its move is now `acs`: the text would be the
+    old one, were `move` not written out), never continued."""
+    import re
+
+    from iblf_jax.cli import main
+    from iblf_jax.config import parse_config, to_toml
+
+    raw = case1_raw()
+    del raw["probability"]
+    cfg = parse_config(raw)
+    p = Probability()
+    assert (p.estimator, p.move, p.final_samples, p.per_level) == ("subset-is", "acs", 3000, 1000)
+    text = to_toml(replace(cfg, probability=p))
+    for line in ('estimator = "subset-is"', 'move = "acs"', "final_samples = 3000"):
+        assert line in text
+    old = re.sub(r'move = "acs"\n', "", text).replace('"subset-is"', '"subset"')
+    old = old.replace("final_samples = 3000", "final_samples = 1000")
+    assert parse_config(tomllib.loads(old)).probability.move == "acs"  # what it would mean now
+    named = tmp_path / "named.toml"
+    named.write_text(re.sub(r"\n\[probability\][^\[]*", "\n", old, flags=re.S)
+                     + '\n[probability]\nestimator = "subset"\nfinal_samples = 1000\n')  # fmt: skip
+    plain = tmp_path / "plain.toml"
+    plain.write_text(to_toml(cfg))
+    out = tmp_path / "old"
+    out.mkdir()
+    (out / "config.toml").write_text(old)
+    (out / "meta.json").write_text('{"command": "iblf probability", "state": "running"}')
+    (out / "progress.npz").write_bytes(b"")
+    for src in (plain, named):
+        capsys.readouterr()
+        assert main(["probability", str(src), "--out", str(out), "--resume"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "the config differs" in err, err
+    assert (out / "config.toml").read_text() == old
+
+
+def wide_raw(search: dict) -> dict:
+    """`case1_raw` with initial states and a disturbance wide enough that some samples end
+    `infeasible` (a filtered virtual control at its bound), some before `settle_time`."""
+    raw = case1_raw()
+    raw["sweep"]["vary"] |= {"x1_0": {"low": -0.79, "high": 0.79},
+                             "x2_0": {"low": -2.4, "high": 2.4},
+                             "d_amp": {"low": 0.0, "high": 8.0}}  # fmt: skip
+    raw["search"] = {"batch": 100, **search}
+    return raw
+
+
+@pytest.mark.parametrize("search", [
+    {"objective": "metric", "metric": "margin_rel_min", "threshold": 0.05},
+    {"objective": "metric", "metric": "z1_tail_max", "direction": "max", "threshold": 0.3},
+    {"objective": "robustness", "threshold": -0.9},
+], ids=["margin_rel_min", "z1_tail_max", "robustness below 0"])  # fmt: skip
+def test_a_crossed_constraint_is_a_failure_of_every_event(search):
+    """Real rollouts (0.5 s) of 100 points of a wide box: the failure event of `iblf
+    probability` (its limit state at or below the threshold) and of `iblf search` (its
+    evaluator, the same test) is exactly "status not ok, or the metric beyond its
+    threshold", recomputed here from the decoded rows: a sample that ended `infeasible`
+    with a positive `margin_rel_min`, one that failed before `settle_time` (its tail
+    metric NaN) and one that failed late (robustness above -0.9) all count."""
+    from iblf_jax.config import parse_config
+    from iblf_jax.probability.run import failure_event, limit_state
+    from iblf_jax.search.run import evaluator
+
+    cfg = parse_config(wide_raw(search))
+    lim = limit_state(cfg)
+    _, target, _ = failure_event(cfg)
+    w = np.random.default_rng(0).uniform(size=(100, 7))
+    searched, rows = evaluator(cfg).values(w)  # iblf search's evaluator, and the rows
+    crossed = rows["status"] != "ok"
+    assert 5 <= crossed.sum() <= 95  # the box is what the test is about
+    if search["objective"] == "metric":
+        m = rows[search["metric"]].astype(np.float64)
+        beyond = (m >= 0.3) if search.get("direction") == "max" else (m <= 0.05)
+        # the cases the event was missing: a crossing with a good (or no) metric
+        assert (crossed & ~(m <= 0.05) & np.isfinite(m)).any() or (crossed & np.isnan(m)).any()
+    else:
+        beyond = np.zeros(100, dtype=bool)  # robustness below 0: only crossings count
+        late = rows["t_fail"].astype(np.float64) > 0.05  # -(1 - t / t_final) > -0.9
+        assert (crossed & late).any()
+    expected = crossed | beyond
+    assert np.array_equal(lim(w) <= target, expected)  # iblf probability's limit state
+    assert np.array_equal(searched <= target, expected)
+
+
+def test_a_feasible_samples_only_event_is_refused(tmp_path):
+    """`require_ok = true` (the worst feasible sample) could never fail with `robustness`:
+    refused in one line before anything is written, with every objective."""
+    from iblf_jax.config import parse_config
+    from iblf_jax.probability import probability
+
+    for search in ({"objective": "robustness", "require_ok": True},
+                   {"objective": "tracking", "z1_bound": 0.02, "require_ok": True},
+                   {"objective": "metric", "metric": "z1_max", "threshold": 0.1,
+                    "require_ok": True}):  # fmt: skip
+        with pytest.raises(ValueError, match=r"search\.require_ok = true: iblf probability "
+                           "counts every sample that crosses a constraint"):  # fmt: skip
+            probability(parse_config(wide_raw(search)), tmp_path / "never")
+    assert not (tmp_path / "never").exists()
+
+
+def test_falsified_on_decoded_rows():
+    """The event on a sweep's decoded rows (`from_sweep`): strings for the status."""
+    from iblf_jax.failure import Objective, falsified
+
+    cols = {"status": np.array(["ok", "infeasible", "ok", "state_violation"], dtype=object),
+            "t_fail": np.array([np.inf, 0.1, np.inf, 0.4]),
+            "margin_rel_min": np.array([0.3, 0.4, 0.01, np.nan])}  # fmt: skip
+    obj = Objective("metric", t_final=0.5, metric="margin_rel_min", target=0.05)
+    assert falsified(obj, cols).tolist() == [False, True, True, True]
+
+
 @pytest.mark.parametrize(
     ("settings", "converged", "estimate"),
     [
@@ -921,6 +1093,44 @@ def test_a_subset_run_at_its_limits_writes_its_record(tmp_path, capsys, settings
     if estimate is not None:
         assert f"estimate: **{estimate:.3g}**" in text
         assert "about 1 simulations" in text
+
+
+@pytest.mark.parametrize("estimator", ["subset", "subset-is", "ce"])
+def test_a_box_that_never_fails_states_a_bound(tmp_path, capsys, estimator):
+    """Nothing of this box crosses a constraint at 0.5 s or comes near a zero margin: the
+    report, the terminal line and `meta.json` give the bound of level 0's N i.i.d.
+    samples, `1 - 0.05^(1/N)` at 95 % (computed here), instead of "P = 0, c.o.v. inf"
+    with the advice to raise max_levels."""
+    import json
+
+    from iblf_jax.cli import main
+    from iblf_jax.config import parse_config, to_toml
+
+    raw = case1_raw(estimator=estimator, per_level=50, max_levels=2, final_samples=50)
+    raw["search"]["threshold"] = 0.0
+    src = tmp_path / "c.toml"
+    src.write_text(to_toml(parse_config(raw)))
+    out = tmp_path / "prob"
+    assert main(["probability", str(src), "--out", str(out), "--quiet"]) == 0
+    bound = 1 - 0.05 ** (1 / 50)  # 0.058
+    text = (out / "probability.md").read_text()
+    assert "**no failure found**" in text and f"**P < {bound:.2g} at 95 %**" in text
+    assert "raise probability.max_levels" not in text
+    assert "c.o.v. **inf**" not in text and "about inf simulations" not in text
+    assert json.loads((out / "meta.json").read_text())["upper_bound_95"] == pytest.approx(bound)
+    line = capsys.readouterr().out
+    assert "no failure found (2 levels" in line or "no failure found (1 level," in line
+    assert f"P below {bound:.2g} at 95 %" in line and "c.o.v. inf" not in line
+
+
+def test_one_level_is_one_level():
+    from iblf_jax.probability.run import plural
+
+    assert (plural(1, "level"), plural(0, "level"), plural(3, "level")) == (
+        "1 level",
+        "0 levels",
+        "3 levels",
+    )
 
 
 # ---------------------------------------------------------------- formulas on their own
@@ -960,6 +1170,53 @@ def test_a_normal_input_is_scipys_truncated_normal():
     got = to_box(w)
     np.testing.assert_allclose(got[:, 0], (a + 1.0) / 4.0, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(got[:, 1], w[:, 1])
+
+
+@pytest.mark.parametrize(("mean", "std"), [
+    (-1.3, 0.1), (50.0, 1.0), (-50.0, 1.0), (1.3, 0.1), (-40.0, 1.0), (0.39, 1e-3),
+    (0.0, 0.1), (0.5, 0.1), (-0.4, 0.01), (1e4, 1.0),
+])  # fmt: skip
+def test_a_normal_input_far_in_a_tail_is_its_truncated_law(mean, std):
+    """A mean many standard deviations outside [-0.4, 0.4] (both CDF values rounding to 0
+    or to 1): every quantile is scipy.stats.truncnorm's (tail-stable, log space), the
+    samples lie at the end nearer the mean, and their mean is the truncated law's
+    (scipy's, and far out the closed form of the exponential tail, `std^2 / distance`
+    from the end)."""
+    from iblf_jax.probability.inputs import truncated_normal_unit
+
+    lo, hi = -0.4, 0.4
+    a, b = (lo - mean) / std, (hi - mean) / std
+    w = np.array([0.0, 1e-12, 1e-6, 0.01, 0.1, 0.3, 0.5, 0.7, 0.9, 0.99, 1 - 1e-6, 1.0])
+    got = truncated_normal_unit(w, mean, std, lo, hi)
+    ref = (stats.truncnorm.ppf(w, a, b) - a) / (b - a)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+    assert np.all(np.diff(got) >= 0) and got[0] == 0.0 and got[-1] == 1.0
+    # the law's mean from a fine grid of quantiles (midpoint rule in w) is scipy's
+    grid = (np.arange(20000) + 0.5) / 20000
+    x = lo + (hi - lo) * truncated_normal_unit(grid, mean, std, lo, hi)
+    if abs(mean) < 100:  # (scipy's own mean is off by 3e-5 at 1e4 standard deviations)
+        assert x.mean() == pytest.approx(stats.truncnorm.mean(a, b, loc=mean, scale=std),
+                                         abs=1e-5)  # fmt: skip
+    if abs(mean) > 1:  # far outside: an exponential tail of mean std^2 / distance at the end
+        end = lo if mean < lo else hi
+        assert x.mean() == pytest.approx(
+            end + np.sign(-end) * std**2 / abs(mean - end),
+            rel=0,
+            abs=3 * std**4 / abs(mean - end) ** 3 + 1e-3 * std**2 / abs(mean - end),
+        )  # and the grid's
+
+
+def test_a_normal_input_that_is_numerically_a_point_mass_is_refused(tmp_path, capsys):
+    from iblf_jax.cli import main
+    from iblf_jax.config import parse_config, to_toml
+
+    src = tmp_path / "c.toml"
+    src.write_text(to_toml(parse_config(case1_raw())) + "\n[probability.normal]\n"
+                   "x1_0 = { mean = -3e6, std = 1.0 }\n")  # fmt: skip
+    assert main(["probability", str(src), "--out", str(tmp_path / "never")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "probability.normal.x1_0" in err
+    assert "numerically a point mass at -0.4" in err and not (tmp_path / "never").exists()
 
 
 @pytest.mark.parametrize("max_levels", [1, 2])

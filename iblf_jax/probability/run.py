@@ -1,10 +1,12 @@
 """`iblf probability`: how likely the `[sweep.vary]` box is to fail, and which samples fail.
 
-The failure event is the search's: a sample fails when its `[search]` objective
-(`iblf_jax.search.objective`) is at or below the search's threshold, so `robustness`
-(any constraint crossed), `tracking` with `z1_bound` (the paper's specification) and
-`metric` mean here what they mean to `iblf search`. Without a `[search]` table the
-objective is `robustness` at threshold 0: a failure is a sample that crosses a bound.
+The failure event is the search's (`iblf_jax.failure`): a sample fails when it crosses
+a constraint (its status is not `ok`) or its `[search]` objective is at or below the
+search's threshold, so `robustness` (any constraint crossed), `tracking` with `z1_bound`
+(the paper's specification) and `metric` mean here what they mean to `iblf search`.
+Without a `[search]` table the objective is `robustness` at threshold 0: a failure is a
+sample that crosses a bound. `search.require_ok = true` (the worst *feasible* sample) is
+refused: a crossed constraint is a failure of every event.
 
 The inputs are uniform on the `[sweep.vary]` box (log-uniform on log ranges); a
 parameter named in `[probability.normal]` is normal with that mean and standard
@@ -33,12 +35,14 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy import special
 
+from iblf_jax import failure as ob
 from iblf_jax.config import Config, to_toml
 from iblf_jax.errors import IblfError
+from iblf_jax.failure import Box, Evaluator, objective_of
 from iblf_jax.files import write_atomic, write_text_atomic
 from iblf_jax.probability.crossentropy import CrossEntropyResult, cross_entropy
+from iblf_jax.probability.inputs import input_map
 from iblf_jax.probability.mixture import MixtureResult, subset_importance
 from iblf_jax.probability.montecarlo import (
     MonteCarloResult,
@@ -49,9 +53,6 @@ from iblf_jax.probability.montecarlo import (
 from iblf_jax.probability.subset import SubsetResult, subset_simulation
 from iblf_jax.schema.probability import Probability
 from iblf_jax.schema.search import Search
-from iblf_jax.search import objective as ob
-from iblf_jax.search.box import Box
-from iblf_jax.search.rollout import Evaluator
 from iblf_jax.sweep.store import Store, fingerprint, now_iso
 
 OUTPUTS = ("config.toml", "meta.json", "levels.parquet", "failures.parquet",
@@ -64,38 +65,24 @@ LOCK = ".lock"
 
 
 def failure_event(cfg: Config) -> tuple[ob.Objective, float, Search]:
-    """`(objective, threshold in objective units, the [search] settings used)`."""
-    from iblf_jax.search.run import objective_of
-
+    """`(objective, threshold in objective units, the [search] settings used)`; refuses
+    an event with no threshold, and one of feasible samples only (`require_ok`)."""
     search = cfg.search or Search()
-    obj = objective_of(replace(cfg, search=search))
     if not math.isfinite(search.target):
         raise IblfError(
             "search.threshold: missing; iblf probability with objective = 'metric' needs a "
             "threshold (a failure is a value at or beyond it)"
         )
+    if search.require_ok:
+        raise IblfError(
+            f"search.require_ok = true: iblf probability counts every sample that crosses a "
+            f"constraint as a failure, so an event of feasible samples only is not one it "
+            f"estimates (with objective = {search.objective!r} it could "
+            f"{'never fail' if search.objective == 'robustness' else 'miss every crossing'});"
+            " leave require_ok out, or --set search.require_ok=false"
+        )
+    obj = objective_of(replace(cfg, search=search))
     return obj, float(search.target), search
-
-
-def input_map(box: Box, settings: Probability):
-    """Unit cube of the input law -> unit cube of the box (identity for uniform inputs;
-    the truncated-normal quantile for the parameters of `[probability.normal]`)."""
-    normal = settings.normal or {}
-    cols = []
-    for j, name in enumerate(box.names):
-        if name in normal:
-            lo, hi, n = box.low[j], box.high[j], normal[name]
-            a, b = special.ndtr((lo - n.mean) / n.std), special.ndtr((hi - n.mean) / n.std)
-            cols.append((j, lo, hi, n.mean, n.std, a, b))
-
-    def to_box(w: np.ndarray) -> np.ndarray:
-        x = np.array(w, dtype=np.float64, copy=True)
-        for j, lo, hi, mean, std, a, b in cols:
-            v = mean + std * special.ndtri(a + w[:, j] * (b - a))
-            x[:, j] = np.clip((v - lo) / (hi - lo), 0.0, 1.0)
-        return x
-
-    return to_box
 
 
 @dataclass
@@ -174,8 +161,8 @@ def _what(search: Search, obj: ob.Objective, target: float) -> str:
         kind += f" (z1_bound = {search.z1_bound:g})"
     if kind == "metric":
         kind += f" `{search.metric}` ({search.direction})"
-    return (f"objective `{kind}`" + (", feasible samples only" if search.require_ok else "")
-            + f" at or below {target:g} (what `iblf search` calls falsified)")  # fmt: skip
+    return (f"a crossed constraint (status not ok), or objective `{kind}` at or below "
+            f"{target:g} (what `iblf search` calls falsified)")  # fmt: skip
 
 
 def subset_table(levels: pd.DataFrame) -> list[str]:
@@ -187,6 +174,44 @@ def subset_table(levels: pd.DataFrame) -> list[str]:
                      f"{int(r.simulations)} | {r.acceptance:.2f} | {r.gamma:.2f} | "
                      f"{r['cov']:.3g} |")  # fmt: skip
     return lines
+
+
+def upper_bound(n: int, level: float = 0.95) -> float:
+    """The one-sided upper bound on `P` at `level` when none of `n` i.i.d. samples failed:
+    `1 - (1 - level)^(1 / n)` (about 3 / n at 95 %)."""
+    return 1.0 - (1.0 - level) ** (1.0 / n)
+
+
+def plural(n: int, word: str) -> str:
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def no_failure_lines(result, target: float) -> list[str]:
+    """What a `subset`, `subset-is` or `ce` run that found no failure says instead of its
+    "P = 0, c.o.v. inf": the bound that its first level (i.i.d. samples of the input law)
+    gives, how far down the levels came, and what would help."""
+    n = result.levels[0].samples
+    falling = [lv.threshold for lv in result.levels if lv.threshold > target]
+    came = (f"; the levels came down to an objective of {falling[-1]:.4g} "
+            f"(the threshold is {target:g})" if falling else "")  # fmt: skip
+    last = (f" (the last two: {falling[-2]:.4g}, {falling[-1]:.4g})"
+            if len(falling) >= 2 else "")  # fmt: skip
+    return [
+        f"- **no failure found** in {result.simulations} simulations"
+        + (
+            ""
+            if result.converged
+            else " (not converged: no level's quantile reached the threshold)"
+        )
+        + ": P = 0 is not a "
+        f"measurement. The {n} i.i.d. samples of level 0 alone bound it: **P < "
+        f"{upper_bound(n):.2g} at 95 %** (one-sided, 1 - 0.05^(1/{n}), about 3 / {n})"
+        f"{came}",
+        f"- what would help: a tighter bound needs more i.i.d. samples (`--set "
+        f"probability.estimator=montecarlo --set probability.samples=M` bounds P by about "
+        f"3 / M) or a larger `probability.per_level`; more levels (`max_levels`) help only "
+        f"while the levels' thresholds still fall towards the threshold{last}",
+    ]
 
 
 def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
@@ -239,7 +264,7 @@ def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
             f"- plain Monte Carlo would need about {brute:.3g} simulations for the same "
             f"c.o.v. ({brute / result.simulations:.3g} times as many)",
         ]
-        if not result.converged:
+        if not result.converged and p > 0:  # (nothing found: no_failure_lines)
             lines += [f"- **the subset stage did not converge**: {s.max_levels} levels did "
                       "not reach the threshold, so the mixture is fitted to samples that do "
                       "not fail; the estimate is unbiased but may have a large c.o.v. (raise "
@@ -267,7 +292,7 @@ def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
             "cannot span, the proposal follows one of them, and the estimate is low with an "
             "optimistic c.o.v. (on the paper's Case 1 rare box: 4.2e-4 against 8.9e-4)",
         ]
-        if not result.converged:
+        if not result.converged and p > 0:  # (nothing found: no_failure_lines)
             lines += [f"- **not converged**: {s.max_levels} levels did not bring the "
                       "proposal's quantile to the threshold; the estimate is still "
                       "unbiased but its c.o.v. may be unreliable (raise "
@@ -293,11 +318,15 @@ def markdown(cfg: Config, result, lim: LimitState, levels: pd.DataFrame,
             f"- plain Monte Carlo would need about {brute:.3g} simulations for the same "
             f"c.o.v. ({brute / result.simulations:.3g} times as many)",
         ]
-        if not result.converged:
+        if not result.converged and p > 0:  # (nothing found: no_failure_lines)
             lines += [f"- **not converged**: {s.max_levels} levels did not reach the "
                       "threshold; the estimate is the last level's fraction times p0 per "
                       "level (raise probability.max_levels)"]  # fmt: skip
         lines += subset_table(levels)
+    if p == 0 and not isinstance(result, MonteCarloResult):  # not "P = 0, c.o.v. inf"
+        at = next(i for i, line in enumerate(lines) if line.startswith("- estimate: "))
+        lines[at : at + 1] = no_failure_lines(result, target)
+        lines = [line for line in lines if not line.startswith("- plain Monte Carlo would")]
     lines += ["", f"## Failure samples: {len(fails)}", ""]
     if len(fails):
         lines += [
@@ -415,6 +444,8 @@ def _meta(cfg: Config, started: str, wall_s: float, result, lim: LimitState) -> 
                  "subset_simulations": result.subset.simulations}  # fmt: skip
     else:
         meta |= {"levels": len(result.levels), "converged": result.converged}
+    if result.estimate == 0 and not isinstance(result, MonteCarloResult):
+        meta["upper_bound_95"] = upper_bound(result.levels[0].samples)  # one-sided
     return meta
 
 
@@ -610,8 +641,13 @@ def summary_line(r: ProbabilityResult) -> str:
         what = describe(res.interval, res.failed, res.simulations)
     else:
         n_levels = len(res.levels) - isinstance(res, CrossEntropyResult | MixtureResult)
-        what = (f"P = {r.estimate:.3g}, c.o.v. {r.cov:.3g}, {n_levels} levels, "
+        what = (f"P = {r.estimate:.3g}, c.o.v. {r.cov:.3g}, {plural(n_levels, 'level')}, "
                 f"{r.simulations} simulations")  # fmt: skip
+        if r.estimate == 0:
+            n = res.levels[0].samples
+            what = (f"no failure found ({plural(n_levels, 'level')}, {r.simulations} "
+                    f"simulations): P below {upper_bound(n):.2g} at 95 % (one-sided, from "
+                    f"level 0's {n} i.i.d. samples)")  # fmt: skip
     return f"probability of failure: {what}; wrote {r.out}/probability.md"
 
 
@@ -646,14 +682,14 @@ def from_sweep(
     if bad:
         raise IblfError(f"{store.out}: {len(bad)} part(s) do not hold what they claim "
                          f"({bad[0].path.name}: {bad[0].problem})")  # fmt: skip
-    obj, target, _ = failure_event(cfg)
+    obj, _, _ = failure_event(cfg)
     failed, n, rows = 0, 0, []
     for part in store.iter_parts():
         cols = {k: np.full(len(part), v, dtype=np.float64) for k, v in cfg.params.items()}
         for c in part.columns:
             v = part[c].to_numpy()
             cols[c] = v if v.dtype == object else v.astype(np.float64, copy=False)
-        fail = np.asarray(ob.evaluate(obj, cols)) <= target
+        fail = np.asarray(ob.falsified(obj, cols))
         failed, n = failed + int(fail.sum()), n + len(part)
         rows.append(part[fail])
     if n == 0:
