@@ -49,6 +49,10 @@ def _parser() -> argparse.ArgumentParser:
                     help="run the chunks on Dask: local:N (N worker processes) or a "
                     "scheduler address such as tcp://HOST:8786")  # fmt: skip
     sw.add_argument("--yes", action="store_true", help=YES_HELP)
+    sw.add_argument("--check", action="store_true",
+                    help="judge the finished sweep by the config's [expect] rules (exit 1 "
+                    "when one fails)")  # fmt: skip
+    sw.add_argument("--junit", metavar="FILE", help="with --check: a JUnit XML report")
     sw.add_argument(
         "--quiet",
         action="store_true",
@@ -72,6 +76,12 @@ def _parser() -> argparse.ArgumentParser:
     sr_mode = sr.add_mutually_exclusive_group()
     sr_mode.add_argument("--resume", action="store_true", help="complete an interrupted search")
     sr_mode.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
+    sr.add_argument(
+        "--check",
+        action="store_true",
+        help="judge the result by the config's [expect] rules (exit 1 when one fails)",
+    )
+    sr.add_argument("--junit", metavar="FILE", help="with --check: a JUnit XML report")
     sr.add_argument("--quiet", action="store_true", help="no per-trial lines, no table")
     sr.add_argument("--yes", action="store_true", help=YES_HELP)
 
@@ -86,10 +96,37 @@ def _parser() -> argparse.ArgumentParser:
         help="go on with an interrupted run in DIR from its last level",
     )
     pr_mode.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
+    pr.add_argument(
+        "--check",
+        action="store_true",
+        help="judge the result by the config's [expect] rules (exit 1 when one fails)",
+    )
+    pr.add_argument("--junit", metavar="FILE", help="with --check: a JUnit XML report")
     pr.add_argument("--quiet", action="store_true", help="no per-level lines, no report")
+    pr.add_argument("--yes", action="store_true", help=YES_HELP)
 
     sm = sub.add_parser("summarize", help="worst-case tables of a (partial) sweep folder")
     sm.add_argument("dir")
+
+    ck = sub.add_parser("check", help="judge a finished result folder by [expect] rules")
+    ck.add_argument("dir")
+    ck.add_argument(
+        "--expect",
+        metavar="FILE",
+        help="the [expect] table of this TOML file (default: DIR/expect.toml)",
+    )
+    ck.add_argument("--junit", metavar="FILE", help="also write a JUnit XML report")
+
+    cp = sub.add_parser("compare", help="two sweep folders of the same design, sample by sample")
+    cp.add_argument("a", metavar="A")
+    cp.add_argument("b", metavar="B")
+    cp.add_argument("--out", help="output folder (default B-vs-NAME, beside B)")
+    cp.add_argument(
+        "--expect",
+        metavar="FILE",
+        help="judge B by the [expect] table of this TOML file (rules may name A)",
+    )
+    cp.add_argument("--junit", metavar="FILE", help="with --expect: a JUnit XML report")
 
     rp = sub.add_parser("reproduce", help="the paper's four runs, Figs. 1-13, claims.md")
     rp.add_argument("--out", default="results/reproduce")
@@ -120,12 +157,36 @@ def _sweep(args) -> None:
     cfg = load_config(args.config, args.overrides)
     if args.samples is not None:
         cfg = with_samples(cfg, args.samples)
+    rules = _rules(args, cfg, "sweep")  # refused before anything runs
     if not getattr(args, "resume", False):
         _confirm(args, cfg, "sweep")
     out = run_sweep(cfg, args.out, resume=args.resume, overwrite=args.overwrite,
                     quiet=args.quiet, scheduler=args.scheduler)  # fmt: skip
     print(written_headline(out))
     _audit_warning(out)
+    return _judge(args, out, rules)
+
+
+def _check(args) -> int:
+    from iblf_jax.gate import check
+
+    result = check(args.dir, args.expect, junit=args.junit)
+    print(result.text())
+    return 0 if result.passed else 1
+
+
+def _compare(args) -> int:
+    from iblf_jax.gate import compare
+
+    if args.junit and not args.expect:
+        from iblf_jax.errors import IblfError
+
+        raise IblfError("--junit reports the verdicts of --expect FILE: give both")
+    cmp = compare(args.a, args.b, args.out, expect=args.expect, junit=args.junit)
+    if cmp.check is not None:
+        print(cmp.check.text())
+    print(cmp.headline())
+    return 0 if cmp.check is None or cmp.check.passed else 1
 
 
 def _confirm(args, cfg, command: str) -> None:
@@ -135,6 +196,8 @@ def _confirm(args, cfg, command: str) -> None:
 
     if command == "search":
         est = estimate.search(cfg) if cfg.search is not None else None
+    elif command == "probability":
+        est = estimate.probability(cfg) if cfg.sweep is not None else None
     elif command == "sensitivity":
         from iblf_jax.sensitivity.study import sensitivity_config
 
@@ -181,10 +244,32 @@ def _search(args) -> None:
     from iblf_jax.search import search
 
     cfg = load_config(args.config, args.overrides)
+    rules = _rules(args, cfg, "search")
     if not getattr(args, "resume", False):
         _confirm(args, cfg, "search")
     result = search(cfg, args.out, overwrite=args.overwrite, resume=args.resume, quiet=args.quiet)
     print(f"wrote {result.out}/table.md, history.parquet, worst.md and best_so_far.png")
+    return _judge(args, result.out, rules)
+
+
+def _rules(args, cfg, command: str):
+    """`--check`'s rules, refused before the command runs (None without `--check`)."""
+    if not (args.check or args.junit):
+        return None
+    from iblf_jax.gate.check import sweep_rules
+
+    return sweep_rules(cfg, args.check, args.junit, command)
+
+
+def _judge(args, out, rules) -> int:
+    """`--check` at the end of a command: the verdicts, exit 1 when one fails."""
+    if rules is None:
+        return 0
+    from iblf_jax.gate import check
+
+    result = check(out, rules, junit=args.junit)
+    print(result.text())
+    return 0 if result.passed else 1
 
 
 def _probability(args) -> None:
@@ -193,8 +278,13 @@ def _probability(args) -> None:
     from iblf_jax.probability.run import summary_line
 
     cfg = load_config(args.config, args.overrides)
-    print(summary_line(probability(cfg, args.out, overwrite=args.overwrite, resume=args.resume,
-                                   quiet=args.quiet)))  # fmt: skip
+    rules = _rules(args, cfg, "probability")
+    if not args.resume:
+        _confirm(args, cfg, "probability")
+    result = probability(cfg, args.out, overwrite=args.overwrite, resume=args.resume,
+                         quiet=args.quiet)  # fmt: skip
+    print(summary_line(result))
+    return _judge(args, result.out, rules)
 
 
 def _summarize(args) -> None:
@@ -211,7 +301,7 @@ def _reproduce(args) -> None:
 
 COMMANDS = {"simulate": _simulate, "sweep": _sweep, "summarize": _summarize,
             "reproduce": _reproduce, "sensitivity": _sensitivity, "search": _search,
-            "probability": _probability}  # fmt: skip
+            "probability": _probability, "check": _check, "compare": _compare}  # fmt: skip
 
 
 _INTERRUPTED = []  # set by `_interrupt`: a KeyboardInterrupt that some library swallowed
@@ -294,7 +384,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
         try:
-            COMMANDS[args.command](args)
+            code = COMMANDS[args.command](args) or 0  # 1: an expectation failed (check)
             if _INTERRUPTED:  # the interrupt was swallowed on its way up: still an interrupt
                 raise KeyboardInterrupt
         except IblfError as err:
@@ -311,7 +401,7 @@ def main(argv: list[str] | None = None) -> int:
             sys.stderr.flush()
             os._exit(130)
         return 130
-    return 0
+    return code
 
 
 if __name__ == "__main__":

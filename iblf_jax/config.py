@@ -17,9 +17,11 @@ from typing import Any
 from iblf_jax.designs.sampling import check_design
 from iblf_jax.designs.vary import Choice, Range, VarySpec
 from iblf_jax.errors import IblfError
+from iblf_jax.model_checks import check_model
 from iblf_jax.params import CONTROLLERS, Spec, default_params, param_names
 from iblf_jax.plants import Plant, get_plant
 from iblf_jax.schema.execution import Execution, parse_execution
+from iblf_jax.schema.expect import Expect, parse_expect
 from iblf_jax.schema.probability import (
     Probability,
     normal_items,
@@ -40,7 +42,16 @@ __all__ = [
 
 _NAME = re.compile(r"[A-Za-z0-9_\-][A-Za-z0-9_.\-]*")
 TOP_KEYS = ("name", "plant", "params", "simulation", "sweep", "sensitivity", "execution", "search",
-            "probability")  # fmt: skip
+            "probability", "expect")  # fmt: skip
+
+
+# Names no parameter may have: a static setting ([params] refuses it, so the written
+# config.toml would not load back) and the top-level keys (`--set name=...` sets those).
+_RESERVED = {
+    **{key: "a static setting, which [params] and [sweep.vary] refuse" for key in STATIC_KEYS},
+    "name": "the config's name (--set name=... sets that)",
+    "plant": "the config's plant (--set plant=... sets that)",
+}
 
 
 @dataclass(frozen=True)
@@ -56,6 +67,9 @@ class Config:
     execution: Execution = Execution()  # noqa: RUF009 (frozen, likewise)
     search: Search | None = None  # `iblf search` (iblf_jax/schema/search.py)
     probability: Probability | None = None  # `iblf probability` (iblf_jax/probability/)
+    # `iblf check` (iblf_jax/schema/expect.py): a judgement of the results, never written
+    # into config.toml (adding a rule changes no fingerprint)
+    expect: Expect | None = None
 
     @property
     def plant_model(self) -> Plant:
@@ -186,7 +200,7 @@ def apply_overrides(raw: Mapping, overrides: Sequence[str]) -> dict:
         elif "." in name:
             table, key = name.split(".", 1)
             tables = ("simulation", "sweep", "params", "sensitivity", "execution", "search",
-                      "probability")  # fmt: skip
+                      "probability", "expect")  # fmt: skip
             if table not in tables:
                 raise IblfError(f"--set {name}: tables are {', '.join(tables)}")
             out.setdefault(table, {})[key] = value
@@ -232,6 +246,8 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
     sim_table = _table(raw, "simulation")
     controller = controller_name(sim_table.get("controller", "iblf"))  # first: it decides the
     # parameter names
+    simulation = parse_simulation(sim_table)
+    check_model(plant, controller, simulation.dtype, _RESERVED)  # before any default is computed
     allowed = param_names(plant, controller)
     given = _table(raw, "params")
     params = default_params(plant, controller)
@@ -247,7 +263,6 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
                 "; allowed: " + ", ".join(allowed)
             )
         params[key] = finite(f"params.{key}", value)
-    simulation = parse_simulation(_table(raw, "simulation"))
     _check_vary_names(raw, plant, controller, allowed)
     sweep = parse_sweep(_table(raw, "sweep"), allowed) if "sweep" in raw else None
     _check_values(params, sweep.vary if sweep else {}, plant)
@@ -275,9 +290,14 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
         probability = parse_probability(raw["probability"], sweep.vary)
     if sweep is not None and (search or probability):  # their box: refused now, not at use
         check_box(sweep.vary)
+    expect = None
+    if "expect" in raw:
+        from iblf_jax.metrics import metric_names
+
+        expect = parse_expect(raw["expect"], metric_names(plant, controller))
     return Config(name=name, plant=raw["plant"], params=params, simulation=simulation, sweep=sweep,
                   sensitivity=sens, execution=execution, search=search,
-                  probability=probability)  # fmt: skip
+                  probability=probability, expect=expect)  # fmt: skip
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
