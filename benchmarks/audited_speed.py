@@ -56,7 +56,7 @@ def _segmented(spec, params):
 def main() -> None:
     import iblf_jax
 
-    iblf_jax.setup()  # x64, one CPU device per core (the script owns its process)
+    iblf_jax.setup(compilation_cache=False)  # x64, CPU devices; compiles are timed: no cache
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=1024)
     ap.add_argument("--runs", default="rk4:1e-3,etd4:1e-3")

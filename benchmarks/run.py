@@ -235,7 +235,9 @@ def _run_iblf(fast: bool, dtype: str, batch: int, steps: int, min_time: float, s
 
     import iblf_jax
 
-    iblf_jax.setup()  # the CPU device count (before any backend starts), float64
+    # the CPU device count (before any backend starts), float64; no compilation cache:
+    # the compile time is measured
+    iblf_jax.setup(compilation_cache=False)
     from iblf_jax.batching import batch_sharding, batched_rollout
 
     names = iblf_jax.param_names(iblf_jax.CASE1)

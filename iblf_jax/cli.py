@@ -2,8 +2,10 @@
 
 Every error a user can cause (an `iblf_jax.errors.IblfError`, or an `OSError` the checks
 could not foresee) is one line on stderr and exit code 2; any other exception is a bug and
-shows its traceback. Ctrl-C at any moment exits with code 130 (the process ends without
-running interpreter shutdown, during which XLA's threads could crash it).
+shows its traceback. Ctrl-C at any moment exits with code 130, and SIGTERM (what a batch
+scheduler sends) exits likewise with code 143: each records `interrupted` in the folder it
+was writing (the process ends without running interpreter shutdown, during which XLA's
+threads could crash it). Nothing heavy is imported before the arguments are read.
 """
 
 from __future__ import annotations
@@ -99,10 +101,11 @@ def _parser() -> argparse.ArgumentParser:
 
 def _simulate(args) -> None:
     from iblf_jax.config import load_config
+
+    cfg = load_config(args.config, args.overrides)  # before the heavy imports: a refusal is quick
     from iblf_jax.run import simulate_config
     from iblf_jax.status import OK_LABEL
 
-    cfg = load_config(args.config, args.overrides)
     result = simulate_config(cfg, args.out, overwrite=args.overwrite)
     m = result.metrics
     print(f"{cfg.name}: status {m['status']}"
@@ -114,10 +117,11 @@ def _simulate(args) -> None:
 
 def _sweep(args) -> None:
     from iblf_jax.config import load_config, with_samples
+
+    cfg = load_config(args.config, args.overrides)
     from iblf_jax.sweep.runner import run_sweep
     from iblf_jax.sweep.summary import written_headline
 
-    cfg = load_config(args.config, args.overrides)
     if args.samples is not None:
         cfg = with_samples(cfg, args.samples)
     if not getattr(args, "resume", False):
@@ -165,9 +169,10 @@ def _audit_warning(out) -> None:
 
 def _sensitivity(args) -> None:
     from iblf_jax.config import load_config
-    from iblf_jax.sensitivity import sensitivity
 
     cfg = load_config(args.config, args.overrides)
+    from iblf_jax.sensitivity import sensitivity
+
     if not getattr(args, "resume", False):
         _confirm(args, cfg, "sensitivity")
     result = sensitivity(cfg, args.out, resume=args.resume, overwrite=args.overwrite,
@@ -178,9 +183,10 @@ def _sensitivity(args) -> None:
 
 def _search(args) -> None:
     from iblf_jax.config import load_config
-    from iblf_jax.search import search
 
     cfg = load_config(args.config, args.overrides)
+    from iblf_jax.search import search
+
     if not getattr(args, "resume", False):
         _confirm(args, cfg, "search")
     result = search(cfg, args.out, overwrite=args.overwrite, resume=args.resume, quiet=args.quiet)
@@ -189,10 +195,11 @@ def _search(args) -> None:
 
 def _probability(args) -> None:
     from iblf_jax.config import load_config
+
+    cfg = load_config(args.config, args.overrides)
     from iblf_jax.probability import probability
     from iblf_jax.probability.run import summary_line
 
-    cfg = load_config(args.config, args.overrides)
     print(summary_line(probability(cfg, args.out, overwrite=args.overwrite, resume=args.resume,
                                    quiet=args.quiet)))  # fmt: skip
 
@@ -255,44 +262,61 @@ def _unraisable(hook) -> None:
     """`sys.unraisablehook`: a KeyboardInterrupt dropped by a finalizer `_in_finalizer`
     does not recognise (a weakref callback) is re-sent quietly; the rest as Python does."""
     if issubclass(hook.exc_type, KeyboardInterrupt):
-        _redeliver(signal.SIGINT)
+        _redeliver(_INTERRUPTED[-1] if _INTERRUPTED else signal.SIGINT)
         return
     sys.__unraisablehook__(hook)
 
 
 def _early_interrupt(signum, frame) -> None:
-    """Ctrl-C while the command starts (importing JAX takes seconds): end at once, one line."""
-    os.write(2, b"iblf: interrupted\n")
-    os._exit(130)
+    """Ctrl-C or SIGTERM while the command starts (importing JAX takes seconds): end at
+    once, one line."""
+    os.write(
+        2, b"iblf: interrupted (SIGTERM)\n" if signum == signal.SIGTERM else b"iblf: interrupted\n"
+    )
+    os._exit(_exit_code([signum]))
+
+
+def _exit_code(signals) -> int:
+    """130 for Ctrl-C, 143 (128 + 15) once a SIGTERM came, as a shell reports them."""
+    return 128 + signal.SIGTERM if signal.SIGTERM in signals else 130
+
+
+# The signals the console script turns into KeyboardInterrupt (SIGTERM: what a batch
+# scheduler sends), each only while it still has Python's default handling.
+_HANDLED = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL}
 
 
 def _setup_process(console: bool) -> None:
-    """The command's process: the current folder on the import path and its interrupt
-    handling (the console script only: `argv` not given), then `iblf_jax.setup()` (CPU
-    devices, float64)."""
+    """The command's process, once its arguments are read: its interrupt handling (the
+    console script only: `argv` not given), `iblf_jax.setup()` (CPU devices, float64) and
+    the user's compilation cache (`iblf_jax/cache.py`)."""
+    from iblf_jax.cache import use_compilation_cache
     from iblf_jax.process import setup
 
-    if console and os.getcwd() not in sys.path:  # a config's "pkg.mod:NAME" may live here,
-        sys.path.insert(0, os.getcwd())  # as for `python -m` (iblf_jax.references)
-    handled = console and signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    if handled:  # not when a parent ignores SIGINT
-        try:
-            signal.signal(signal.SIGINT, _early_interrupt)
-        except ValueError:  # not the main thread
-            handled = False
-    setup()
+    handled = [s for s, default in _HANDLED.items() if console and signal.getsignal(s) is default]
+    try:  # not a signal a parent ignores
+        for signum in handled:
+            signal.signal(signum, _early_interrupt)
+    except ValueError:  # not the main thread
+        handled = []
+    setup(compilation_cache=False)
+    problem = use_compilation_cache()
+    if problem:
+        print(f"iblf: warning: {problem}", file=sys.stderr)
+    for signum in handled:
+        signal.signal(signum, _interrupt)  # Ctrl-C as usual from here, SIGTERM likewise
     if handled:
-        signal.signal(signal.SIGINT, _interrupt)  # Ctrl-C as usual from here
         sys.unraisablehook = _unraisable
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The `iblf` command. It owns its process: it sets it up first (`_setup_process`)."""
+    """The `iblf` command. It owns its process: it reads its arguments (no JAX imported
+    yet: `--help` is instant), then sets the process up (`_setup_process`)."""
     from iblf_jax.errors import IblfError
 
-    _setup_process(console=argv is None)
     try:
         args = _parser().parse_args(argv)
+        _setup_process(console=argv is None)
         try:
             COMMANDS[args.command](args)
             if _INTERRUPTED:  # the interrupt was swallowed on its way up: still an interrupt
@@ -305,12 +329,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"iblf {args.command}: error: {err.strerror or err}{where}", file=sys.stderr)
             return 2
     except KeyboardInterrupt as err:  # a command may say what it kept (`; ...`)
-        print("iblf: interrupted" + (f"; {err}" if str(err) else ""), file=sys.stderr)
+        term = " (SIGTERM)" if signal.SIGTERM in _INTERRUPTED else ""
+        print(f"iblf: interrupted{term}" + (f"; {err}" if str(err) else ""), file=sys.stderr)
+        code = _exit_code(_INTERRUPTED)
         if argv is None:  # the console script: end now, before XLA's threads are torn down
             sys.stdout.flush()
             sys.stderr.flush()
-            os._exit(130)
-        return 130
+            os._exit(code)
+        return code
     return 0
 
 

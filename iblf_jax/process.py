@@ -17,6 +17,9 @@ computation:
 - **float64.** `setup` turns on `jax_enable_x64`; every array the package builds is cast
   to the dtype of its config, so float32 runs stay float32. Without it a float64 run is
   refused (`require_x64`) with a line that says how to turn it on.
+- **Compilation cache.** `setup` points JAX's persistent compilation cache at the user's
+  cache folder (`iblf_jax/cache.py`: `~/.cache/iblf-jax/`, `IBLF_CACHE_DIR=off` turns it
+  off), so a second run of the same program reads its executable instead of compiling.
 
 The interrupt handler of the `iblf` command is the command's own (`cli.main`).
 """
@@ -24,6 +27,7 @@ The interrupt handler of the `iblf` command is the command's own (`cli.main`).
 from __future__ import annotations
 
 import os
+import warnings
 
 from iblf_jax.errors import IblfError
 
@@ -42,8 +46,10 @@ def cpu_device_flags(environ=os.environ) -> str | None:
     return f"{flags} --{DEVICES_FLAG}={count}".strip()
 
 
-def setup(*, x64: bool = True, cpu_devices: bool = True) -> None:
-    """Set up this process for iblf-jax: one XLA CPU device per core, float64 on.
+def setup(*, x64: bool = True, cpu_devices: bool = True, compilation_cache: bool = True) -> None:
+    """Set up this process for iblf-jax: one XLA CPU device per core, float64 on, the
+    user's persistent compilation cache (a folder that cannot be trusted: a warning, and
+    no cache).
 
     Idempotent. Call it before the first JAX computation (the device count is read when
     JAX starts its backends).
@@ -54,6 +60,11 @@ def setup(*, x64: bool = True, cpu_devices: bool = True) -> None:
         import jax
 
         jax.config.update("jax_enable_x64", True)
+    if compilation_cache:
+        from iblf_jax.cache import use_compilation_cache
+
+        if problem := use_compilation_cache():
+            warnings.warn(problem, stacklevel=2)
 
 
 def require_x64(dtype: str) -> None:

@@ -22,7 +22,7 @@ from typing import NamedTuple
 
 import iblf_jax as ib
 
-ib.setup()  # before the first JAX computation of the session
+ib.setup(compilation_cache=False)  # before the first JAX computation; the cache: below
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -16,7 +16,6 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-from scipy.stats import qmc
 
 from iblf_jax.errors import IblfError
 from iblf_jax.schema.values import is_integer
@@ -48,6 +47,8 @@ def check_saltelli(d: int, samples: object) -> int:
 
 def saltelli_unit(d: int, seed: int, start: int, stop: int) -> np.ndarray:
     """Rows `start:stop` of the design in the unit cube, shape `(stop - start, d)`."""
+    from scipy.stats import qmc  # here: checking a design imports no scipy
+
     if not 0 <= start <= stop:
         raise IblfError(f"rows {start}:{stop}: need 0 <= start <= stop")
     per = rows_per_base(d)

@@ -1,7 +1,8 @@
 """Designs over a `[sweep.vary]` box: parameter samples, whole or chunk by chunk
 (docs/design.md §5.5).
 
-Pure numpy + ``scipy.stats.qmc``; no JAX and no I/O. :func:`draw_samples` turns the specs
+Pure numpy + ``scipy.stats.qmc`` (imported by the methods that draw with it: checking a
+design imports no scipy); no JAX and no I/O. :func:`draw_samples` turns the specs
 of :func:`iblf_jax.designs.vary.parse_vary` into one float64 column per parameter, all of
 the same length ``N``, with one of five methods:
 
@@ -23,7 +24,6 @@ import warnings
 from typing import Any
 
 import numpy as np
-from scipy.stats import qmc
 
 from iblf_jax.designs.saltelli import check_saltelli, saltelli_unit
 from iblf_jax.designs.vary import Choice, Range, VarySpec, vary_key
@@ -99,11 +99,15 @@ def _unit_random(n: int, d: int, seed: int) -> np.ndarray:
 
 def _unit_lhs(n: int, d: int, seed: int) -> np.ndarray:
     """A Latin hypercube: one point per stratum ``[j/n, (j+1)/n)`` in every dimension."""
+    from scipy.stats import qmc
+
     return qmc.LatinHypercube(d, seed=seed).random(n)
 
 
 def _unit_sobol(n: int, d: int, seed: int) -> np.ndarray:
     """The first ``n`` points of a scrambled Sobol' sequence."""
+    from scipy.stats import qmc
+
     engine = qmc.Sobol(d, scramble=True, seed=seed)
     m = n.bit_length() - 1
     if n == 1 << m:
@@ -223,6 +227,8 @@ def _random_rows(d: int, seed: int, start: int, stop: int) -> np.ndarray:
 
 def sobol_rows(d: int, seed: int, start: int, stop: int) -> np.ndarray:
     """Rows `start:stop` of `_unit_sobol(n, d, seed)`: the sequence fast-forwarded."""
+    from scipy.stats import qmc
+
     engine = qmc.Sobol(d, scramble=True, seed=seed)
     if start:
         engine.fast_forward(start)
