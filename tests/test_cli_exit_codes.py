@@ -3,8 +3,9 @@
 0 when the command returns; 2 and one line `iblf CMD: error: ...` for an `IblfError`
 (bad input, a busy folder) and for an `OSError` the checks could not foresee (with the
 file it names); 130 and `iblf: interrupted` for Ctrl-C, also when a library swallowed
-the KeyboardInterrupt on its way up; argparse's 2 for a malformed command line. Each
-branch is reached through a stand-in command, then the real commands' refusals.
+the KeyboardInterrupt on its way up; 143 and `iblf: interrupted (SIGTERM)` for SIGTERM;
+argparse's 2 for a malformed command line. Each branch is reached through a stand-in
+command, then the real commands' refusals.
 """
 
 from __future__ import annotations
@@ -48,6 +49,11 @@ def swallowed(args):  # a library caught the KeyboardInterrupt; `_interrupt` rem
     cli._INTERRUPTED.append(signal.SIGINT)
 
 
+def terminated(args):  # SIGTERM, turned into a KeyboardInterrupt by `_interrupt`
+    cli._INTERRUPTED.append(signal.SIGTERM)
+    raise KeyboardInterrupt
+
+
 CASES = [
     (ok, 0, "", "done\n"),
     (bad_value, 2, "iblf summarize: error: sweep.samples = -1: must be a positive integer\n", ""),
@@ -57,6 +63,7 @@ CASES = [
      "(D/samples/part-00001.parquet)\n", ""),
     (interrupted, 130, "iblf: interrupted\n", ""),
     (swallowed, 130, "iblf: interrupted\n", ""),
+    (terminated, 143, "iblf: interrupted (SIGTERM)\n", ""),
 ]  # fmt: skip
 
 

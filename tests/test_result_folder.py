@@ -399,6 +399,25 @@ def test_ctrl_c_exits_130_cleanly_and_leaves_a_resumable_folder(tmp_path, refere
         assert_frame_equal(read_rows(out), reference, check_exact=True)
 
 
+def test_sigterm_ends_like_ctrl_c_and_the_record_says_interrupted(tmp_path, reference):
+    """A batch scheduler's SIGTERM: the lines of a Ctrl-C, saying so, exit code 143
+    (128 + 15), the invocation recorded `interrupted` (not left `running`), and the
+    folder resumes to the rows."""
+    cfg_path = write_config(tmp_path / "c.toml", config())
+    out = tmp_path / "D"
+    proc = cli_proc(["sweep", str(cfg_path), "--out", str(out), "--quiet"],
+                    {"delay_s": 1.0}, tmp_path)  # fmt: skip
+    wait_for_parts(out, 1, proc)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 143, err
+    assert err.splitlines()[-1] == "iblf: interrupted (SIGTERM)" and "Traceback" not in err, err
+    (invocation,) = json.loads((out / "meta.json").read_text())["invocations"]
+    assert invocation["state"] == "interrupted" and invocation["pid"] == proc.pid
+    run_sweep(config(), out, quiet=True, report=False, resume=True)
+    assert_frame_equal(read_rows(out), reference, check_exact=True)
+
+
 # ---------------------------------------------------------------- 10. permissions follow the umask
 
 
