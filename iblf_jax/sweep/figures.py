@@ -17,6 +17,12 @@ COLOURS = {StatusCode.OK: "tab:green", StatusCode.STATE_VIOLATION: "tab:red",
            StatusCode.NONFINITE: "black"}  # fmt: skip
 
 
+# Fixed layouts (iblf_jax.report.MARGINS, inches): room for a suptitle above the titles,
+# for a colour bar's ticks and label right of an axes, for long labels of log axes.
+_SUPTITLED = {"top": 0.65}
+_COLOURBAR = {"right": 0.9, "wgap": 1.5}
+
+
 def _by_status(ax, rows, x, y, **kw):
     for status in StatusCode:
         g = rows[rows["status"] == status.label]
@@ -39,7 +45,8 @@ def _log_axis(cfg: Config, name: str) -> bool:
 def worst_vs_parameter(rows: pd.DataFrame, bins: pd.DataFrame, cfg: Config, name: str):
     """Feasible fraction, worst relative margin and tail tracking error against one
     varied parameter."""
-    fig, (ax_f, ax_m, ax_e) = subplots(1, 3, figsize=(15, 3.8), layout="constrained")
+    fig, (ax_f, ax_m, ax_e) = subplots(1, 3, figsize=(15, 3.8),
+                                       margins={**_SUPTITLED, "wgap": 1.3})  # fmt: skip
     b = bins[bins["parameter"] == name]
     mid = 0.5 * (b["bin_low"] + b["bin_high"])
     ax_f.hlines(b["ok_fraction"], b["bin_low"], b["bin_high"], color="tab:green", lw=2.5)
@@ -68,7 +75,8 @@ def worst_vs_parameter(rows: pd.DataFrame, bins: pd.DataFrame, cfg: Config, name
 
 def scatter_pair(rows: pd.DataFrame, cfg: Config, a: str, b: str):
     """Two parameters against each other, coloured by status and by the relative margin."""
-    fig, (ax_s, ax_m) = subplots(1, 2, figsize=(11, 4.2), layout="constrained")
+    fig, (ax_s, ax_m) = subplots(1, 2, figsize=(11, 4.2),
+                                 margins={**_SUPTITLED, **_COLOURBAR})  # fmt: skip
     _by_status(ax_s, rows, a, b)
     ax_s.legend(fontsize=7, loc="best")
     sc = ax_m.scatter(rows[a], rows[b], c=rows["margin_rel_min"], s=6, cmap="viridis")
@@ -87,7 +95,7 @@ def scatter_pair(rows: pd.DataFrame, cfg: Config, a: str, b: str):
 
 def grid_heatmap(rows: pd.DataFrame, cfg: Config, a: str, b: str):
     """A 2-D grid sweep as heatmaps of the margin and the tail error; failed cells hatched."""
-    fig, axes = subplots(1, 2, figsize=(11, 4.4), layout="constrained")
+    fig, axes = subplots(1, 2, figsize=(11, 4.4), margins={**_SUPTITLED, **_COLOURBAR})
     xs, ys = np.sort(rows[a].unique()), np.sort(rows[b].unique())
 
     def grid(values: pd.Series) -> np.ndarray:  # every cell, NaN where a metric is undefined

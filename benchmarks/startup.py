@@ -1,0 +1,120 @@
+"""Start-up, compilation cache and figures of the `iblf` command, timed as a user meets them.
+
+    python benchmarks/startup.py                    # this checkout, the main job
+    python benchmarks/startup.py --quick            # --set simulation.t_final=2
+    python benchmarks/startup.py --source DIR       # another checkout's iblf_jax (PYTHONPATH)
+
+Prints one markdown table: the wall time of `iblf --help`, `iblf sweep --help` and a
+config refused at load (median of `--repeats` fresh processes), then `iblf simulate
+CONFIG` twice into fresh folders with a fresh compilation cache (`IBLF_CACHE_DIR` in a
+temporary folder): the first run compiles, the second reads the cache. JAX's compile
+log (`JAX_LOG_COMPILES=1`) gives, for each run, the programs compiled, those read from
+the cache and the seconds XLA spent; the cache's size is measured after the runs. Last,
+the four figures of the run are drawn and saved in this process twice each: at their
+fixed layout (as `iblf simulate` draws them) and under the constrained layout with a
+tight bounding box (as they were drawn before), the best of three.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+BAD = 'name = "bad"\nplant = "case1"\n[params]\nkk1 = 0.4\n'
+
+
+def iblf(args, env, cwd) -> tuple[float, subprocess.CompletedProcess]:
+    exe = Path(sys.executable).with_name("iblf")
+    t0 = time.perf_counter()
+    done = subprocess.run([str(exe), *args], env=env, cwd=cwd, capture_output=True, text=True)
+    return time.perf_counter() - t0, done
+
+
+def compile_log(stderr: str) -> tuple[int, int, float]:
+    """Programs compiled (or read), cache hits, seconds of XLA compilation in the log."""
+    wanted = len(re.findall(r"^Compiling \S+ with global shapes", stderr, re.M))
+    hits = len(re.findall(r"^Persistent compilation cache hit for", stderr, re.M))
+    secs = sum(map(float, re.findall(r"^Finished XLA compilation of \S+ in ([0-9.e-]+) sec",
+                                     stderr, re.M)))  # fmt: skip
+    return wanted, hits, secs
+
+
+def folder_mib(folder: Path) -> float:
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) / 2**20
+
+
+def figure_times(out: Path, config: Path) -> list[tuple[str, float, float]]:
+    """Per figure: the best of three saves at the fixed layout and at the former one."""
+    import pandas as pd
+
+    from iblf_jax import report
+    from iblf_jax.config import load_config
+
+    traj, cfg = pd.read_parquet(out / "trajectory.parquet"), load_config(config)
+    rows = []
+    for name, make in report.FIGURES.items():
+        fixed, former = [], []
+        for _ in range(3):
+            fig = make(traj, cfg)
+            t0 = time.perf_counter()
+            fig.savefig(io.BytesIO(), format="png", dpi=110)
+            fixed.append(time.perf_counter() - t0)
+            fig = make(traj, cfg)
+            fig.set_layout_engine("constrained")
+            t0 = time.perf_counter()
+            fig.savefig(io.BytesIO(), format="png", dpi=110, bbox_inches="tight")
+            former.append(time.perf_counter() - t0)
+        rows.append((name, min(fixed), min(former)))
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default=str(REPO / "configs/case1_paper.toml"))
+    ap.add_argument("--quick", action="store_true", help="the run to 2 s (not the main job)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--source", help="time this checkout's iblf_jax instead (PYTHONPATH)")
+    a = ap.parse_args()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
+    if a.source:
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [a.source, env.get("PYTHONPATH")]))
+    with tempfile.TemporaryDirectory(prefix="iblf-startup-") as tmp:
+        tmp = Path(tmp)
+        (tmp / "bad.toml").write_text(BAD)
+        env = {**env, "IBLF_CACHE_DIR": str(tmp / "cache"), "JAX_LOG_COMPILES": "1"}
+        lines = [
+            "| what | wall s | programs | cache hits | XLA compile s |",
+            "|---|---|---|---|---|",
+        ]
+        for label, args in (("iblf --help", ["--help"]), ("iblf sweep --help", ["sweep", "--help"]),
+                            ("refused config", ["sweep", "bad.toml"])):  # fmt: skip
+            times = [iblf(args, env, tmp)[0] for _ in range(a.repeats)]
+            lines.append(f"| {label} | {statistics.median(times):.2f} | | | |")
+        short = ["--set", "simulation.t_final=2", "--set", "simulation.settle_time=1"]
+        for run in ("first", "second"):
+            args = ["simulate", a.config, "--out", str(tmp / run), *(short if a.quick else [])]
+            wall, done = iblf(args, env, tmp)
+            if done.returncode:
+                sys.exit(done.stderr)
+            wanted, hits, secs = compile_log(done.stderr)
+            lines.append(f"| simulate, {run} run | {wall:.1f} | {wanted} | {hits} | {secs:.1f} |")
+        cache = tmp / "cache"
+        size = f"{folder_mib(cache):.1f} MiB" if cache.exists() else "no cache"
+        lines.append(f"\ncompilation cache after both runs: {size}\n")
+        lines += ["| figure | fixed layout s | constrained + tight s |", "|---|---|---|"]
+        for name, fixed, former in figure_times(tmp / "first", Path(a.config)):
+            lines.append(f"| {name} | {fixed:.2f} | {former:.2f} |")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

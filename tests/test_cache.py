@@ -1,0 +1,162 @@
+"""The user's persistent compilation cache (`iblf_jax/cache.py`).
+
+A second run of the same command reads every program from the cache (JAX's compile log
+says "cache hit" for each program it would compile) and writes the same trajectory, bit
+for bit, as the first run, which compiled them; the folder is private, a folder others
+can write or another user owns is refused in one line, and a user's own
+`JAX_COMPILATION_CACHE_DIR` wins. The test session's own cache (tests/conftest.py) is not
+the one under test: each process here is given its own.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import stat
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from pandas.testing import assert_frame_equal
+
+from iblf_jax import cache
+
+REPO = Path(__file__).resolve().parents[1]
+SHORT = ["--set", "simulation.t_final=0.3", "--set", "simulation.settle_time=0.1"]
+BAD = 'name = "bad"\nplant = "case1"\n[params]\nkk1 = 0.4\n'
+
+
+def iblf(args, env: dict, cwd: Path, timeout=600) -> subprocess.CompletedProcess:
+    exe = Path(sys.executable).with_name("iblf")
+    command = [str(exe) if exe.exists() else shutil.which("iblf"), *args]
+    return subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True,
+                          timeout=timeout)  # fmt: skip
+
+
+def own_cache_env(root: Path, **extra: str) -> dict:
+    """The environment with this test's cache and none of the session's."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
+    return {**env, cache.ENV: str(root), **extra}
+
+
+def compiles(log: str) -> tuple[list[str], list[str]]:
+    """The programs JAX compiled (or would have) and those it read from the cache."""
+    wanted = re.findall(r"^Compiling (\S+?) with global shapes", log, re.M)
+    hits = re.findall(r"^Persistent compilation cache hit for '(\S+?)'", log, re.M)
+    return [w.replace("(", "_").rstrip(")") for w in wanted], hits
+
+
+def test_a_second_run_compiles_nothing_and_writes_the_same_trajectory(tmp_path):
+    root = tmp_path / "cache"
+    env = own_cache_env(root, JAX_LOG_COMPILES="1")
+    runs = {}
+    for name in ("cold", "warm"):
+        out = tmp_path / name
+        done = iblf(["simulate", str(REPO / "configs/smoke.toml"), "--out", str(out), *SHORT],
+                    env, tmp_path)  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        runs[name] = (out, *compiles(done.stderr))
+    (cold, cold_wanted, cold_hits), (warm, warm_wanted, warm_hits) = runs["cold"], runs["warm"]
+    assert "jit_simulate_recorded" in cold_wanted and cold_hits == []
+    assert sorted(warm_hits) == sorted(warm_wanted) == sorted(cold_wanted)
+    assert_frame_equal(pd.read_parquet(warm / "trajectory.parquet"),
+                       pd.read_parquet(cold / "trajectory.parquet"), check_exact=True)  # fmt: skip
+    metrics = [json.loads((out / "metrics.json").read_text()) for out in (cold, warm)]
+    assert metrics[0]["metrics"] == metrics[1]["metrics"]
+    (machine,) = root.iterdir()  # one machine's folder, both private
+    assert machine.name == cache.machine_folder(env)
+    for folder in (root, machine):
+        assert stat.S_IMODE(folder.stat().st_mode) == 0o700
+    assert any(p.name.startswith("jit_simulate_recorded") for p in machine.iterdir())
+
+
+def test_a_folder_others_can_write_is_refused_in_one_line(tmp_path):
+    (tmp_path / "bad.toml").write_text(BAD)
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    done = iblf(["sweep", "bad.toml"], own_cache_env(shared), tmp_path, timeout=300)
+    lines = done.stderr.splitlines()
+    assert done.returncode == 2 and len(lines) == 2, done.stderr
+    assert lines[0] == (
+        f"iblf: warning: the compilation cache {shared} can be written by others (mode 777); "
+        f"a cached program runs as you; running without it (set {cache.ENV}=off to turn it off)"
+    )
+    assert lines[1].startswith("iblf sweep: error: params.kk1") and list(shared.iterdir()) == []
+
+
+PROBE = r"""
+import json, sys
+import jax
+from iblf_jax.cache import use_compilation_cache
+ours, theirs = sys.argv[1:]
+seen = []
+for environ in ({"IBLF_CACHE_DIR": ours, "JAX_COMPILATION_CACHE_DIR": theirs},
+                {"IBLF_CACHE_DIR": "off"}, {"IBLF_CACHE_DIR": ""}, {"IBLF_CACHE_DIR": ours}):
+    seen.append([use_compilation_cache(environ), jax.config.jax_compilation_cache_dir,
+                 jax.config.jax_persistent_cache_min_compile_time_secs])
+print(json.dumps(seen))
+"""
+
+
+def test_a_users_own_jax_cache_wins_and_off_turns_it_off(tmp_path):
+    """In a fresh process: `JAX_COMPILATION_CACHE_DIR`, `off` and empty leave JAX's
+    settings as they are and create nothing; then the cache is ours, every program in it."""
+    ours, theirs = tmp_path / "ours", tmp_path / "theirs"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
+    done = subprocess.run([sys.executable, "-P", "-c", PROBE, str(ours), str(theirs)], env=env,
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    seen = json.loads(done.stdout)
+    assert seen[:3] == [[None, None, 1.0]] * 3  # JAX's defaults, untouched
+    (machine,) = ours.iterdir()
+    assert seen[3] == [None, str(machine), 0.0] and not theirs.exists()
+
+
+def test_the_trust_rule(tmp_path, monkeypatch):
+    new = tmp_path / "a" / "b"
+    old_umask = os.umask(0)  # even with nothing masked, a new folder is private
+    try:
+        assert cache.private_folder(new) is None
+    finally:
+        os.umask(old_umask)
+    assert stat.S_IMODE(new.stat().st_mode) == 0o700
+    new.chmod(0o770)
+    assert "can be written by others (mode 770)" in cache.private_folder(new)
+    new.chmod(0o755)  # others may read: a cached program is no secret
+    assert cache.private_folder(new) is None
+    monkeypatch.setattr(os, "getuid", lambda: new.stat().st_uid + 1)
+    assert cache.private_folder(new) == (
+        f"the compilation cache {new} belongs to another user (uid {new.stat().st_uid})"
+    )
+    monkeypatch.undo()
+    (tmp_path / "file").write_text("")
+    assert cache.private_folder(tmp_path / "file").endswith("(File exists)")
+
+
+@pytest.mark.parametrize(
+    ("environ", "expected"),
+    [
+        ({}, Path.home() / ".cache" / "iblf-jax"),
+        ({"XDG_CACHE_HOME": "/x/cache"}, Path("/x/cache/iblf-jax")),
+        ({"XDG_CACHE_HOME": "relative"}, Path.home() / ".cache" / "iblf-jax"),  # XDG: ignored
+        ({"IBLF_CACHE_DIR": "/y", "XDG_CACHE_HOME": "/x"}, Path("/y")),
+        ({"IBLF_CACHE_DIR": "off"}, None),
+        ({"IBLF_CACHE_DIR": "OFF"}, None),
+        ({"IBLF_CACHE_DIR": ""}, None),
+    ],
+)
+def test_where_the_cache_lives(environ, expected):
+    assert cache.cache_root(environ) == expected
+
+
+def test_each_machine_has_its_own_folder(monkeypatch):
+    here = cache.machine_folder({})
+    assert here == cache.machine_folder({})  # the same machine: the same folder
+    assert cache.machine_folder({"JAX_PLATFORMS": "cuda"}) != here
+    monkeypatch.setattr(cache, "host_cpu", lambda: "flags : fpu sse sse2")  # another CPU
+    assert cache.machine_folder({}) != here
