@@ -74,20 +74,29 @@ def check_layout(fig, path: Path) -> None:
         assert not any(title.overlaps(box) for box in drawn.values()), path.name
 
 
+@pytest.fixture
+def saved(monkeypatch):
+    """Every figure saved through `report.save` (the run's and the sweep's), with its path."""
+    figs, original = [], report.save
+
+    def save(fig, path):
+        figs.append((fig, original(fig, path)))
+        return path
+
+    monkeypatch.setattr(report, "save", save)  # single_run_figures calls it by this name
+    monkeypatch.setattr(figures, "save", save)  # sweep_figures by its own import
+    return figs
+
+
 @pytest.mark.parametrize("config", ["case1_paper", "case2_paper"])
-def test_the_run_figures_are_written_whole_at_their_fixed_layout(tmp_path, config):
+def test_the_run_figures_are_written_whole_at_their_fixed_layout(tmp_path, config, saved):
     cfg = load_config(REPO / "configs" / f"{config}.toml")
-    traj = trajectory(cfg)
-    written = report.single_run_figures(traj, cfg, tmp_path)
-    assert sorted(p.name for p in written) == sorted(
-        f"{name}.png" for name in report.FIGURES
-    )  # both plants learn something: all four
-    for name, make in report.FIGURES.items():
-        fig = make(traj, cfg)
-        check_layout(fig, report.save(fig, tmp_path / f"again-{name}.png"))
-        assert (tmp_path / f"{name}.png").read_bytes() == (
-            tmp_path / f"again-{name}.png"
-        ).read_bytes()  # the same drawing each time
+    written = report.single_run_figures(trajectory(cfg), cfg, tmp_path)
+    names = sorted(f"{name}.png" for name in report.FIGURES)  # both plants learn: all four
+    assert sorted(p.name for p in written) == sorted(p.name for p in tmp_path.iterdir()) == names
+    assert [path for _, path in saved] == written
+    for fig, path in saved:
+        check_layout(fig, path)
 
 
 def sweep_rows(cfg, seed: int = 0) -> pd.DataFrame:
@@ -103,7 +112,7 @@ def sweep_rows(cfg, seed: int = 0) -> pd.DataFrame:
                          "z1_tail_max": tail, "z1_tail_rms": tail / 2})  # fmt: skip
 
 
-def test_the_sweep_figures_are_written_whole_at_their_fixed_layout(tmp_path):
+def test_the_sweep_figures_are_written_whole_at_their_fixed_layout(tmp_path, saved):
     raw = {"name": "grid", "plant": "case1", "params": {"yd_amp": 0.2},
            "simulation": {"t_final": 1.0, "settle_time": 0.5},
            "sweep": {"method": "grid", "vary": {"kc1": {"values": [0.5, 0.8, 1.2]},
@@ -113,12 +122,9 @@ def test_the_sweep_figures_are_written_whole_at_their_fixed_layout(tmp_path):
     rows = sweep_rows(cfg)
     bins = bins_table(rows, cfg)
     assert figures.sweep_figures(rows, bins, cfg, tmp_path) == []
-    drawn = {
-        "worst_vs_kc1.png": figures.worst_vs_parameter(rows, bins, cfg, "kc1"),
-        "worst_vs_tau1.png": figures.worst_vs_parameter(rows, bins, cfg, "tau1"),
-        "scatter_kc1_tau1.png": figures.scatter_pair(rows, cfg, "kc1", "tau1"),
-        "heatmap_kc1_tau1.png": figures.grid_heatmap(rows, cfg, "kc1", "tau1"),
-    }
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(drawn)
-    for name, fig in drawn.items():
-        check_layout(fig, report.save(fig, tmp_path / "again" / name))
+    names = ["worst_vs_kc1.png", "worst_vs_tau1.png", "scatter_kc1_tau1.png",
+             "heatmap_kc1_tau1.png"]  # fmt: skip
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names)
+    assert [path.name for _, path in saved] == names
+    for fig, path in saved:
+        check_layout(fig, path)
