@@ -45,7 +45,7 @@ print(json.dumps({
 
 def probe(imports: str, pre: str = "") -> dict:
     code = PROBE.replace("{imports}", imports).replace("{pre}", pre)
-    env = {"PATH": "/usr/bin:/bin", "HOME": "/tmp", "MPLBACKEND": ""}
+    env = {"PATH": "/usr/bin:/bin", "HOME": "/tmp", "MPLBACKEND": "", "IBLF_CACHE_DIR": "off"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env=env, timeout=300, check=True)  # fmt: skip
     return json.loads(out.stdout.strip().splitlines()[-1])
