@@ -376,19 +376,25 @@ def _exit_code(signals) -> int:
 _HANDLED = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL}
 
 
-def _setup_process(console: bool) -> None:
-    """The command's process, once its arguments are read: its interrupt handling (the
-    console script only: `argv` not given), `iblf_jax.setup()` (CPU devices, float64) and
-    the user's compilation cache (`iblf_jax/cache.py`)."""
-    from iblf_jax.cache import use_compilation_cache
-    from iblf_jax.process import setup
-
+def _early_handlers(console: bool) -> list[int]:
+    """The console script's start-up handling (before anything is imported or parsed): a
+    Ctrl-C or SIGTERM ends at once with one line. The signals so handled are returned."""
     handled = [s for s, default in _HANDLED.items() if console and signal.getsignal(s) is default]
     try:  # not a signal a parent ignores
         for signum in handled:
             signal.signal(signum, _early_interrupt)
     except ValueError:  # not the main thread
         handled = []
+    return handled
+
+
+def _setup_process(handled: list[int]) -> None:
+    """The command's process, once its arguments are read: `iblf_jax.setup()` (CPU
+    devices, float64), the user's compilation cache (`iblf_jax/cache.py`), then the
+    interrupt handling of the signals `_early_handlers` took (the console script only)."""
+    from iblf_jax.cache import use_compilation_cache
+    from iblf_jax.process import setup
+
     setup(compilation_cache=False)
     problem = use_compilation_cache()
     if problem:
@@ -402,11 +408,12 @@ def _setup_process(console: bool) -> None:
 def main(argv: list[str] | None = None) -> int:
     """The `iblf` command. It owns its process: it reads its arguments (no JAX imported
     yet: `--help` is instant), then sets the process up (`_setup_process`)."""
+    handled = _early_handlers(console=argv is None)
     from iblf_jax.errors import IblfError
 
     try:
         args = _parser().parse_args(argv)
-        _setup_process(console=argv is None)
+        _setup_process(handled)
         try:
             code = COMMANDS[args.command](args) or 0  # 1: an expectation failed (check)
             if _INTERRUPTED:  # the interrupt was swallowed on its way up: still an interrupt

@@ -110,8 +110,21 @@ def install() -> None:
 
 
 def install_cli() -> None:
-    """Have every `iblf` command of this process `install()` first."""
+    """Have every `iblf` command of this process `install()` first; with
+    `IBLF_TEST_STARTED` set, the file it names is created once `cli.main` has its
+    start-up signal handling (when it reads its arguments), so a test can time a signal
+    from there instead of from the process start (which a loaded machine delays)."""
     from iblf_jax import cli
+
+    started = os.environ.get("IBLF_TEST_STARTED")
+    if started:
+        parser = cli._parser
+
+        def announcing():
+            Path(started).touch()
+            return parser()
+
+        cli._parser = announcing
 
     def installing(command):
         def run(args):

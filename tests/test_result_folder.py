@@ -69,14 +69,27 @@ LAUNCH = (
 )
 
 
-def cli_proc(args, hooks: dict | None, tmp: Path, **kw) -> subprocess.Popen:
-    env = {k: v for k, v in os.environ.items() if k != "IBLF_TEST_HOOKS"}
+def cli_proc(args, hooks: dict | None, tmp: Path, started: Path | None = None, **kw):
+    """`iblf ARGS` in a process with the test hooks; `started`: a file created once the
+    command reads its arguments (tests/faults.py)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("IBLF_TEST_HOOKS", "IBLF_TEST_STARTED")}
+    if started is not None:
+        env["IBLF_TEST_STARTED"] = str(started)
     if hooks is not None:
         (tmp / "hooks.json").write_text(json.dumps(hooks))
         env["IBLF_TEST_HOOKS"] = str(tmp / "hooks.json")
         env.update(faults.worker_preload_env())
     pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
     return subprocess.Popen([sys.executable, "-c", LAUNCH, *args], env=env, cwd=tmp, **pipes, **kw)
+
+
+def wait_for_file(path: Path, proc: subprocess.Popen, timeout=600.0) -> None:
+    """Wait until `path` exists (the timeout only stops a hung test)."""
+    t0 = time.time()
+    while not path.exists():
+        assert proc.poll() is None, proc.communicate()
+        assert time.time() - t0 < timeout, f"{path.name} never appeared"
+        time.sleep(0.02)
 
 
 def wait_for_parts(out: Path, count: int, proc: subprocess.Popen, timeout=600.0) -> None:
@@ -385,11 +398,13 @@ def test_size_guard_refuses_before_allocating(tmp_path, capsys, monkeypatch):
 def test_ctrl_c_exits_130_cleanly_and_leaves_a_resumable_folder(tmp_path, reference, after):
     cfg_path = write_config(tmp_path / "c.toml", config())
     out = tmp_path / "D"
+    started = tmp_path / "started"
     proc = cli_proc(["sweep", str(cfg_path), "--out", str(out), "--quiet"],
-                    {"delay_s": 1.0}, tmp_path)  # fmt: skip
+                    {"delay_s": 1.0}, tmp_path, started=started)  # fmt: skip
     if after == "first part":
         wait_for_parts(out, 1, proc)
-    else:
+    else:  # `after` seconds into the command's start-up (importing JAX), however loaded
+        wait_for_file(started, proc)
         time.sleep(after)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=300)
