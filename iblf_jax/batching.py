@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 from iblf_jax.integrate import simulate_batch
-from iblf_jax.params import Spec
+from iblf_jax.params import Spec, program_key, with_settle
 from iblf_jax.segments import segmented_rollout
 
 LANES = 16
@@ -47,7 +47,6 @@ def batch_sharding(size: int, devices=None):
     return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")), padded
 
 
-@functools.lru_cache(maxsize=16)
 def batched_rollout(spec: Spec, mesh=None) -> Callable:
     """The jitted `vmap` of `simulate` over a batch: a dict of `(batch,)` arrays in.
 
@@ -55,17 +54,25 @@ def batched_rollout(spec: Spec, mesh=None) -> Callable:
     `"reference"`, which the accuracy tests compare it with). For
     `projection = "located"` (`integrate.simulate_batch`) and a `mesh` (the batch's, from
     `batch_sharding`), each device runs its own share (`jax.shard_map`), so that which
-    samples take the split step is decided per device, without communication.
+    samples take the split step is decided per device, without communication. Built
+    once per `params.program_key(spec)`: the settle step is an argument.
     """
+    key, settle = program_key(spec)
+    run = _batched(key, mesh)
+    return lambda params: run(params, settle)
 
-    def run(params):
+
+@functools.lru_cache(maxsize=16)
+def _batched(key: Spec, mesh) -> Callable:
+    def run(params, settle):
         global TRACE_COUNT
         TRACE_COUNT += 1
-        batch = lambda q: simulate_batch(q, spec)  # noqa: E731
-        if spec.projection == "located" and mesh is not None:
-            axis = jax.sharding.PartitionSpec("batch")
-            batch = jax.shard_map(batch, mesh=mesh, in_specs=axis, out_specs=axis, check_vma=False)
-        return batch(params)
+        batch = lambda q, s: simulate_batch(q, with_settle(key, s))  # noqa: E731
+        if key.projection == "located" and mesh is not None:
+            axis, whole = jax.sharding.PartitionSpec("batch"), jax.sharding.PartitionSpec()
+            batch = jax.shard_map(batch, mesh=mesh, in_specs=(axis, whole), out_specs=axis,
+                                  check_vma=False)  # fmt: skip
+        return batch(params, settle)
 
     return jax.jit(run)
 

@@ -14,7 +14,7 @@ from iblf_jax.adaptation import rescale_to_ball
 from iblf_jax.closed_loop import Outputs, State, initial_state, vector_field
 from iblf_jax.errors import IblfError
 from iblf_jax.located import dispatch, located_batch_step
-from iblf_jax.params import Params, Spec
+from iblf_jax.params import Params, Spec, program_key, with_settle
 from iblf_jax.rk4 import RK4, ButcherTableau, Step, axpy, first_bad, start_tol
 from iblf_jax.rk4_factored import factored_substep, rk4_step_factored
 
@@ -49,20 +49,21 @@ def reference_substep(
     sliding=None,
     release=None,
     tableau: ButcherTableau = RK4,
+    decide=None,
 ) -> Step:
     """RK4 over `[t, t + h]` (`h = spec.dt` unless given) with the weight vectors explicit.
 
     `sliding=None` decides each network's mode at the start state (frozen; pointwise at
     every stage), a tuple holds the modes given; `release` (a tuple of booleans) forces
-    the interior mode of a network where true (`adaptation.weight_rate`).
+    the interior mode of a network where true (`adaptation.weight_rate`); `decide` (a
+    traced boolean, with `sliding` given) decides the modes at the start state where true.
     """
     plant, law = spec.plant, spec.law
     dt = spec.dt if h is None else h
     frozen = spec.projection != "pointwise"
     filters = rk4.filter_stages(spec, p, dt)
-    k1, out = vector_field(
-        t, y, p, plant, sliding=sliding, tol=start_tol(spec), law=law, release=release
-    )
+    k1, out = vector_field(t, y, p, plant, sliding=sliding, tol=start_tol(spec), law=law,
+                           release=release, decide=decide)  # fmt: skip
     mode = out.sliding if frozen else None
     ks, alphas = [k1], [out.alpha]
     flags = mt.no_violations(plant, law)  # the start state passed as the last step's result
@@ -279,9 +280,18 @@ def _recorded_steps(carry: Carry, p: Params, spec: Spec, start: int, length: int
     return carry, recs
 
 
-@functools.lru_cache(maxsize=64)
 def compiled_simulate(spec: Spec, record_every: int | None = None):
-    """The jitted single run for a spec, built once per spec (parameters are traced)."""
+    """The jitted single run for a spec, built once per spec (parameters are traced, and
+    the settle step: specs that differ only in it share the program, `program_key`)."""
+    key, settle = program_key(spec)
+    run = _compiled(key, record_every)
+    return lambda p: run(p, settle)
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled(key: Spec, record_every: int | None):
     if record_every is None:
-        return jax.jit(functools.partial(simulate, spec=spec))
-    return jax.jit(functools.partial(simulate_recorded, spec=spec, every=record_every))
+        return jax.jit(lambda p, settle: simulate(p, with_settle(key, settle)))
+    return jax.jit(
+        lambda p, settle: simulate_recorded(p, with_settle(key, settle), every=record_every)
+    )

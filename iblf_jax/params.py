@@ -2,7 +2,9 @@
 
 Every value a sweep may vary is an array leaf of a `dict[str, Array]` keyed by its flat,
 1-based name (docs/design.md §5.1); all that fixes a shape or a loop length lives in `Spec`, a
-frozen, hashable dataclass. A new parameter value never recompiles.
+frozen, hashable dataclass. A new parameter value never recompiles, nor does a new
+`settle_time` alone: a compiled rollout is built for `program_key(spec)` and takes the
+settle step as a traced argument.
 """
 
 from __future__ import annotations
@@ -197,6 +199,23 @@ class Spec:
     def law(self):
         """The controller variant's module (`iblf_jax.controllers`)."""
         return get_controller(self.controller)
+
+
+def program_key(spec: Spec) -> tuple[Spec, int]:
+    """`(key, settle)`: the spec a compiled rollout is built for, and the settle step it
+    is given as an argument (`with_settle` puts it back while tracing). The key is the
+    spec with `settle_steps = 0`, so specs that differ only in `settle_time` share one
+    program; a graded step keeps its own (its coarse piece's settle step is derived from
+    the fine one's when the pieces are built)."""
+    if spec.coarse_dt is not None:
+        return spec, spec.settle_steps
+    return replace(spec, settle_steps=0), spec.settle_steps
+
+
+def with_settle(key: Spec, settle) -> Spec:
+    """The spec a program of `program_key` traces: `key` with its settle step, a traced
+    integer (a graded step's key holds its own)."""
+    return key if key.coarse_dt is not None else replace(key, settle_steps=settle)
 
 
 def whole_steps(t: float, dt: float, what: str, of: str) -> int:

@@ -106,9 +106,8 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
     return dispatch(factored_substep, t, y, p, spec, tableau=tableau)
 
 
-def factored_substep(
-    t, y: State, p: Params, spec: Spec, h=None, sliding=None, release=None, tableau=None
-):
+def factored_substep(t, y: State, p: Params, spec: Spec, h=None, sliding=None, release=None,
+                     tableau=None, decide=None):  # fmt: skip
     """`integrate.reference_substep` with the weights in factored form."""
     tableau = tableau or RK4
     plant, law = spec.plant, spec.law
@@ -116,7 +115,7 @@ def factored_substep(
     frozen = spec.projection != "pointwise"
     nets = [_Net(th, p[f"c_theta{i}"]) for th, i in zip(y.theta, plant.learned, strict=True)]
 
-    def evaluate(t_s, x, u, a_d, coeffs, sliding, tol, release=None):
+    def evaluate(t_s, x, u, a_d, coeffs, sliding, tol, release=None, decide=None):
         factor_sets = network_factors(x, plant)
         fhat, norm_sq = [], []
         for net, (A, B), fl in zip(nets, coeffs, factor_sets, strict=True):
@@ -124,7 +123,7 @@ def factored_substep(
             fhat.append(f)
             norm_sq.append(n2)
         rates, out = closed_loop(
-            t_s, x, u, a_d, fhat, norm_sq, p, plant, sliding, tol, law, release
+            t_s, x, u, a_d, fhat, norm_sq, p, plant, sliding, tol, law, release, decide
         )
         for net, w in zip(nets, rates.weights, strict=True):
             net.rates.append(w)
@@ -132,7 +131,7 @@ def factored_substep(
 
     filters = filter_stages(spec, p, dt)
     start = [(1.0, [])] * len(nets)
-    r1, out, _ = evaluate(t, y.x, y.u, y.alpha_d, start, sliding, start_tol(spec), release)
+    r1, out, _ = evaluate(t, y.x, y.u, y.alpha_d, start, sliding, start_tol(spec), release, decide)
     mode = out.sliding if frozen else None
     rates, alphas = [r1], [out.alpha]
     flags = mt.no_violations(plant, law)  # the start state passed as the last step's result

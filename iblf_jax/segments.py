@@ -32,7 +32,7 @@ import numpy as np
 from iblf_jax import integrate
 from iblf_jax import metrics as mt
 from iblf_jax.errors import IblfError
-from iblf_jax.params import Spec
+from iblf_jax.params import Spec, program_key, with_settle
 
 SEGMENTS = 16  # segments per horizon: a failed lane costs at most 1/16 of it after failing
 # Batch sizes, fractions of the full one: eighths (the main job's chunks lose 15-25 % of
@@ -54,29 +54,47 @@ def bucket(alive: int, full: int, block: int) -> int:
     return next(s for s in sizes if s >= alive) if alive <= full else full
 
 
-@functools.lru_cache(maxsize=16)
 def _initial(spec: Spec):
-    return jax.jit(lambda ps: integrate.batch_initial(ps, spec))
+    return _initial_program(program_key(spec)[0])
+
+
+@functools.lru_cache(maxsize=16)
+def _initial_program(key: Spec):
+    return jax.jit(lambda ps: integrate.batch_initial(ps, key))  # no settle step in it
+
+
+def _segment(spec: Spec, length: int, mesh=None):
+    """`integrate.batch_steps` of `length` steps from a traced `start`, jitted; for the
+    located projection per device (its split passes decided per device's share). Built
+    once per `params.program_key(spec)`: the settle step is an argument."""
+    key, settle = program_key(spec)
+    run = _segment_program(key, length, mesh)
+    return lambda carry, ps, start: run(carry, ps, start, settle)
 
 
 @functools.lru_cache(maxsize=64)
-def _segment(spec: Spec, length: int, mesh=None):
-    """`integrate.batch_steps` of `length` steps from a traced `start`, jitted; for the
-    located projection per device (its split passes decided per device's share)."""
+def _segment_program(key: Spec, length: int, mesh=None):
+    def run(carry, ps, start, settle):
+        return integrate.batch_steps(carry, ps, with_settle(key, settle), start, length)
 
-    def run(carry, ps, start):
-        return integrate.batch_steps(carry, ps, spec, start, length)
-
-    if spec.projection == "located" and mesh is not None:
+    if key.projection == "located" and mesh is not None:
         axis, whole = jax.sharding.PartitionSpec("batch"), jax.sharding.PartitionSpec()
-        run = jax.shard_map(run, mesh=mesh, in_specs=(axis, axis, whole), out_specs=axis,
-                            check_vma=False)  # fmt: skip
+        run = jax.shard_map(run, mesh=mesh, in_specs=(axis, axis, whole, whole),
+                            out_specs=axis, check_vma=False)  # fmt: skip
     return jax.jit(run)
 
 
-@functools.lru_cache(maxsize=16)
 def _finish(spec: Spec):
-    return jax.jit(lambda carry, ps: integrate.batch_finish(carry, ps, spec))
+    key, settle = program_key(spec)
+    run = _finish_program(key)
+    return lambda carry, ps: run(carry, ps, settle)
+
+
+@functools.lru_cache(maxsize=16)
+def _finish_program(key: Spec):
+    return jax.jit(
+        lambda carry, ps, settle: integrate.batch_finish(carry, ps, with_settle(key, settle))
+    )
 
 
 def _take(tree, idx: np.ndarray):

@@ -28,7 +28,7 @@ from iblf_jax import metrics as mt
 from iblf_jax.batching import run_padded
 from iblf_jax.bounds import error_bounds
 from iblf_jax.errors import IblfError
-from iblf_jax.params import Spec
+from iblf_jax.params import Spec, program_key, with_settle
 from iblf_jax.search import objective as ob
 from iblf_jax.search.box import Box
 
@@ -107,20 +107,21 @@ class Evaluator:
     def value_and_grad(self, unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Hard objective and its gradient in unit coordinates (float64), per point."""
         unit = np.atleast_2d(np.asarray(unit, dtype=np.float64))
-        spec64 = replace(self.spec, dtype="float64", step="reference")
-        fn = _gradient(spec64, self.obj, self.box, tuple(self.base.items()), self.smooth)
-        value, grad = jax.device_get(fn(jnp.asarray(unit)))
+        key, settle = program_key(replace(self.spec, dtype="float64", step="reference"))
+        fn = _gradient(key, self.obj, self.box, tuple(self.base.items()), self.smooth)
+        value, grad = jax.device_get(fn(jnp.asarray(unit), settle))
         self.simulations += unit.shape[0]
         return np.asarray(value, dtype=np.float64), np.asarray(grad, dtype=np.float64)
 
 
 @functools.lru_cache(maxsize=32)
-def _gradient(spec: Spec, obj: ob.Objective, box: Box, base: tuple, smooth: float):
-    """The jitted `vmap` of `value_and_grad` of the objective in unit coordinates."""
+def _gradient(key: Spec, obj: ob.Objective, box: Box, base: tuple, smooth: float):
+    """The jitted `vmap` of `value_and_grad` of the objective in unit coordinates, for
+    `params.program_key`'s `key` (the settle step an argument)."""
     names = [n for n, _ in base]
     base = dict(base)
 
-    def loss(u):
+    def loss(u, spec):
         values = box.to_values(u, jnp)
         p = {n: jnp.asarray(base[n], jnp.float64) for n in names}
         for j, name in enumerate(box.names):
@@ -131,9 +132,9 @@ def _gradient(spec: Spec, obj: ob.Objective, box: Box, base: tuple, smooth: floa
             return ob.evaluate(obj, {**cols, **_soft_margins(cols, obj)}), hard
         return hard, hard
 
-    vg = jax.value_and_grad(loss, has_aux=True)
-
-    def run(u):
+    def run(u, settle):
+        spec = with_settle(key, settle)
+        vg = jax.value_and_grad(lambda v: loss(v, spec), has_aux=True)
         (_, hard), g = jax.vmap(vg)(u)
         return hard, g
 
