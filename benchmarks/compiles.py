@@ -52,7 +52,9 @@ def main() -> int:
     jax.monitoring.register_event_duration_secs_listener(
         lambda event, secs, **_: durations[event].append(secs)
     )
-    jax.monitoring.register_event_listener(lambda event, **_: counts.__setitem__(event, counts[event] + 1))
+    jax.monitoring.register_event_listener(
+        lambda event, **_: counts.__setitem__(event, counts[event] + 1)
+    )
 
     import iblf_jax
     from iblf_jax.cli import main as iblf

@@ -41,7 +41,8 @@ def run_sweep(code: Path, config: str, extra: list[str], out: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(code), "JAX_COMPILATION_CACHE_DIR": ""}
     env.pop("IBLF_COMPILATION_CACHE", None)
     cmd = [sys.executable, "-c", "import sys; from iblf_jax.cli import main; sys.exit(main())",
-           "sweep", str(HERE / config), "--out", str(out), "--quiet", "--yes", "--overwrite", *extra]  # fmt: skip
+           "sweep", str(HERE / config), "--out", str(out), "--quiet", "--yes", "--overwrite",
+           *extra]  # fmt: skip
     subprocess.run(cmd, env=env, check=True, cwd=out.parent, stdout=subprocess.DEVNULL)
 
 
@@ -62,11 +63,15 @@ def audit(out: Path) -> dict | None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--base", type=Path, required=True, help="checkout to compare with")
-    ap.add_argument("--keep", type=Path,
-                    help="keep the result folders here (a base folder kept is reused)")
+    ap.add_argument(
+        "--keep", type=Path, help="keep the result folders here (a base folder kept is reused)"
+    )
     ap.add_argument("--only", help="comma-separated labels of SWEEPS")
-    ap.add_argument("--base-only", action="store_true",
-                    help="run the base's sweeps only (into --keep), compare nothing")
+    ap.add_argument(
+        "--base-only",
+        action="store_true",
+        help="run the base's sweeps only (into --keep), compare nothing",
+    )
     args = ap.parse_args()
     root = args.keep or Path(tempfile.mkdtemp(prefix="same-rows-"))
     root.mkdir(parents=True, exist_ok=True)
