@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -16,7 +17,7 @@ from hypothesis import strategies as st
 from scipy.optimize import brentq
 
 import iblf_jax as ib
-from iblf_jax import located, segments
+from iblf_jax import integrate, located, segments
 from iblf_jax import metrics as mt
 from iblf_jax.batching import batched_rollout, run_padded
 from iblf_jax.status import OK_LABEL
@@ -75,6 +76,43 @@ def test_crossing_fraction_is_the_first_root_in_the_step(n0, slope, curve):
 def test_leaving_fraction_is_the_zero_of_the_line():
     assert float(located.leaving_fraction(3.0, -1.0)) == 0.75
     assert float(located.leaving_fraction(1.0, 0.0)) == 1.0
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])  # the scanned pieces; written out
+def test_the_split_steps_second_half_starts_at_the_split_time(dtype):
+    """`located.split_step` against its two halves taken by hand with the reference
+    substep: `[t, t + s h]` with the start's modes held, the caught network put onto its
+    sphere, then `[t + s h, t + h]` from the split time with the modes decided there.
+    The reference signal and the disturbance depend on time (a step of 0.01 s, fast
+    signals), so a second half started at `t` is far off (checked below)."""
+    spec = ib.Spec.from_times(ib.CASE1, 1.0, 0.01, 0.0, projection="located", dtype=dtype)
+    values = ib.default_params(ib.CASE1) | {"d_amp": 0.5, "d_freq": 4.0, "yd_freq": 3.0}
+    p = ib.as_params(values, spec)
+    sub = integrate.reference_substep
+    rng = np.random.default_rng(1)
+    y = integrate.initial_state(p, spec.plant, spec.law)
+    theta = tuple(jnp.asarray(0.1 * rng.standard_normal(th.shape), spec.jnp_dtype)
+                  for th in y.theta)  # fmt: skip
+    y = y._replace(theta=theta)
+    t, s, h = jnp.asarray(0.0, spec.jnp_dtype), jnp.asarray(0.4, spec.jnp_dtype), spec.dt
+    modes = (jnp.asarray(False), jnp.asarray(True))
+    ev = located.Event(any=jnp.asarray(True), s=s, enter=(jnp.asarray(True), jnp.asarray(False)),
+                       release=(jnp.asarray(False), jnp.asarray(True)))  # fmt: skip
+    got, _, _ = jax.jit(lambda y: located.split_step(sub, t, y, p, spec, modes, ev))(y)
+
+    def by_hand(second_start):
+        first = sub(t, y, p, spec, h=s * h, sliding=modes)
+        th1 = located.onto_sphere(first.y.theta[0], p["c_theta1"])
+        mid = first.y._replace(theta=(th1, first.y.theta[1]))
+        return sub(second_start, mid, p, spec, h=(1 - s) * h, release=ev.release).y
+
+    want, wrong = by_hand(t + s * h), by_hand(t)
+    tol = 1e-12 if dtype == "float64" else 2e-5
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=tol, atol=tol)
+    spread = max(float(jnp.max(jnp.abs(b - c))) for b, c in
+                 zip(jax.tree.leaves(want), jax.tree.leaves(wrong), strict=True))  # fmt: skip
+    assert spread > 100 * tol  # the start time matters far beyond the tolerance
 
 
 # ---------------------------------------------------------------------------------------

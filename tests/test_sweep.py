@@ -27,7 +27,6 @@ import iblf_jax.sweep.chunks as chunks
 import iblf_jax.sweep.store as store_mod
 from iblf_jax import cli, files
 from iblf_jax import metrics as mt
-from iblf_jax.batching import batched_rollout
 from iblf_jax.config import load_config, parse_config
 from iblf_jax.integrate import compiled_simulate
 from iblf_jax.params import as_params, param_names
@@ -94,7 +93,7 @@ def is_png(path: Path) -> bool:
 
 
 def test_one_trace_per_spec_and_chunk_size(tmp_path):
-    batched_rollout.cache_clear()
+    batching._batched.cache_clear()
     before = batching.TRACE_COUNT
     cfg = config(samples=14)  # 4 chunks, the last one padded
     sweep(cfg, tmp_path / "a")
@@ -105,6 +104,19 @@ def test_one_trace_per_spec_and_chunk_size(tmp_path):
     sweep(config(GOOD, samples=10, params={"k2": 3.0, "d_amp": 0.1}), tmp_path / "c")
     assert batching.TRACE_COUNT - before == 1
     assert not read_rows(tmp_path / "a")["k1"].equals(read_rows(tmp_path / "b")["k1"])
+    # another settle_time: no trace either (`params.program_key`), and the tail follows it:
+    # from t = 0 the tail is every step end (tail max = max), from 0.25 s it is not
+    sweep_table = {"method": "sobol", "seed": 0, "chunk_size": CHUNK, "vary": MIXED, "samples": 14}
+    sim0 = {**SIM, "settle_time": 0.0}
+    sweep(parse_config({"name": "t", "plant": "case1", "simulation": sim0, "sweep": sweep_table}),
+          tmp_path / "d")  # fmt: skip
+    assert batching.TRACE_COUNT - before == 1
+    rows, rows0 = read_rows(tmp_path / "a"), read_rows(tmp_path / "d")
+    np.testing.assert_array_equal(rows["k1"], rows0["k1"])  # the same samples
+    ok = ((rows["status"] == "ok") & (rows0["status"] == "ok")).to_numpy()
+    assert ok.sum() >= 3
+    np.testing.assert_array_equal(rows0["z1_tail_max"][ok], rows0["z1_max"][ok])
+    assert (rows["z1_tail_max"].to_numpy()[ok] < rows["z1_max"].to_numpy()[ok]).any()
 
 
 # ---------------------------------------------------------------- (a) batched == single runs
