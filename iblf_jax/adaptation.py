@@ -40,9 +40,7 @@ class WeightRate(NamedTuple):
     push: jnp.ndarray  # theta_i . c Phi_i: the unprojected rate's outward part, times |theta_i|
 
 
-def weight_rate(
-    fhat_i, norm_sq, g_i, z_i, p_i, c_theta, tol: float, sliding=None, release=None, decide=None
-):
+def weight_rate(fhat_i, norm_sq, g_i, z_i, p_i, c_theta, tol: float, sliding=None, release=None):
     """The coefficients of eqs. (38), (39) from `fhat_i = theta_i . Phi_i` and `|theta_i|^2`.
 
     `g_i` is step i's gain (`Law.gain`; the IBLF's `beta_i`). `sliding=None` decides the
@@ -50,16 +48,12 @@ def weight_rate(
     `theta . c Phi = c fhat > 0` (pointwise (39) with `tol = 0`, the start of a frozen
     step with `tol = sphere_tol`); otherwise the mode given is held. `release` (a
     boolean) forces the interior mode where it is true: the located projection's
-    network that leaves its sphere at this state (`iblf_jax.located`). `decide` (a
-    traced boolean, with `sliding` given) decides the mode here where it is true and
-    holds `sliding` where it is false: one traced piece for both halves of a located
-    split step.
+    network that leaves its sphere at this state (`iblf_jax.located`).
     """
     c = p_i * g_i * z_i  # (38)
     inner = c * fhat_i
-    if sliding is None or decide is not None:
-        decided = (norm_sq >= (c_theta * (1.0 - tol)) ** 2) & (inner > 0)  # (39)
-        sliding = decided if sliding is None else jnp.where(decide, decided, sliding)
+    if sliding is None:
+        sliding = (norm_sq >= (c_theta * (1.0 - tol)) ** 2) & (inner > 0)  # (39)
     if release is not None:
         sliding = sliding & ~release
     safe = jnp.where(norm_sq > 0, norm_sq, 1.0)

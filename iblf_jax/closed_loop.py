@@ -67,7 +67,6 @@ def closed_loop(
     tol,
     law: Controller,
     release=None,
-    decide=None,
 ):
     """Plant and controller at one state, given each network's `fhat_i` and `|theta_i|^2`.
 
@@ -93,7 +92,6 @@ def closed_loop(
             tol,
             None if sliding is None else sliding[k],
             None if release is None else release[k],
-            decide,
         )
         for k, i in enumerate(plant.learned)
     )
@@ -123,21 +121,20 @@ def vector_field(
     *,
     law: Controller,
     release=None,
-    decide=None,
 ):
     """The closed-loop right-hand side and the controller's outputs at `(t, state)`.
 
     `sliding` is the projection mode per network: `None` decides it here from this state
     (pointwise (39) with `tol = 0`, or the start of a frozen step with
     `tol = adaptation.sphere_tol(dtype)`); a tuple of booleans holds a mode decided
-    earlier (docs/design.md §1.9, frozen projection); with `decide` (a traced boolean)
-    too, decided here where `decide` is true (`adaptation.weight_rate`).
+    earlier (docs/design.md §1.9, frozen projection).
     """
     phis = [outer(f) for f in network_factors(state.x, plant)]
     fhat = [jnp.dot(th, phi) for th, phi in zip(state.theta, phis, strict=True)]  # eq. (7)
     norm_sq = [jnp.dot(th, th) for th in state.theta]
-    rates, out = closed_loop(t, state.x, state.u, state.alpha_d, fhat, norm_sq, p, plant,
-                             sliding, tol, law, release, decide)  # fmt: skip
+    rates, out = closed_loop(
+        t, state.x, state.u, state.alpha_d, fhat, norm_sq, p, plant, sliding, tol, law, release
+    )
     theta_dot = tuple(
         w.c * phi - w.s * th  # eqs. (38), (39)
         for w, phi, th in zip(rates.weights, phis, state.theta, strict=True)

@@ -49,21 +49,20 @@ def reference_substep(
     sliding=None,
     release=None,
     tableau: ButcherTableau = RK4,
-    decide=None,
 ) -> Step:
     """RK4 over `[t, t + h]` (`h = spec.dt` unless given) with the weight vectors explicit.
 
     `sliding=None` decides each network's mode at the start state (frozen; pointwise at
     every stage), a tuple holds the modes given; `release` (a tuple of booleans) forces
-    the interior mode of a network where true (`adaptation.weight_rate`); `decide` (a
-    traced boolean, with `sliding` given) decides the modes at the start state where true.
+    the interior mode of a network where true (`adaptation.weight_rate`).
     """
     plant, law = spec.plant, spec.law
     dt = spec.dt if h is None else h
     frozen = spec.projection != "pointwise"
     filters = rk4.filter_stages(spec, p, dt)
-    k1, out = vector_field(t, y, p, plant, sliding=sliding, tol=start_tol(spec), law=law,
-                           release=release, decide=decide)  # fmt: skip
+    k1, out = vector_field(
+        t, y, p, plant, sliding=sliding, tol=start_tol(spec), law=law, release=release
+    )
     mode = out.sliding if frozen else None
     ks, alphas = [k1], [out.alpha]
     flags = mt.no_violations(plant, law)  # the start state passed as the last step's result

@@ -106,43 +106,7 @@ def events(trial, p, spec) -> Event:
 def split_step(substep, t, y, p, spec, modes, ev: Event):
     """The step split at the event: `[t, t + s h]` with the start's `modes`, the network
     that reached its sphere put onto it, then `[t + s h, t + h]` with the modes decided
-    there (the network that left it released). Returns `(y_next, crossed, nonfinite)`.
-
-    In float64 the two pieces are one traced substep, a `lax.scan` of length 2
-    (`decide` false: the modes given are held; true: decided at the piece's start
-    state), so a program holds two copies of the RK4 substep (the trial's and this one),
-    not three, and compiles in about two thirds of the time; its rows are those of the
-    two pieces written out, bit for bit. In float32 XLA:CPU rounds the scanned piece
-    differently (up to 5 ulps in one sample of 32 measured), so float32 keeps the two
-    pieces written out (`_split_inline`) and its rows too.
-    """
-    if spec.dtype == "float32":
-        return _split_inline(substep, t, y, p, spec, modes, ev)
-    h = spec.dt
-    c_theta = [p[f"c_theta{i}"] for i in spec.plant.learned]
-    pieces = (
-        jnp.stack([t, t + ev.s * h]),  # the pieces' start times
-        jnp.stack([ev.s * h, (1.0 - ev.s) * h]),  # their lengths
-        jnp.array([False, True]),  # decide the modes at the start: the second piece
-        tuple(jnp.stack([jnp.zeros_like(r), r]) for r in ev.release),
-    )
-
-    def piece(y, xs):
-        t_k, h_k, decide, release = xs
-        step = substep(t_k, y, p, spec, h=h_k, sliding=modes, release=release, decide=decide)
-        theta = tuple(  # after the first piece: the caught network onto its sphere
-            jnp.where(e & ~decide, onto_sphere(th, c), th)
-            for e, th, c in zip(ev.enter, step.y.theta, c_theta, strict=True)
-        )
-        return step.y._replace(theta=theta), (step.crossed, step.nonfinite)
-
-    y_next, (crossed, nonfinite) = jax.lax.scan(piece, y, pieces)
-    crossed, nonfinite = first_bad((crossed[0], nonfinite[0]), (crossed[1], nonfinite[1]))
-    return y_next, crossed, nonfinite
-
-
-def _split_inline(substep, t, y, p, spec, modes, ev: Event):
-    """`split_step` with its two pieces written out (three substeps in a program)."""
+    there (the network that left it released). Returns `(y_next, crossed, nonfinite)`."""
     h = spec.dt
     first = substep(t, y, p, spec, h=ev.s * h, sliding=modes)
     c_theta = [p[f"c_theta{i}"] for i in spec.plant.learned]

@@ -106,8 +106,9 @@ def rk4_step_factored(t, y: State, p: Params, spec: Spec, tableau=None):
     return dispatch(factored_substep, t, y, p, spec, tableau=tableau)
 
 
-def factored_substep(t, y: State, p: Params, spec: Spec, h=None, sliding=None, release=None,
-                     tableau=None, decide=None):  # fmt: skip
+def factored_substep(
+    t, y: State, p: Params, spec: Spec, h=None, sliding=None, release=None, tableau=None
+):
     """`integrate.reference_substep` with the weights in factored form."""
     tableau = tableau or RK4
     plant, law = spec.plant, spec.law
@@ -115,7 +116,7 @@ def factored_substep(t, y: State, p: Params, spec: Spec, h=None, sliding=None, r
     frozen = spec.projection != "pointwise"
     nets = [_Net(th, p[f"c_theta{i}"]) for th, i in zip(y.theta, plant.learned, strict=True)]
 
-    def evaluate(t_s, x, u, a_d, coeffs, sliding, tol, release=None, decide=None):
+    def evaluate(t_s, x, u, a_d, coeffs, sliding, tol, release=None):
         factor_sets = network_factors(x, plant)
         fhat, norm_sq = [], []
         for net, (A, B), fl in zip(nets, coeffs, factor_sets, strict=True):
@@ -123,7 +124,7 @@ def factored_substep(t, y: State, p: Params, spec: Spec, h=None, sliding=None, r
             fhat.append(f)
             norm_sq.append(n2)
         rates, out = closed_loop(
-            t_s, x, u, a_d, fhat, norm_sq, p, plant, sliding, tol, law, release, decide
+            t_s, x, u, a_d, fhat, norm_sq, p, plant, sliding, tol, law, release
         )
         for net, w in zip(nets, rates.weights, strict=True):
             net.rates.append(w)
@@ -131,7 +132,7 @@ def factored_substep(t, y: State, p: Params, spec: Spec, h=None, sliding=None, r
 
     filters = filter_stages(spec, p, dt)
     start = [(1.0, [])] * len(nets)
-    r1, out, _ = evaluate(t, y.x, y.u, y.alpha_d, start, sliding, start_tol(spec), release, decide)
+    r1, out, _ = evaluate(t, y.x, y.u, y.alpha_d, start, sliding, start_tol(spec), release)
     mode = out.sliding if frozen else None
     rates, alphas = [r1], [out.alpha]
     flags = mt.no_violations(plant, law)  # the start state passed as the last step's result

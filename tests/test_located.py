@@ -78,14 +78,13 @@ def test_leaving_fraction_is_the_zero_of_the_line():
     assert float(located.leaving_fraction(1.0, 0.0)) == 1.0
 
 
-@pytest.mark.parametrize("dtype", ["float64", "float32"])  # the scanned pieces; written out
-def test_the_split_steps_second_half_starts_at_the_split_time(dtype):
+def test_the_split_steps_second_half_starts_at_the_split_time():
     """`located.split_step` against its two halves taken by hand with the reference
     substep: `[t, t + s h]` with the start's modes held, the caught network put onto its
     sphere, then `[t + s h, t + h]` from the split time with the modes decided there.
     The reference signal and the disturbance depend on time (a step of 0.01 s, fast
     signals), so a second half started at `t` is far off (checked below)."""
-    spec = ib.Spec.from_times(ib.CASE1, 1.0, 0.01, 0.0, projection="located", dtype=dtype)
+    spec = ib.Spec.from_times(ib.CASE1, 1.0, 0.01, 0.0, projection="located")
     values = ib.default_params(ib.CASE1) | {"d_amp": 0.5, "d_freq": 4.0, "yd_freq": 3.0}
     p = ib.as_params(values, spec)
     sub = integrate.reference_substep
@@ -107,7 +106,7 @@ def test_the_split_steps_second_half_starts_at_the_split_time(dtype):
         return sub(second_start, mid, p, spec, h=(1 - s) * h, release=ev.release).y
 
     want, wrong = by_hand(t + s * h), by_hand(t)
-    tol = 1e-12 if dtype == "float64" else 2e-5
+    tol = 1e-12
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=tol, atol=tol)
     spread = max(float(jnp.max(jnp.abs(b - c))) for b, c in
