@@ -279,6 +279,7 @@ def _recorded_steps(carry: Carry, p: Params, spec: Spec, start: int, length: int
     return carry, recs
 
 
+@functools.lru_cache(maxsize=64)
 def compiled_simulate(spec: Spec, record_every: int | None = None):
     """The jitted single run for a spec, built once per spec (parameters are traced, and
     the settle step: specs that differ only in it share the program, `program_key`)."""

@@ -97,7 +97,7 @@ def test_the_split_steps_second_half_starts_at_the_split_time():
     modes = (jnp.asarray(False), jnp.asarray(True))
     ev = located.Event(any=jnp.asarray(True), s=s, enter=(jnp.asarray(True), jnp.asarray(False)),
                        release=(jnp.asarray(False), jnp.asarray(True)))  # fmt: skip
-    got, _, _ = jax.jit(lambda y: located.split_step(sub, t, y, p, spec, modes, ev))(y)
+    got, _, _ = located.split_step(sub, t, y, p, spec, modes, ev)  # op by op: no compile
 
     def by_hand(second_start):
         first = sub(t, y, p, spec, h=s * h, sliding=modes)
