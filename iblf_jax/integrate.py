@@ -14,7 +14,7 @@ from iblf_jax.adaptation import rescale_to_ball
 from iblf_jax.closed_loop import Outputs, State, initial_state, vector_field
 from iblf_jax.errors import IblfError
 from iblf_jax.located import dispatch, located_batch_step
-from iblf_jax.params import Params, Spec
+from iblf_jax.params import Params, Spec, program_key, with_settle
 from iblf_jax.rk4 import RK4, ButcherTableau, Step, axpy, first_bad, start_tol
 from iblf_jax.rk4_factored import factored_substep, rk4_step_factored
 
@@ -281,7 +281,17 @@ def _recorded_steps(carry: Carry, p: Params, spec: Spec, start: int, length: int
 
 @functools.lru_cache(maxsize=64)
 def compiled_simulate(spec: Spec, record_every: int | None = None):
-    """The jitted single run for a spec, built once per spec (parameters are traced)."""
+    """The jitted single run for a spec, built once per spec (parameters are traced, and
+    the settle step: specs that differ only in it share the program, `program_key`)."""
+    key, settle = program_key(spec)
+    run = _compiled(key, record_every)
+    return lambda p: run(p, settle)
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled(key: Spec, record_every: int | None):
     if record_every is None:
-        return jax.jit(functools.partial(simulate, spec=spec))
-    return jax.jit(functools.partial(simulate_recorded, spec=spec, every=record_every))
+        return jax.jit(lambda p, settle: simulate(p, with_settle(key, settle)))
+    return jax.jit(
+        lambda p, settle: simulate_recorded(p, with_settle(key, settle), every=record_every)
+    )
