@@ -290,8 +290,12 @@ def compiled_simulate(spec: Spec, record_every: int | None = None):
 
 @functools.lru_cache(maxsize=64)
 def _compiled(key: Spec, record_every: int | None):
+    """The program of `compiled_simulate`, named as the function it runs (`jit_simulate`,
+    `jit_simulate_recorded` in JAX's compile log and the compilation cache's file names)."""
     if record_every is None:
-        return jax.jit(lambda p, settle: simulate(p, with_settle(key, settle)))
-    return jax.jit(
-        lambda p, settle: simulate_recorded(p, with_settle(key, settle), every=record_every)
-    )
+        run = lambda p, settle: simulate(p, with_settle(key, settle))  # noqa: E731
+        run.__name__ = "simulate"
+    else:
+        run = lambda p, settle: simulate_recorded(p, with_settle(key, settle), record_every)  # noqa: E731
+        run.__name__ = "simulate_recorded"
+    return jax.jit(run)
