@@ -67,7 +67,7 @@ class Config:
             self.plant_model, s.t_final, s.dt, s.settle_time,
             projection=s.projection, dtype=s.dtype, controller=s.controller,
             integrator=s.integrator, step="factored", coarse_dt=s.coarse_dt,
-            coarse_from=s.coarse_from,
+            coarse_from=s.coarse_from, **s.tolerances,
         )  # fmt: skip
 
     @property

@@ -169,8 +169,13 @@ def simulate(p: Params, spec: Spec) -> dict[str, jnp.ndarray]:
     Pure and traceable: `jax.vmap(lambda q: simulate(q, spec))` is the batched rollout.
     `spec.step = "reference"` steps with the plain `rk4_step`; `"factored"` with
     `rk4_factored.rk4_step_factored`, the same step with the weights in factored form (what a
-    sweep runs).
+    sweep runs). `spec.integrator = "tsit5"` is the error-controlled rollout of
+    `iblf_jax.adaptive`.
     """
+    if spec.integrator == "tsit5":
+        from iblf_jax import adaptive
+
+        return adaptive.simulate(p, spec)
     carry = initial_carry(p, spec)
     for piece, start, length in spec.phases():  # one scan per step size (§3.7)
         carry = run_steps(carry, p, piece, start, length)
@@ -185,7 +190,7 @@ def simulate_batch(ps: Params, spec: Spec) -> dict[str, jnp.ndarray]:
     (`located.located_batch_step`), not for all of them. A sample's row is the same
     either way, up to rounding.
     """
-    if spec.projection != "located":
+    if spec.projection != "located" or spec.integrator == "tsit5":
         return jax.vmap(lambda p: simulate(p, spec))(ps)
     carry = batch_initial(ps, spec)
     for piece, start, length in spec.phases():  # one scan per step size (§3.7)
@@ -246,6 +251,10 @@ def simulate_recorded(p: Params, spec: Spec, every: int):
     """`simulate`, plus the trajectory at every `every`-th step end and at `t_final`."""
     if every < 1:
         raise IblfError(f"record every must be >= 1 step, got {every}")
+    if spec.integrator == "tsit5":
+        from iblf_jax import adaptive
+
+        return adaptive.simulate_recorded(p, spec, every)
     dtype = spec.jnp_dtype
     carry, pieces = initial_carry(p, spec), []
     for piece, start, length in spec.phases():  # a graded step records per piece (§3.7)

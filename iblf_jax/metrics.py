@@ -20,7 +20,7 @@ from iblf_jax.status import LABELS, NO_VAR, StatusCode
 # The status codes as plain ints for the rollout, and their table values, from their
 # owner `iblf_jax.status` (first match wins within a state, docs/design.md §3.3).
 STATUSES = LABELS
-OK, STATE_VIOLATION, INPUT_VIOLATION, INFEASIBLE, NONFINITE = map(int, StatusCode)
+OK, STATE_VIOLATION, INPUT_VIOLATION, INFEASIBLE, NONFINITE, MAX_STEPS = map(int, StatusCode)
 
 
 def fail_var_names(plant: Plant, controller: str) -> tuple[str, ...]:

@@ -27,8 +27,10 @@ Params = dict[str, jnp.ndarray]
 PROJECTIONS = ("frozen", "pointwise", "located")
 DTYPES = ("float32", "float64")
 # "rk4": classic RK4 on every state; "etd4": the command filters' linear part integrated
-# exactly, the rest classic RK4 (docs/design.md §3.6, iblf_jax/rk4.py).
-INTEGRATORS = ("rk4", "etd4")
+# exactly, the rest classic RK4 (docs/design.md §3.6, iblf_jax/rk4.py); "tsit5": the
+# error-controlled Tsitouras 5(4) pair, `dt` the output grid (docs/design.md §3.9,
+# iblf_jax/adaptive.py).
+INTEGRATORS = ("rk4", "etd4", "tsit5")
 # How an RK4 step is computed, the same arithmetic either way up to rounding: "reference"
 # (iblf_jax/rk4.py, explicit weight vectors: `iblf simulate`, the gradients) or "factored"
 # (iblf_jax/rk4_factored.py, the weights in factored form: every batched command). Not a
@@ -118,6 +120,10 @@ class Spec:
     coarse_start: int = 0
     weight: float = 1.0  # a step's share in the step-count averages (rms), in steps of dt
     joined_at: int = 0  # a coarse piece's first step, which follows a step of dt / weight
+    # integrator = "tsit5" (docs/design.md §3.9): the tolerances and the most steps
+    rtol: float = 1e-6
+    atol: float = 1e-6
+    max_steps: int = 200_000
 
     def __post_init__(self) -> None:
         if is_reference(self.controller):
@@ -136,6 +142,8 @@ class Spec:
             raise IblfError(f"need dt > 0 and n_steps >= 1, got {self.dt}, {self.n_steps}")
         if self.coarse_dt is not None:
             check_graded(self.t_final, self.dt, self.coarse_dt, self.coarse_start * self.dt)
+        if self.integrator == "tsit5":
+            check_adaptive(self)
 
     @classmethod
     def from_times(cls, plant: Plant, t_final: float, dt: float, settle_time: float,
@@ -197,6 +205,19 @@ class Spec:
     def law(self):
         """The controller variant's module (`iblf_jax.controllers`)."""
         return get_controller(self.controller)
+
+
+def check_adaptive(spec: Spec) -> None:
+    """The settings the error-controlled step needs (docs/design.md §3.9)."""
+    if spec.projection != "located":
+        raise IblfError(f"simulation.integrator = 'tsit5' locates the switches itself: "
+                        f"needs projection = 'located', got {spec.projection!r}")  # fmt: skip
+    if spec.coarse_dt is not None:
+        raise IblfError("simulation.integrator = 'tsit5' chooses its own steps: leave out "
+                        "simulation.coarse_dt")  # fmt: skip
+    if not (spec.rtol > 0 and spec.atol > 0 and spec.max_steps >= 1):
+        raise IblfError(f"simulation.rtol, atol = {spec.rtol!r}, {spec.atol!r}: must be > 0; "
+                        f"max_steps = {spec.max_steps!r}: must be >= 1")  # fmt: skip
 
 
 def whole_steps(t: float, dt: float, what: str, of: str) -> int:

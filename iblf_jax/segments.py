@@ -99,6 +99,9 @@ def segmented_rollout(
     if spec.coarse_dt is not None:
         raise IblfError("segmented_rollout: a graded step (simulation.coarse_dt) is not "
                         "supported; run the one scan of integrate.simulate_batch")  # fmt: skip
+    if spec.integrator == "tsit5":
+        raise IblfError("segmented_rollout: integrator = 'tsit5' (sweep.drop_failed) is not "
+                        "supported yet; run the one loop of integrate.simulate_batch")  # fmt: skip
     full = len(next(iter(params.values())))
     if shard(full)[1] != full:
         raise ValueError(f"segmented_rollout: a batch of {full} is not whole lane blocks")

@@ -19,6 +19,7 @@ class StatusCode(enum.IntEnum):
     INPUT_VIOLATION = 2
     INFEASIBLE = 3
     NONFINITE = 4
+    MAX_STEPS = 5
 
     @property
     def label(self) -> str:
@@ -38,6 +39,9 @@ _MESSAGES = {
     StatusCode.INFEASIBLE: "a filtered virtual control reached its bound, |alpha_{i,d}| >= "
     "kc_{i+1} or |alpha_{n,d}| >= vc (the law is undefined there); for blf also |z_i| >= kb_i",
     StatusCode.NONFINITE: "a variable turned non-finite, with no bound crossed",
+    StatusCode.MAX_STEPS: "the error-controlled step (integrator = tsit5) took "
+    "simulation.max_steps steps before t_final: the run is unfinished, not a failure of "
+    "the controller",
 }
 
 LABELS = tuple(s.label for s in StatusCode)  # indexed by code: the table values

@@ -9,7 +9,7 @@ from typing import Any
 
 from iblf_jax.controllers import get_controller
 from iblf_jax.errors import IblfError
-from iblf_jax.params import CONTROLLERS, DTYPES, INTEGRATORS, PROJECTIONS, check_graded
+from iblf_jax.params import CONTROLLERS, DTYPES, INTEGRATORS, PROJECTIONS, Spec, check_graded
 from iblf_jax.references import is_reference
 from iblf_jax.schema.values import check_keys, choice, finite, integer
 
@@ -30,10 +30,22 @@ class Simulation:
     integrator: str = "rk4"  # "rk4" or "etd4" (exact filter decay, docs/design.md §3.6)
     coarse_dt: float | None = None  # a graded step: dt up to coarse_from, then coarse_dt
     coarse_from: float | None = None  # (docs/design.md §3.7); None: dt throughout
+    # integrator = "tsit5" only (docs/design.md §3.9), None otherwise: written for it alone
+    rtol: float | None = None
+    atol: float | None = None
+    max_steps: int | None = None
+
+    @property
+    def tolerances(self) -> dict:
+        """`rtol`, `atol`, `max_steps` for `Spec` (the error-controlled step), else `{}`."""
+        keys = ("rtol", "atol", "max_steps")
+        return {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
 
     @property
     def steps(self) -> str:
         """The step in words: `dt = 0.001`, or `dt = 0.00125 to 1 s, then 0.003125`."""
+        if self.integrator == "tsit5":
+            return f"tsit5, rtol = {self.rtol:g}, atol = {self.atol:g}, output every {self.dt:g}"
         if self.coarse_dt is None:
             return f"dt = {self.dt:g}"
         return f"dt = {self.dt:g} to {self.coarse_from:g} s, then {self.coarse_dt:g}"
@@ -73,7 +85,13 @@ def parse_simulation(table: Mapping) -> Simulation:
         ),
         coarse_dt=_optional(table, "coarse_dt"),
         coarse_from=_optional(table, "coarse_from"),
+        rtol=_optional(table, "rtol"),
+        atol=_optional(table, "atol"),
+        max_steps=None
+        if table.get("max_steps") is None
+        else integer("simulation.max_steps", table["max_steps"], minimum=1),
     )
+    sim = _tolerances(sim)
     if sim.settle_time > sim.t_final:
         raise IblfError(
             f"simulation.settle_time = {sim.settle_time!r}: must be <= t_final = {sim.t_final!r}"
@@ -101,6 +119,27 @@ def parse_simulation(table: Mapping) -> Simulation:
     if sim.coarse_dt is not None:
         check_graded(sim.t_final, sim.dt, sim.coarse_dt, sim.coarse_from)
     return sim
+
+
+def _tolerances(sim: Simulation) -> Simulation:
+    """`rtol`, `atol`, `max_steps` for the error-controlled step (its defaults where not
+    given); refused for a fixed step, where they would mean nothing."""
+    keys = ("rtol", "atol", "max_steps")
+    if sim.integrator != "tsit5":
+        given = [k for k in keys if getattr(sim, k) is not None]
+        if given:
+            raise IblfError(f"simulation.{given[0]} = {getattr(sim, given[0])!r}: applies to "
+                            f"integrator = \"tsit5\" only, not {sim.integrator!r}")  # fmt: skip
+        return sim
+    if sim.projection != "located":
+        raise IblfError(f"simulation.projection = {sim.projection!r}: integrator = \"tsit5\" "
+                        "locates the switches itself, needs projection = \"located\"")  # fmt: skip
+    if sim.coarse_dt is not None:
+        raise IblfError("simulation.coarse_dt: integrator = \"tsit5\" chooses its own steps "
+                        "(dt is its output grid)")  # fmt: skip
+    spec_defaults = Spec.__dataclass_fields__
+    return replace(sim, **{k: spec_defaults[k].default if getattr(sim, k) is None
+                           else getattr(sim, k) for k in keys})  # fmt: skip
 
 
 def _optional(table: Mapping, key: str) -> float | None:

@@ -14,7 +14,7 @@ from iblf_jax.status import OK_LABEL, StatusCode
 
 COLOURS = {StatusCode.OK: "tab:green", StatusCode.STATE_VIOLATION: "tab:red",
            StatusCode.INPUT_VIOLATION: "tab:orange", StatusCode.INFEASIBLE: "tab:purple",
-           StatusCode.NONFINITE: "black"}  # fmt: skip
+           StatusCode.NONFINITE: "black", StatusCode.MAX_STEPS: "tab:gray"}  # fmt: skip
 
 
 def _by_status(ax, rows, x, y, **kw):
