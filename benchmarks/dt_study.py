@@ -37,29 +37,39 @@ CONFIG = "configs/case1_robustness.toml"
 
 
 def with_step(cfg, dt: float, integrator: str, dtype: str | None = None, projection=None,
-              coarse: tuple[float, float] | None = None):  # fmt: skip
-    """`cfg` with this step; `coarse = (from, coarse_dt)` a graded step, None uniform."""
+              coarse: tuple[float, float] | None = None, tol: float | None = None):  # fmt: skip
+    """`cfg` with this step; `coarse = (from, coarse_dt)` a graded step, None uniform;
+    `tol` the `rtol` and `atol` of `integrator = "tsit5"` (default 1e-6)."""
+    adaptive = integrator == "tsit5"
+    tol = (tol or 1e-6) if adaptive else None
     sim = dataclasses.replace(cfg.simulation, dt=dt, integrator=integrator,
                               dtype=dtype or cfg.simulation.dtype,
                               projection=projection or cfg.simulation.projection,
                               coarse_from=coarse[0] if coarse else None,
-                              coarse_dt=coarse[1] if coarse else None)  # fmt: skip
+                              coarse_dt=coarse[1] if coarse else None, rtol=tol, atol=tol,
+                              max_steps=200_000 if adaptive else None)  # fmt: skip
     return dataclasses.replace(cfg, simulation=sim)
 
 
 def parse_run(cfg, run: str):
     """`(step label, dt label, file label, config)` of a run `INTEGRATOR[/PROJECTION]
-    [@DTYPE]:DT[>FROM:COARSE_DT]`."""
+    [@DTYPE]:DT[>FROM:COARSE_DT][~TOL]` (`~TOL`: `rtol = atol` of `tsit5`, whose `DT` is
+    the output grid)."""
     step, _, rest = run.partition(":")
+    rest, _, tol = rest.partition("~")
     dt, _, graded = rest.partition(">")
     coarse = tuple(map(float, graded.split(":"))) if graded else None
     step, _, dtype = step.partition("@")
     integrator, _, projection = step.partition("/")
-    c = with_step(cfg, float(dt), integrator, dtype or None, projection or None, coarse)
+    c = with_step(cfg, float(dt), integrator, dtype or None, projection or None, coarse,
+                  float(tol) if tol else None)  # fmt: skip
     dt_label = f"{float(dt):g}" + (f" to {coarse[0]:g} s, then {coarse[1]:g}" if coarse else "")
+    if tol:
+        dt_label += f", tol {float(tol):g}"
     graded_part = f"_{coarse[0]:g}_{coarse[1]:g}" if coarse else ""
     sim = c.simulation
-    label = f"{integrator}_{float(dt):g}{graded_part}_{sim.projection}_{sim.dtype}"
+    tol_part = f"_tol{float(tol):g}" if tol else ""
+    label = f"{integrator}_{float(dt):g}{graded_part}{tol_part}_{sim.projection}_{sim.dtype}"
     return step, dt_label, label, c
 
 

@@ -138,7 +138,7 @@ def events(att: tsit5.Attempt, y: State, p: Params, spec: Spec, h):
         th1 = att.y1.theta[k]
         enter_k = ~mode & (jnp.dot(th1, th1) > c_sq)
         leave_k = mode & (att.push[6, k] <= 0)
-        ks_theta = [kk.theta[k] for kk in att.ks]
+        ks_theta = att.ks.theta[k]
         f_in = _catch_fraction(y.theta[k], ks_theta, h, c_sq)
         f_out = _release_fraction(att.push[:, k])
         fractions.append(jnp.where(enter_k, f_in, jnp.where(leave_k, f_out, 1.0)))

@@ -253,6 +253,11 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
     _check_values(params, sweep.vary if sweep else {}, plant)
     sens = parse_sensitivity(_table(raw, "sensitivity")) if "sensitivity" in raw else None
     execution = parse_execution(_table(raw, "execution"))
+    if sweep is not None and sweep.drop_failed and simulation.integrator == "tsit5":
+        raise IblfError(
+            'sweep.drop_failed = true with simulation.integrator = "tsit5" is not '
+            "supported yet (segments of a fixed step); leave out drop_failed"
+        )
     if sweep is not None and sweep.drop_failed and simulation.coarse_dt is not None:
         raise IblfError(
             "sweep.drop_failed = true segments a rollout of one step size; "
@@ -267,6 +272,12 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
             raise IblfError(
                 "search.methods: 'gradient' differentiates a rollout of one step size; "
                 "leave out simulation.coarse_dt (a graded step) for it"
+            )
+        if "gradient" in search.methods and simulation.integrator == "tsit5":
+            raise IblfError(
+                "search.methods: 'gradient' with simulation.integrator = \"tsit5\": the "
+                "error-controlled rollout's gradients are not checked against finite "
+                "differences; use a fixed step (rk4) or the other search methods"
             )
     probability = None
     if "probability" in raw:

@@ -21,7 +21,7 @@ import numpy as np
 
 from iblf_jax import metrics as mt
 from iblf_jax.closed_loop import State, vector_field
-from iblf_jax.rk4 import axpy, first_bad, start_tol
+from iblf_jax.rk4 import first_bad, start_tol
 
 # The tableau (the paper's Table 1). Row s of A gives stage s + 2; row 6 (stage 7) is B.
 C = (0.0, 0.161, 0.327, 0.9, 0.9800255409045097, 1.0, 1.0)
@@ -78,7 +78,7 @@ class Attempt(NamedTuple):
 
     y1: State  # the fifth-order result (weights not yet put back on their balls)
     error: State  # the embedded error estimate, per component
-    ks: tuple  # the seven stage rates (State each)
+    ks: State  # the seven stage rates, stacked on a leading axis of 7
     out: object  # closed_loop.Outputs at the start state (its modes decided there)
     push: jnp.ndarray  # (7, networks): theta . (unprojected rate) at each stage state
     crossed: jnp.ndarray  # the flags of the first stage state outside the domain
@@ -89,29 +89,43 @@ def attempt(t, y: State, p, spec, h, release) -> Attempt:
     """One Tsit5 step of length `h` from `(t, y)`; the modes are decided at `y` (with the
     sphere tolerance of a frozen step's start, `release` forcing the interior mode of a
     network just released) and held through the stages; the domain is checked on every
-    stage state, the result included (stage 7)."""
+    stage state, the result included (stage 7).
+
+    Stages 2..7 are one `lax.scan` over the rows of the tableau, so that the vector
+    field is compiled once, not seven times."""
     plant, law = spec.plant, spec.law
+    dtype = y.x.dtype
     k1, out = vector_field(t, y, p, plant, sliding=None, tol=start_tol(spec), law=law,
                            release=release)  # fmt: skip
-    ks, pushes = [k1], [out.push]
-    flags = mt.no_violations(plant, law)
-    y_stage = y
-    for row, c in zip(A, C[1:], strict=True):
-        y_stage = axpy(y, h, row, ks)
+    a = np.zeros((6, 7))
+    for s, row in enumerate(A):
+        a[s, : len(row)] = row
+    ks = jax.tree.map(lambda k: jnp.zeros((7, *k.shape), k.dtype).at[0].set(k), k1)
+    m = len(plant.learned)
+    push = jnp.zeros((7, m), dtype).at[0].set(jnp.stack(out.push) if m else jnp.zeros(0, dtype))
+
+    def stage(carry, row):
+        ks, push, flags, _ = carry
+        coeffs, c, s = row
+        y_stage = jax.tree.map(lambda a0, k: a0 + h * jnp.tensordot(coeffs, k, axes=1), y, ks)
         flags = first_bad(flags, mt.violations(y_stage, p, plant, t=t + c * h, law=law))
         k, out_s = vector_field(t + c * h, y_stage, p, plant, sliding=out.sliding, tol=0.0,
                                 law=law)  # fmt: skip
-        ks.append(k)
-        pushes.append(out_s.push)
-    zero = jax.tree.map(jnp.zeros_like, y)
-    error = axpy(zero, h, E, ks)
-    push = jnp.stack([jnp.stack(q) for q in pushes]) if plant.learned else jnp.zeros((7, 0))
-    return Attempt(y_stage, error, tuple(ks), out, push, *flags)
+        ks = jax.tree.map(lambda buf, v: buf.at[s].set(v), ks, k)
+        if m:
+            push = push.at[s].set(jnp.stack(out_s.push))
+        return (ks, push, flags, y_stage), None
+
+    rows = (jnp.asarray(a, dtype), jnp.asarray(C[1:], dtype), jnp.arange(1, 7))
+    start = (ks, push, mt.no_violations(plant, law), y)
+    (ks, push, flags, y1), _ = jax.lax.scan(stage, start, rows)
+    error = jax.tree.map(lambda k: h * jnp.tensordot(jnp.asarray(E, dtype), k, axes=1), ks)
+    return Attempt(y1, error, ks, out, push, *flags)
 
 
 def _combine(weights, ks):
-    """`sum_i weights[i] k_i` over the state pytree, the weights traced."""
-    return jax.tree.map(lambda *k: jnp.tensordot(weights, jnp.stack(k), axes=1), *ks)
+    """`sum_i weights[i] k_i` over the stacked stage rates, the weights traced."""
+    return jax.tree.map(lambda k: jnp.tensordot(weights, k, axes=1), ks)
 
 
 def _powers(s, dtype):
@@ -127,11 +141,11 @@ def dense(y: State, ks, h, s) -> State:
 
 def dense_rate(ks, s) -> State:
     """The interpolant's time derivative at `t + s h`."""
-    dtype = ks[0].x.dtype
+    dtype = ks.x.dtype
     return _combine(jnp.asarray(DENSE_RATE, dtype) @ _powers(s, dtype), ks)
 
 
 def dense_theta(theta0, ks_theta, h, s):
     """One network's weights on the interpolant (the event search's cheap evaluation)."""
     w = jnp.asarray(DENSE, theta0.dtype) @ _powers(s, theta0.dtype)
-    return theta0 + h * jnp.tensordot(w, jnp.stack(ks_theta), axes=1)
+    return theta0 + h * jnp.tensordot(w, ks_theta, axes=1)

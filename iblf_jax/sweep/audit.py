@@ -24,7 +24,7 @@ the shift of `t_fail` is reported instead.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import pandas as pd
@@ -74,11 +74,14 @@ class Audit:
     tie_ids: tuple[int, ...] = ()  # failure kind changed within TIE_STEPS steps
     # a graded step (docs/design.md §3.7): (coarse_from, coarse_dt, coarse_dt of the re-run)
     coarse: tuple[float, float, float] | None = None
+    # the error-controlled step (docs/design.md §3.9): (rtol, rtol of the re-run)
+    rtol: tuple[float, float] | None = None
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        if d["coarse"] is None:  # a uniform step's record, as before graded steps
-            del d["coarse"]
+        for key in ("coarse", "rtol"):  # a fixed uniform step's record, as before
+            if d[key] is None:
+                del d[key]
         return d
 
     @property
@@ -147,8 +150,11 @@ def audit_ids(rows: pd.DataFrame, n: int, seed: int) -> tuple[np.ndarray, dict[s
 
 def reference_spec(cfg: Config) -> Spec:
     """The sweep's rollout (its integrator too) at half its step, in float64 (a graded
-    step halves both of its steps, `coarse_from` unchanged)."""
+    step halves both of its steps, `coarse_from` unchanged); for the error-controlled
+    step (`integrator = "tsit5"`) the same output grid at tolerances ten times tighter."""
     s = cfg.simulation
+    if s.integrator == "tsit5":
+        return replace(cfg.spec(), dtype="float64", rtol=s.rtol / 10, atol=s.atol / 10)
     coarse = s.coarse_dt / 2 if s.coarse_dt is not None else None
     return Spec.from_times(cfg.plant_model, s.t_final, s.dt / 2, s.settle_time,
                            projection=s.projection, dtype="float64",
@@ -241,6 +247,7 @@ def run_audit(cfg: Config, rows: pd.DataFrame, n: int | None = None, call=None) 
         worst=worst, **numbers,
         coarse=None if sim.coarse_dt is None else (sim.coarse_from, sim.coarse_dt,
                                                     sim.coarse_dt / 2),
+        rtol=None if sim.integrator != "tsit5" else (sim.rtol, spec.rtol),
     )  # fmt: skip
 
 
@@ -265,6 +272,8 @@ def verdict(audit: Audit | dict) -> str:
         start, coarse, coarse_ref = a["coarse"]
         then, then_ref = (f" to {start:g} s, then {coarse:g}",
                           f" to {start:g} s, then {coarse_ref:g}")  # fmt: skip
+    if a.get("rtol"):  # the error-controlled step: the same output grid, tighter
+        then, then_ref = f", rtol = {a['rtol'][0]:g}", f", rtol = {a['rtol'][1]:g}"
     head = (f"step-size audit ({a['samples']} samples at dt = {a['dt_ref']:g}{then_ref} in "
             f"{a['dtype_ref']} against the sweep's dt = {a['dt']:g}{then}, {a['dtype']}): "
             f"{biggest}, "
@@ -276,7 +285,8 @@ def verdict(audit: Audit | dict) -> str:
     ids = a["flagged_ids"]
     more = f" and {len(ids) - 10} more" if len(ids) > 10 else ""
     return (f"{head}: FLAGGED beyond tolerance {a['tol']:g}, samples "
-            f"{', '.join(map(str, ids[:10]))}{more}; try a smaller simulation.dt"
+            f"{', '.join(map(str, ids[:10]))}{more}; try a smaller "
+            f"{'simulation.rtol and atol' if a.get('rtol') else 'simulation.dt'}"
             f"{' or simulation.coarse_dt' if a.get('coarse') else ''}")  # fmt: skip
 
 
