@@ -16,7 +16,9 @@ ground truth.
   (a lane's row does not depend on when its neighbours finish); float32 against
   float64; `max_steps` as a status; the setting in the config and its fingerprint.
 
-Three batched compiles of 16 lanes and a recorded single run, 1.2 s each.
+Four batched compiles of 16 lanes (rtol 1e-8 and 1e-6, float32, a step cap) and a
+recorded single run, 1.2 s each, plus test_located's located RK4 rollout (shared with
+that file in one process): 410 s in one process under a load average of about 12.
 """
 
 from __future__ import annotations
