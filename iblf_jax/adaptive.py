@@ -15,12 +15,11 @@ lane is done, the lanes that are done frozen). Per attempted step:
   (`|theta|^2 = c_theta^2` on the interpolant, found by bisection) or leaves it (its
   outward push `theta . y` through zero, linear between the stage states that bracket
   it) cuts the step at the first such instant: the state there is the interpolant's,
-  a caught network is put onto its sphere, and the next step starts there with the
-  modes decided at that state (a release located a little early is found again, closer,
-  in the next step). A catch at the very start of a step (a network on its sphere
-  decided interior whose weights leave at once) retries the step shorter, as a step that
-  leaves the domain does, so that no long step runs a caught network with the interior
-  law.
+  a caught network is put onto its sphere, a released one is held interior at the next
+  start (as `located.split_step` holds it), and the next step starts there. A catch
+  at the very start of a step (a network on its sphere decided interior whose weights
+  leave at once) retries the step shorter, as a step that leaves the domain does, so
+  that no long step runs a caught network with the interior law.
 - **Metrics on the output grid.** The instants `k dt`, `k = 0 .. t_final / dt`, of the
   fixed-step rollout's rows are taken on the accepted steps' interpolants and folded
   into the same online reductions (`metrics.update`): a row does not depend on where
@@ -74,6 +73,7 @@ class Loop(NamedTuple):
     rejected: jnp.ndarray  # the last attempt was rejected
     attempts: jnp.ndarray
     accepted: jnp.ndarray
+    release: tuple = ()  # per network: held interior at the next start (just released)
     rec: tuple = ()  # simulate_recorded: (the states at the recorded instants, written)
 
 
@@ -164,6 +164,7 @@ def _initial(p: Params, spec: Spec) -> Loop:
     return Loop(
         t=zero, h=jnp.asarray(min(spec.dt, max_step(spec)), dtype),
         carry=carry._replace(running=running),
+        release=(jnp.zeros((), bool),) * len(spec.plant.learned),
         k_next=jnp.asarray(1), err_prev=jnp.asarray(pid.ERR_FLOOR, dtype),
         rejected=jnp.zeros((), bool), attempts=jnp.asarray(0), accepted=jnp.asarray(0),
     )  # fmt: skip
@@ -183,16 +184,16 @@ def _body(lp: Loop, p: Params, spec: Spec, every: int | None = None) -> Loop:
     t, y = lp.t, lp.carry.y
     h = jnp.minimum(lp.h, t_final - t)
     last = lp.h >= t_final - t
-    att = tsit5.attempt(t, y, p, spec, h, None)
+    att = tsit5.attempt(t, y, p, spec, h, lp.release or None)
     err = pid.scaled_error(y, att.y1, att.error, spec.rtol, spec.atol)
 
     # the switches inside the step, and where the step ends
     if plant.learned:
-        s, enter, _ = events(att, y, p, spec, h)
+        s, enter, released = events(att, y, p, spec, h)
         cut = (s < 1.0) & (s > MIN_CUT)
         early_catch = (s <= MIN_CUT) & functools.reduce(jnp.logical_or, enter)
     else:
-        s, enter, cut = jnp.ones((), dtype), (), jnp.zeros((), bool)
+        s, enter, released, cut = jnp.ones((), dtype), (), (), jnp.zeros((), bool)
         early_catch = jnp.zeros((), bool)
     s_end = jnp.where(cut, s, 1.0)
     y_end = jax.tree.map(lambda a, b: jnp.where(cut, a, b), tsit5.dense(y, att.ks, h, s), att.y1)
@@ -258,6 +259,9 @@ def _body(lp: Loop, p: Params, spec: Spec, every: int | None = None) -> Loop:
         attempts=lp.attempts + active.astype(lp.attempts.dtype),
         accepted=lp.accepted + accept.astype(lp.accepted.dtype),
         rec=rec,
+        release=tuple(
+            jnp.where(accept, r & cut, old) for r, old in zip(released, lp.release, strict=True)
+        ),
     )
     return new
 
