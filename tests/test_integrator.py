@@ -225,7 +225,7 @@ def test_integrator_setting(tmp_path):
     spec carry it."""
     raw = {"name": "t", "plant": "case1", "simulation": {"t_final": 1.0, "settle_time": 0.5}}
     with pytest.raises(ValueError, match=r"^simulation.integrator = 'rk5': allowed values "
-                                         r"are rk4, etd4$"):  # fmt: skip
+                                         r"are rk4, etd4, tsit5$"):  # fmt: skip
         parse_config({**raw, "simulation": {"integrator": "rk5"}})
     old = parse_config(raw)
     new = parse_config({**raw, "simulation": {**raw["simulation"], "integrator": "etd4"}})
