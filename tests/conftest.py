@@ -47,7 +47,8 @@ def pytest_configure(config):
 # after these.
 LONGEST_FIRST = (
     "test_graded.py", "test_located.py", "test_tsit5.py", "test_rollout.py", "test_baselines.py",
-    "test_search.py", "test_projection.py", "test_result_folder.py", "test_gate_ci.py", "test_dask.py",
+    "test_search.py", "test_projection.py", "test_result_folder.py", "test_gate_ci.py",
+    "test_dask.py",
     "test_sweep.py", "test_cache.py", "test_audit.py", "test_segments.py", "test_probability.py",
     "test_fast.py", "test_integrator.py", "test_order3.py", "test_objective.py",
     "test_user_models.py", "test_search_folder.py", "test_docs.py", "test_sensitivity.py",
