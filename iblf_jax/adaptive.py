@@ -36,8 +36,8 @@ import jax.numpy as jnp
 
 from iblf_jax import metrics as mt
 from iblf_jax.adaptation import rescale_to_ball
+from iblf_jax.carry import Carry, Record, Status, initial_carry
 from iblf_jax.closed_loop import Outputs, State, network_factors, vector_field
-from iblf_jax.integrate import Carry, Record, Status, initial_carry
 from iblf_jax.located import onto_sphere
 from iblf_jax.params import Params, Spec
 from iblf_jax.rbf import outer

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -11,18 +10,13 @@ import jax.numpy as jnp
 from iblf_jax import metrics as mt
 from iblf_jax import rk4
 from iblf_jax.adaptation import rescale_to_ball
-from iblf_jax.closed_loop import Outputs, State, initial_state, vector_field
+from iblf_jax.carry import Carry, Record, Status, initial_carry
+from iblf_jax.closed_loop import State, vector_field
 from iblf_jax.errors import IblfError
 from iblf_jax.located import dispatch, located_batch_step
 from iblf_jax.params import Params, Spec, program_key, with_settle
 from iblf_jax.rk4 import RK4, ButcherTableau, Step, axpy, first_bad, start_tol
 from iblf_jax.rk4_factored import factored_substep, rk4_step_factored
-
-
-class Status(NamedTuple):
-    code: jnp.ndarray  # index into metrics.STATUSES
-    var: jnp.ndarray  # index into metrics.fail_var_names, or -1
-    t_fail: jnp.ndarray  # NaN while ok
 
 
 def rk4_step(t, y: State, p: Params, spec: Spec, tableau: ButcherTableau = RK4):
@@ -91,25 +85,6 @@ def reference_substep(
 # The rollout's pieces: `simulate` is `finish(scan(advance, initial_carry(p, spec)))`.
 # They are public so that other rollouts built on the same step (the differentiated one
 # of `search/rollout.py`, with `jax.checkpoint` and a soft minimum) stay the same code.
-
-
-class Carry(NamedTuple):
-    """The scan carry: the state, the failure status and the running metrics."""
-
-    y: State
-    status: Status
-    running: mt.Running
-
-
-def initial_carry(p: Params, spec: Spec) -> Carry:
-    """The carry at `t = 0`; a sample whose initial state is outside fails at `t = 0`."""
-    plant, law = spec.plant, spec.law
-    dtype = spec.jnp_dtype
-    y0 = initial_state(p, plant, law)
-    t0 = jnp.zeros((), dtype)
-    code, var = mt.classify(*mt.violations(y0, p, plant, t=t0, law=law), plant.order)
-    t_fail = jnp.where(code == mt.OK, jnp.nan, 0.0).astype(dtype)  # fails at t = 0
-    return Carry(y0, Status(code, var, t_fail), mt.init_running(plant, dtype, law))
 
 
 def advance(carry: Carry, step, p: Params, spec: Spec, step_fn=rk4_step) -> Carry:
@@ -231,15 +206,6 @@ def batch_steps(carry: Carry, ps: Params, spec: Spec, start, length: int) -> Car
 def batch_finish(carry: Carry, ps: Params, spec: Spec) -> dict[str, jnp.ndarray]:
     """`finish` of every sample of a batch (`spec`: the last piece of a graded step)."""
     return jax.vmap(lambda c, p: finish(c, p, spec))(carry, ps)
-
-
-class Record(NamedTuple):
-    """A recorded trajectory sample: time, state and the controller's outputs."""
-
-    t: jnp.ndarray
-    state: State
-    out: Outputs
-    alive: jnp.ndarray
 
 
 def _record(carry: Carry, t, p: Params, spec: Spec) -> Record:

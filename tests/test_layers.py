@@ -19,7 +19,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "iblf_jax"
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("base", ("iblf_jax", "errors", "status", "bounds", "process", "references", "files",
               "intervals", "signals", "adaptation", "barrier", "rbf", "plants", "controllers",
-              "params", "closed_loop", "rk4", "rk4_factored", "integrate", "segments",
+              "params", "closed_loop", "rk4", "rk4_factored", "carry", "integrate", "segments",
               "batching", "metrics", "model_checks")),
     ("box and schema", ("designs", "schema")),
     ("config", ("config",)),
