@@ -15,7 +15,7 @@ from pathlib import Path
 import pandas as pd
 
 from iblf_jax import metrics as mt
-from iblf_jax.config import Config, parse_config
+from iblf_jax.config import Config
 from iblf_jax.errors import IblfError
 from iblf_jax.schema.expect import Expect, parse_expect
 from iblf_jax.sweep.plan import SweepPlan
@@ -61,11 +61,7 @@ def open_folder(out: str | Path) -> Folder:
     store = Store(out)
     if not store.config_path.is_file():
         raise IblfError(f"{out}: not a result folder (no config.toml)")
-    text = store.read_config_text()
-    try:
-        cfg = parse_config(tomllib.loads(text))
-    except (ValueError, UnicodeDecodeError) as err:
-        raise IblfError(f"{store.config_path}: {err}") from None
+    cfg, text = store.read_config()
     kind = _kind(out)
     if kind == "sweep" and cfg.sweep is None:
         raise IblfError(f"{store.config_path}: no [sweep] table: not a sweep folder")

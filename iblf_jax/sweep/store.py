@@ -406,6 +406,19 @@ class Store:
         except OSError as err:
             raise IblfError(f"{self.config_path}: cannot read ({err.strerror})") from None
 
+    def read_config(self):
+        """`(Config, text)` of `config.toml`; an `IblfError` naming the file when it does
+        not load."""
+        import tomllib
+
+        from iblf_jax.config import parse_config
+
+        text = self.read_config_text()
+        try:
+            return parse_config(tomllib.loads(text)), text
+        except (ValueError, UnicodeDecodeError) as err:
+            raise IblfError(f"{self.config_path}: {err}") from None
+
     def write_config(self, text: str) -> None:
         write_text_atomic(self.config_path, text)
 

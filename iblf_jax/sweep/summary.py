@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 from iblf_jax import metrics as mt
-from iblf_jax.config import Config, parse_config
+from iblf_jax.config import Config
 from iblf_jax.designs.vary import Choice, Range
 from iblf_jax.errors import IblfError
 from iblf_jax.files import beside, shell_line, simulate_line, write_atomic, write_text_atomic
@@ -326,13 +326,7 @@ def summarize(out: str | Path, figures: bool = True, store: Store | None = None)
     out = store.out
     if not store.config_path.is_file():
         raise IblfError(f"{out}: not a sweep folder (no config.toml)")
-    text = store.read_config_text()
-    try:
-        import tomllib
-
-        cfg = parse_config(tomllib.loads(text))
-    except (ValueError, UnicodeDecodeError) as err:
-        raise IblfError(f"{store.config_path}: {err}") from None
+    cfg, text = store.read_config()
     if cfg.sweep is None:
         raise IblfError(f"{store.config_path}: no [sweep] table: not a sweep folder")
     plan = SweepPlan.of(cfg, text)  # the parts carry the fingerprint of the text on disk
