@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from scipy.optimize import brentq
 
 import iblf_jax as ib
-from iblf_jax import integrate, located, segments
+from iblf_jax import closed_loop, integrate, located, segments
 from iblf_jax import metrics as mt
 from iblf_jax.batching import batched_rollout, run_padded
 from iblf_jax.status import OK_LABEL
@@ -89,7 +89,7 @@ def test_the_split_steps_second_half_starts_at_the_split_time():
     p = ib.as_params(values, spec)
     sub = integrate.reference_substep
     rng = np.random.default_rng(1)
-    y = integrate.initial_state(p, spec.plant, spec.law)
+    y = closed_loop.initial_state(p, spec.plant, spec.law)
     theta = tuple(jnp.asarray(0.1 * rng.standard_normal(th.shape), spec.jnp_dtype)
                   for th in y.theta)  # fmt: skip
     y = y._replace(theta=theta)
