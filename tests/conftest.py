@@ -56,10 +56,51 @@ LONGEST_FIRST = (
 )  # fmt: skip
 
 
+# Files that compile the same rollout programs (the same spec and batch, measured by
+# hashing every program the suite compiles): each group runs in one worker, one file
+# after the other, so the second file finds the programs in the process's own caches
+# instead of compiling them again at the same time on the other worker (the persistent
+# cache only helps a program compiled before). Worth about 60 s of the two workers' time.
+SHARED_PROGRAMS = (
+    ("test_located.py", "test_tsit5.py"),
+    ("test_fast.py", "test_projection.py"),
+    ("test_graded.py", "test_rollout.py"),
+    ("test_search.py", "test_dask.py"),
+    ("test_sweep.py", "test_result_folder.py", "test_summary_tables.py"),
+)
+
+
+def _work_unit(nodeid: str) -> str:
+    """The file of a test, or the first file of its `SHARED_PROGRAMS` group."""
+    path = nodeid.split("::", 1)[0]
+    name = path.rsplit("/", 1)[-1]
+    for group in SHARED_PROGRAMS:
+        if name in group:
+            return path[: len(path) - len(name)] + group[0]
+    return path
+
+
+def pytest_xdist_make_scheduler(config, log):
+    """`--dist loadfile` with the files of a `SHARED_PROGRAMS` group as one unit (any
+    other `--dist`: xdist's own)."""
+    if config.getvalue("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class SharedProgramScheduling(LoadFileScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            return _work_unit(nodeid)
+
+    return SharedProgramScheduling(config, log)
+
+
 def pytest_collection_modifyitems(session, config, items):
     """The longest files first (`LONGEST_FIRST`), each file's tests in their own order."""
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+    group = {name: g[0] for g in SHARED_PROGRAMS for name in g}
+    order = {name: (rank.get(group.get(name, name), len(rank)), rank.get(name, len(rank)))
+             for name in {item.path.name for item in items}}  # fmt: skip
+    items.sort(key=lambda item: order[item.path.name])
 
 
 def pytest_unconfigure(config):
