@@ -25,7 +25,8 @@ import pandas as pd
 HERE = Path(__file__).resolve().parents[1]
 
 # (label, config, extra arguments): the smoke sweep (frozen, float64, with its audit), the
-# main job's located projection on a short horizon, and the search box in float32.
+# main job's located projection on a short horizon, the search box in float32, and the
+# main job with the error-controlled step (its audit at a tenth of the tolerances).
 SWEEPS = (
     ("smoke", "configs/smoke.toml", []),
     ("located", "configs/case1_robustness.toml",
@@ -34,6 +35,9 @@ SWEEPS = (
     ("frozen-f32", "configs/case1_search.toml",
      ["--samples", "32", "--set", "simulation.t_final=1.0", "--set", "simulation.settle_time=0.5",
       "--set", "sweep.chunk_size=32", "--set", "simulation.audit=8"]),
+    ("tsit5", "configs/case1_robustness.toml",
+     ["--samples", "16", "--set", "simulation.t_final=1.0", "--set", "simulation.settle_time=0.5",
+      "--set", "simulation.integrator=tsit5", "--set", "simulation.audit=4"]),
 )  # fmt: skip
 
 

@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 from iblf_jax.integrate import simulate_batch
-from iblf_jax.params import Spec, program_key, with_settle
+from iblf_jax.params import Spec, program_key, with_traced
 from iblf_jax.segments import segmented_rollout
 
 LANES = 16
@@ -57,22 +57,22 @@ def batched_rollout(spec: Spec, mesh=None) -> Callable:
     samples take the split step is decided per device, without communication. Built
     once per `params.program_key(spec)`: the settle step is an argument.
     """
-    key, settle = program_key(spec)
+    key, traced = program_key(spec)
     run = _batched(key, mesh)
-    return lambda params: run(params, settle)
+    return lambda params: run(params, traced)
 
 
 @functools.lru_cache(maxsize=16)
 def _batched(key: Spec, mesh) -> Callable:
-    def run(params, settle):
+    def run(params, traced):
         global TRACE_COUNT
         TRACE_COUNT += 1
-        batch = lambda q, s: simulate_batch(q, with_settle(key, s))  # noqa: E731
+        batch = lambda q, s: simulate_batch(q, with_traced(key, s))  # noqa: E731
         if key.projection == "located" and mesh is not None:
             axis, whole = jax.sharding.PartitionSpec("batch"), jax.sharding.PartitionSpec()
             batch = jax.shard_map(batch, mesh=mesh, in_specs=(axis, whole), out_specs=axis,
                                   check_vma=False)  # fmt: skip
-        return batch(params, settle)
+        return batch(params, traced)
 
     return jax.jit(run)
 

@@ -95,7 +95,7 @@ from iblf_jax.batching import run_padded
 from iblf_jax.bounds import checked, error_bounds
 from iblf_jax.designs.vary import VarySpec
 from iblf_jax.errors import IblfError
-from iblf_jax.params import Spec, program_key, with_settle
+from iblf_jax.params import Spec, program_key, with_traced
 from iblf_jax.schema.search import Search, check_box
 from iblf_jax.status import OK_LABEL, StatusCode
 
@@ -357,9 +357,9 @@ class Evaluator:
     def value_and_grad(self, unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Hard objective and its gradient in unit coordinates (float64), per point."""
         unit = np.atleast_2d(np.asarray(unit, dtype=np.float64))
-        key, settle = program_key(replace(self.spec, dtype="float64", step="reference"))
+        key, traced = program_key(replace(self.spec, dtype="float64", step="reference"))
         fn = _gradient(key, self.obj, self.box, tuple(self.base.items()), self.smooth)
-        value, grad = jax.device_get(fn(jnp.asarray(unit), settle))
+        value, grad = jax.device_get(fn(jnp.asarray(unit), traced))
         self.simulations += unit.shape[0]
         return np.asarray(value, dtype=np.float64), np.asarray(grad, dtype=np.float64)
 
@@ -382,8 +382,8 @@ def _gradient(key: Spec, obj: Objective, box: Box, base: tuple, smooth: float):
             return evaluate(obj, {**cols, **_soft_margins(cols, obj)}), hard
         return hard, hard
 
-    def run(u, settle):
-        spec = with_settle(key, settle)
+    def run(u, traced):
+        spec = with_traced(key, traced)
         vg = jax.value_and_grad(lambda v: loss(v, spec), has_aux=True)
         (_, hard), g = jax.vmap(vg)(u)
         return hard, g

@@ -14,7 +14,7 @@ from iblf_jax.carry import Carry, Record, Status, initial_carry
 from iblf_jax.closed_loop import State, vector_field
 from iblf_jax.errors import IblfError
 from iblf_jax.located import dispatch, located_batch_step
-from iblf_jax.params import Params, Spec, program_key, with_settle
+from iblf_jax.params import Params, Spec, program_key, with_traced
 from iblf_jax.rk4 import RK4, ButcherTableau, Step, axpy, first_bad, start_tol
 from iblf_jax.rk4_factored import factored_substep, rk4_step_factored
 
@@ -258,9 +258,9 @@ def _recorded_steps(carry: Carry, p: Params, spec: Spec, start: int, length: int
 def compiled_simulate(spec: Spec, record_every: int | None = None):
     """The jitted single run for a spec, built once per spec (parameters are traced, and
     the settle step: specs that differ only in it share the program, `program_key`)."""
-    key, settle = program_key(spec)
+    key, traced = program_key(spec)
     run = _compiled(key, record_every)
-    return lambda p: run(p, settle)
+    return lambda p: run(p, traced)
 
 
 @functools.lru_cache(maxsize=64)
@@ -268,9 +268,9 @@ def _compiled(key: Spec, record_every: int | None):
     """The program of `compiled_simulate`, named as the function it runs (`jit_simulate`,
     `jit_simulate_recorded` in JAX's compile log and the compilation cache's file names)."""
     if record_every is None:
-        run = lambda p, settle: simulate(p, with_settle(key, settle))  # noqa: E731
+        run = lambda p, traced: simulate(p, with_traced(key, traced))  # noqa: E731
         run.__name__ = "simulate"
     else:
-        run = lambda p, settle: simulate_recorded(p, with_settle(key, settle), record_every)  # noqa: E731
+        run = lambda p, traced: simulate_recorded(p, with_traced(key, traced), record_every)  # noqa: E731
         run.__name__ = "simulate_recorded"
     return jax.jit(run)

@@ -9,6 +9,7 @@ settle step as a traced argument.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
@@ -212,21 +213,36 @@ class Spec:
         return get_controller(self.controller)
 
 
-def program_key(spec: Spec) -> tuple[Spec, int]:
-    """`(key, settle)`: the spec a compiled rollout is built for, and the settle step it
-    is given as an argument (`with_settle` puts it back while tracing). The key is the
-    spec with `settle_steps = 0`, so specs that differ only in `settle_time` share one
-    program; a graded step keeps its own (its coarse piece's settle step is derived from
-    the fine one's when the pieces are built)."""
-    if spec.coarse_dt is not None:
-        return spec, spec.settle_steps
-    return replace(spec, settle_steps=0), spec.settle_steps
+# Settings a compiled rollout takes as traced arguments instead of constants: the step
+# `settle_time` starts the tail at, and the error-controlled step's tolerances and step
+# cap. Specs that differ only in them share one program (`program_key`).
+TRACED = ("settle_steps", "rtol", "atol", "max_steps")
+_PLACEHOLDER = {"settle_steps": 0, "rtol": 1.0, "atol": 1.0, "max_steps": 1}
 
 
-def with_settle(key: Spec, settle) -> Spec:
-    """The spec a program of `program_key` traces: `key` with its settle step, a traced
-    integer (a graded step's key holds its own)."""
-    return key if key.coarse_dt is not None else replace(key, settle_steps=settle)
+def program_key(spec: Spec) -> tuple[Spec, dict]:
+    """`(key, traced)`: the spec a compiled rollout is built for, and the values of the
+    `TRACED` settings it is given as an argument (`with_traced` puts them back while
+    tracing). The key holds placeholders for them, so that specs that differ only in
+    `settle_time`, or for `integrator = "tsit5"` in `rtol`, `atol` or `max_steps`, share
+    one program (the tolerances are not read by a fixed step: there they are set to the
+    placeholders and not traced). A graded step keeps its own settle step (its coarse
+    piece's is derived from the fine one's when the pieces are built)."""
+    names = ["settle_steps"] if spec.coarse_dt is None else []
+    if spec.integrator == "tsit5":
+        names += ["rtol", "atol", "max_steps"]
+    fixed = {} if spec.integrator == "tsit5" else {n: _PLACEHOLDER[n] for n in TRACED[1:]}
+    key = replace(spec, **fixed, **{n: _PLACEHOLDER[n] for n in names})
+    return key, {n: getattr(spec, n) for n in names}
+
+
+def with_traced(key: Spec, traced: dict) -> Spec:
+    """The spec a program of `program_key` traces: `key` with its `TRACED` settings
+    (traced scalars) put back, without `Spec`'s checks (they ran on the spec itself)."""
+    spec = copy.copy(key)
+    for name, value in traced.items():
+        object.__setattr__(spec, name, value)
+    return spec
 
 
 def check_adaptive(spec: Spec) -> None:

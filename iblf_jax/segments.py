@@ -32,7 +32,7 @@ import numpy as np
 from iblf_jax import integrate
 from iblf_jax import metrics as mt
 from iblf_jax.errors import IblfError
-from iblf_jax.params import Spec, program_key, with_settle
+from iblf_jax.params import Spec, program_key, with_traced
 
 SEGMENTS = 16  # segments per horizon: a failed lane costs at most 1/16 of it after failing
 # Batch sizes, fractions of the full one: eighths (the main job's chunks lose 15-25 % of
@@ -67,15 +67,15 @@ def _segment(spec: Spec, length: int, mesh=None):
     """`integrate.batch_steps` of `length` steps from a traced `start`, jitted; for the
     located projection per device (its split passes decided per device's share). Built
     once per `params.program_key(spec)`: the settle step is an argument."""
-    key, settle = program_key(spec)
+    key, traced = program_key(spec)
     run = _segment_program(key, length, mesh)
-    return lambda carry, ps, start: run(carry, ps, start, settle)
+    return lambda carry, ps, start: run(carry, ps, start, traced)
 
 
 @functools.lru_cache(maxsize=64)
 def _segment_program(key: Spec, length: int, mesh=None):
-    def run(carry, ps, start, settle):
-        return integrate.batch_steps(carry, ps, with_settle(key, settle), start, length)
+    def run(carry, ps, start, traced):
+        return integrate.batch_steps(carry, ps, with_traced(key, traced), start, length)
 
     if key.projection == "located" and mesh is not None:
         axis, whole = jax.sharding.PartitionSpec("batch"), jax.sharding.PartitionSpec()
@@ -85,15 +85,15 @@ def _segment_program(key: Spec, length: int, mesh=None):
 
 
 def _finish(spec: Spec):
-    key, settle = program_key(spec)
+    key, traced = program_key(spec)
     run = _finish_program(key)
-    return lambda carry, ps: run(carry, ps, settle)
+    return lambda carry, ps: run(carry, ps, traced)
 
 
 @functools.lru_cache(maxsize=16)
 def _finish_program(key: Spec):
     return jax.jit(
-        lambda carry, ps, settle: integrate.batch_finish(carry, ps, with_settle(key, settle))
+        lambda carry, ps, traced: integrate.batch_finish(carry, ps, with_traced(key, traced))
     )
 
 

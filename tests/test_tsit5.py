@@ -16,9 +16,10 @@ ground truth.
   (a lane's row does not depend on when its neighbours finish); float32 against
   float64; `max_steps` as a status; the setting in the config and its fingerprint.
 
-Four batched compiles of 16 lanes (rtol 1e-8 and 1e-6, float32, a step cap) and a
-recorded single run, 1.2 s each, plus test_located's located RK4 rollout (shared with
-that file in one process): 410 s in one process under a load average of about 12.
+Two batched compiles of 16 lanes (float64, whose runs at rtol 1e-8 and 1e-6 and with a
+step cap share one program through `params.program_key`; float32) and a recorded single
+run, 1.2 s each, plus test_located's located RK4 rollout (shared with that file, which
+runs in the same worker: tests/conftest.py).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from iblf_jax import adaptive
 from iblf_jax import metrics as mt
 from iblf_jax.config import load_config, parse_config, to_toml
 from iblf_jax.errors import IblfError
+from iblf_jax.params import program_key, with_traced
 from iblf_jax.status import OK_LABEL
 from iblf_jax.steps import tsit5
 from iblf_jax.sweep.store import fingerprint
@@ -49,8 +51,8 @@ CAUGHT = (8, 12, 20, 28)  # caught (theta1 on its ball), 28 also released early
 SWITCHING, STIFF = 0, 1  # the lanes of the two constructed runs
 
 
-def _spec(rtol=1e-8, dtype="float64", **kw):
-    return ib.Spec.from_times(ib.CASE1, T_FINAL, DT, SETTLE, projection="located",
+def _spec(rtol=1e-8, dtype="float64", settle=SETTLE, **kw):
+    return ib.Spec.from_times(ib.CASE1, T_FINAL, DT, settle, projection="located",
                               integrator="tsit5", rtol=rtol, atol=rtol, dtype=dtype,
                               **kw)  # fmt: skip
 
@@ -71,14 +73,18 @@ def lanes() -> dict[str, np.ndarray]:
 
 
 @functools.lru_cache(maxsize=8)
-def _batched(spec):
-    return jax.jit(jax.vmap(lambda p: adaptive.evaluations(p, spec)))
+def _batched(key):
+    """One program per `program_key`: the tolerances and the step cap are arguments."""
+    each = lambda p, traced: adaptive.evaluations(p, with_traced(key, traced))  # noqa: E731
+    return jax.jit(jax.vmap(each, in_axes=(0, None)))
 
 
 def run(spec, values=None) -> dict[str, np.ndarray]:
     values = lanes() if values is None else values
     dtype = spec.jnp_dtype
-    cols = jax.device_get(_batched(spec)({k: np.asarray(v, dtype) for k, v in values.items()}))
+    key, traced = program_key(spec)
+    values = {k: np.asarray(v, dtype) for k, v in values.items()}
+    cols = jax.device_get(_batched(key)(values, traced))
     out = mt.decode({k: np.asarray(v) for k, v in cols.items()}, spec.plant)
     return {**out, "attempts": np.asarray(cols["attempts"])}
 
@@ -268,6 +274,22 @@ def test_recorded_run_on_the_output_grid():
 
 # ---------------------------------------------------------------------------------------
 # The setting.
+
+
+def test_tolerances_are_arguments_of_one_program():
+    """`params.program_key`: tsit5 specs that differ only in `rtol`, `atol`, `max_steps`
+    or `settle_time` have one key, and the values come back while tracing; a fixed step's
+    key ignores the three (it reads none of them); anything else still makes a new key."""
+    a, b = _spec(rtol=1e-8), _spec(rtol=1e-6, max_steps=77, settle=0.2)
+    (key_a, _), (key_b, traced_b) = program_key(a), program_key(b)
+    assert key_a == key_b and hash(key_a) == hash(key_b)
+    assert traced_b == {"settle_steps": 200, "rtol": 1e-6, "atol": 1e-6, "max_steps": 77}
+    back = with_traced(key_b, traced_b)
+    assert (back.rtol, back.atol, back.max_steps, back.settle_steps) == (1e-6, 1e-6, 77, 200)
+    assert program_key(_spec(dtype="float32"))[0] != key_a
+    fixed = [dataclasses.replace(a, integrator="rk4", rtol=r) for r in (1e-3, 1e-9)]
+    assert program_key(fixed[0]) == program_key(fixed[1])
+    assert program_key(fixed[0])[1] == {"settle_steps": a.settle_steps}
 
 
 def test_setting_and_fingerprint(tmp_path):
