@@ -55,7 +55,7 @@ def batched_rollout(spec: Spec, mesh=None) -> Callable:
     `projection = "located"` (`integrate.simulate_batch`) and a `mesh` (the batch's, from
     `batch_sharding`), each device runs its own share (`jax.shard_map`), so that which
     samples take the split step is decided per device, without communication. Built
-    once per `params.program_key(spec)`: the settle step is an argument.
+    once per `params.program_key(spec)`: the settle step and the horizon are arguments.
     """
     key, traced = program_key(spec)
     run = _batched(key, mesh)

@@ -357,7 +357,9 @@ class Evaluator:
     def value_and_grad(self, unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Hard objective and its gradient in unit coordinates (float64), per point."""
         unit = np.atleast_2d(np.asarray(unit, dtype=np.float64))
-        key, traced = program_key(replace(self.spec, dtype="float64", step="reference"))
+        key, traced = program_key(
+            replace(self.spec, dtype="float64", step="reference"), horizon=False
+        )  # reverse mode: a loop of known length
         fn = _gradient(key, self.obj, self.box, tuple(self.base.items()), self.smooth)
         value, grad = jax.device_get(fn(jnp.asarray(unit), traced))
         self.simulations += unit.shape[0]
@@ -367,7 +369,7 @@ class Evaluator:
 @functools.lru_cache(maxsize=32)
 def _gradient(key: Spec, obj: Objective, box: Box, base: tuple, smooth: float):
     """The jitted `vmap` of `value_and_grad` of the objective in unit coordinates, for
-    `params.program_key`'s `key` (the settle step an argument)."""
+    `params.program_key`'s `key` (the settle step an argument; the horizon fixed)."""
     names = [n for n, _ in base]
     base = dict(base)
 

@@ -132,6 +132,9 @@ def run_steps(carry: Carry, p: Params, spec: Spec, start, length: int):
     """`advance` over steps `start .. start + length - 1` (`start` may be traced): a
     segment of `simulate`'s scan, the same arithmetic step by step."""
     step_fn = step_function(spec)
+    if not isinstance(length, int):  # a traced horizon (`params.program_key`)
+        body = lambda k, c: advance(c, k, p, spec, step_fn)  # noqa: E731
+        return jax.lax.fori_loop(start, start + length, body, carry)
     steps = start + jnp.arange(length)
     body = lambda c, k: (advance(c, k, p, spec, step_fn), None)  # noqa: E731
     carry, _ = jax.lax.scan(body, carry, steps)
@@ -199,6 +202,8 @@ def batch_steps(carry: Carry, ps: Params, spec: Spec, start, length: int) -> Car
         given = lambda c, p, r: advance(c, k, p, spec, lambda *_: r)  # noqa: E731
         return jax.vmap(given)(carry, ps, result), None
 
+    if not isinstance(length, int):  # a traced horizon (`params.program_key`)
+        return jax.lax.fori_loop(start, start + length, lambda k, c: body(c, k)[0], carry)
     carry, _ = jax.lax.scan(body, carry, start + jnp.arange(length))
     return carry
 
@@ -256,9 +261,10 @@ def _recorded_steps(carry: Carry, p: Params, spec: Spec, start: int, length: int
 
 @functools.lru_cache(maxsize=64)
 def compiled_simulate(spec: Spec, record_every: int | None = None):
-    """The jitted single run for a spec, built once per spec (parameters are traced, and
-    the settle step: specs that differ only in it share the program, `program_key`)."""
-    key, traced = program_key(spec)
+    """The jitted single run for a spec (parameters are traced, and the settings of
+    `params.TRACED`: specs that differ only in `settle_time` or, without a record, in
+    `t_final` share the program, `program_key`)."""
+    key, traced = program_key(spec, horizon=record_every is None)
     run = _compiled(key, record_every)
     return lambda p: run(p, traced)
 

@@ -214,24 +214,36 @@ class Spec:
 
 
 # Settings a compiled rollout takes as traced arguments instead of constants: the step
-# `settle_time` starts the tail at, and the error-controlled step's tolerances and step
-# cap. Specs that differ only in them share one program (`program_key`).
-TRACED = ("settle_steps", "rtol", "atol", "max_steps")
-_PLACEHOLDER = {"settle_steps": 0, "rtol": 1.0, "atol": 1.0, "max_steps": 1}
+# `settle_time` starts the tail at, the horizon's step count (a uniform step: the loop
+# runs to a traced bound), and the error-controlled step's tolerances and step cap.
+# (`dt` stays a constant: traced, XLA folds the step's constants otherwise, and rows
+# move by an ulp.) Specs that differ only in them share one program
+# (`program_key`).
+TRACED = ("settle_steps", "n_steps", "rtol", "atol", "max_steps")
+_PLACEHOLDER = {"settle_steps": 0, "n_steps": 1, "rtol": 1.0, "atol": 1.0, "max_steps": 1}
 
 
-def program_key(spec: Spec) -> tuple[Spec, dict]:
+def program_key(spec: Spec, horizon: bool = True) -> tuple[Spec, dict]:
     """`(key, traced)`: the spec a compiled rollout is built for, and the values of the
     `TRACED` settings it is given as an argument (`with_traced` puts them back while
     tracing). The key holds placeholders for them, so that specs that differ only in
-    `settle_time`, or for `integrator = "tsit5"` in `rtol`, `atol` or `max_steps`, share
-    one program (the tolerances are not read by a fixed step: there they are set to the
-    placeholders and not traced). A graded step keeps its own settle step (its coarse
-    piece's is derived from the fine one's when the pieces are built)."""
-    names = ["settle_steps"] if spec.coarse_dt is None else []
+    them share one program:
+
+    - `settle_steps`, always but for a graded step (its coarse piece's settle step is
+      derived from the fine one's when the pieces are built);
+    - with `horizon` (a program without a record, whose length fixes no shape, and
+      that is not differentiated: reverse mode needs a loop of known length), for a
+      uniform step `n_steps`;
+    - for `integrator = "tsit5"`, `rtol`, `atol` and `max_steps` (a fixed step reads
+      none of the three: there they are set to the placeholders and not traced)."""
+    names = []
+    if spec.coarse_dt is None:
+        names.append("settle_steps")
+        if horizon:
+            names.append("n_steps")
     if spec.integrator == "tsit5":
         names += ["rtol", "atol", "max_steps"]
-    fixed = {} if spec.integrator == "tsit5" else {n: _PLACEHOLDER[n] for n in TRACED[1:]}
+    fixed = {} if spec.integrator == "tsit5" else {n: _PLACEHOLDER[n] for n in TRACED[2:]}
     key = replace(spec, **fixed, **{n: _PLACEHOLDER[n] for n in names})
     return key, {n: getattr(spec, n) for n in names}
 

@@ -66,7 +66,7 @@ def _initial_program(key: Spec):
 def _segment(spec: Spec, length: int, mesh=None):
     """`integrate.batch_steps` of `length` steps from a traced `start`, jitted; for the
     located projection per device (its split passes decided per device's share). Built
-    once per `params.program_key(spec)`: the settle step is an argument."""
+    once per `params.program_key(spec)`: the settle step and the horizon are arguments."""
     key, traced = program_key(spec)
     run = _segment_program(key, length, mesh)
     return lambda carry, ps, start: run(carry, ps, start, traced)

@@ -25,7 +25,7 @@ from pandas.testing import assert_frame_equal
 import iblf_jax.batching as batching
 import iblf_jax.sweep.chunks as chunks
 import iblf_jax.sweep.store as store_mod
-from iblf_jax import cli, files
+from iblf_jax import cli, files, integrate
 from iblf_jax import metrics as mt
 from iblf_jax.config import load_config, parse_config
 from iblf_jax.integrate import compiled_simulate
@@ -117,6 +117,29 @@ def test_one_trace_per_spec_and_chunk_size(tmp_path):
     assert ok.sum() >= 3
     np.testing.assert_array_equal(rows0["z1_tail_max"][ok], rows0["z1_max"][ok])
     assert (rows["z1_tail_max"].to_numpy()[ok] < rows["z1_max"].to_numpy()[ok]).any()
+
+
+def test_another_horizon_is_the_same_program_and_runs_to_its_own_end(tmp_path):
+    """`t_final` is a traced loop bound (`params.program_key`): a sweep to 0.3 s after one
+    to 0.5 s traces nothing new, and its rows are those of a rollout compiled for 0.3 s
+    alone (`jax.jit` of `simulate_batch` on the spec itself: a scan of static length),
+    bit for bit, so the bound is the one asked for, not the first program's."""
+    batching._batched.cache_clear()
+    before = batching.TRACE_COUNT
+    table = {"method": "sobol", "seed": 0, "chunk_size": CHUNK, "vary": MIXED, "samples": 8}
+    for t_final, out in ((0.5, "long"), (0.3, "short")):
+        sim = {**SIM, "t_final": t_final, "settle_time": 0.1}
+        cfg = parse_config({"name": "h", "plant": "case1", "sweep": table, "simulation": sim})
+        sweep(cfg, tmp_path / out)
+    assert batching.TRACE_COUNT - before == 1
+    short = read_rows(tmp_path / "short")
+    spec = cfg.spec()
+    values = {n: short[n].to_numpy() for n in spec.param_names}
+    alone = jax.jit(lambda q: integrate.simulate_batch(q, spec))(values)
+    alone = mt.decode({k: np.asarray(v) for k, v in alone.items()}, spec.plant)
+    for name in ("status", "t_fail", *mt.metric_names(spec.plant, "iblf")):
+        np.testing.assert_array_equal(short[name].to_numpy(), alone[name], err_msg=name)
+    assert not np.array_equal(short["z1_iae"], read_rows(tmp_path / "long")["z1_iae"])
 
 
 # ---------------------------------------------------------------- (a) batched == single runs

@@ -277,19 +277,23 @@ def test_recorded_run_on_the_output_grid():
 
 
 def test_tolerances_are_arguments_of_one_program():
-    """`params.program_key`: tsit5 specs that differ only in `rtol`, `atol`, `max_steps`
-    or `settle_time` have one key, and the values come back while tracing; a fixed step's
+    """`params.program_key`: tsit5 specs that differ only in `rtol`, `atol`, `max_steps`,
+    `settle_time` or `t_final` have one key, and the values come back while tracing; a fixed step's
     key ignores the three (it reads none of them); anything else still makes a new key."""
-    a, b = _spec(rtol=1e-8), _spec(rtol=1e-6, max_steps=77, settle=0.2)
+    a = _spec(rtol=1e-8)
+    b = dataclasses.replace(_spec(rtol=1e-6, max_steps=77, settle=0.2), n_steps=900)
+    assert b.n_steps != a.n_steps
     (key_a, _), (key_b, traced_b) = program_key(a), program_key(b)
     assert key_a == key_b and hash(key_a) == hash(key_b)
-    assert traced_b == {"settle_steps": 200, "rtol": 1e-6, "atol": 1e-6, "max_steps": 77}
+    want = {"settle_steps": 200, "n_steps": 900, "rtol": 1e-6, "atol": 1e-6, "max_steps": 77}
+    assert traced_b == want
     back = with_traced(key_b, traced_b)
     assert (back.rtol, back.atol, back.max_steps, back.settle_steps) == (1e-6, 1e-6, 77, 200)
     assert program_key(_spec(dtype="float32"))[0] != key_a
     fixed = [dataclasses.replace(a, integrator="rk4", rtol=r) for r in (1e-3, 1e-9)]
     assert program_key(fixed[0]) == program_key(fixed[1])
-    assert program_key(fixed[0])[1] == {"settle_steps": a.settle_steps}
+    assert program_key(fixed[0])[1] == {"settle_steps": a.settle_steps, "n_steps": 1200}
+    assert program_key(fixed[0], horizon=False)[1] == {"settle_steps": a.settle_steps}
 
 
 def test_setting_and_fingerprint(tmp_path):
