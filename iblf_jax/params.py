@@ -3,8 +3,8 @@
 Every value a sweep may vary is an array leaf of a `dict[str, Array]` keyed by its flat,
 1-based name (docs/design.md §5.1); all that fixes a shape or a loop length lives in `Spec`, a
 frozen, hashable dataclass. A new parameter value never recompiles, nor does a new
-`settle_time` alone: a compiled rollout is built for `program_key(spec)` and takes the
-settle step as a traced argument.
+`settle_time`, `t_final` (a uniform step, no record) or tsit5 tolerance alone: a
+compiled rollout is built for `program_key(spec)` and takes those as traced arguments.
 """
 
 from __future__ import annotations
@@ -219,7 +219,8 @@ class Spec:
 # (`dt` stays a constant: traced, XLA folds the step's constants otherwise, and rows
 # move by an ulp.) Specs that differ only in them share one program
 # (`program_key`).
-TRACED = ("settle_steps", "n_steps", "rtol", "atol", "max_steps")
+ADAPTIVE = ("rtol", "atol", "max_steps")  # read by integrator = "tsit5" only
+TRACED = ("settle_steps", "n_steps", *ADAPTIVE)
 _PLACEHOLDER = {"settle_steps": 0, "n_steps": 1, "rtol": 1.0, "atol": 1.0, "max_steps": 1}
 
 
@@ -242,8 +243,8 @@ def program_key(spec: Spec, horizon: bool = True) -> tuple[Spec, dict]:
         if horizon:
             names.append("n_steps")
     if spec.integrator == "tsit5":
-        names += ["rtol", "atol", "max_steps"]
-    fixed = {} if spec.integrator == "tsit5" else {n: _PLACEHOLDER[n] for n in TRACED[2:]}
+        names += ADAPTIVE
+    fixed = {} if spec.integrator == "tsit5" else {n: _PLACEHOLDER[n] for n in ADAPTIVE}
     key = replace(spec, **fixed, **{n: _PLACEHOLDER[n] for n in names})
     return key, {n: getattr(spec, n) for n in names}
 
