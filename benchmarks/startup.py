@@ -5,7 +5,8 @@
     python benchmarks/startup.py --source DIR       # another checkout's iblf_jax (PYTHONPATH)
 
 Prints one markdown table: the wall time of `iblf --help`, `iblf sweep --help` and a
-config refused at load (median of `--repeats` fresh processes), then `iblf simulate
+config refused at its top level and one refused in `[params]` (median of `--repeats`
+fresh processes), then `iblf simulate
 CONFIG` twice into fresh folders with a fresh compilation cache (`IBLF_CACHE_DIR` in a
 temporary folder): the first run compiles, the second reads the cache. JAX's compile
 log (`JAX_LOG_COMPILES=1`) gives, for each run, the programs compiled, those read from
@@ -29,7 +30,8 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-BAD = 'name = "bad"\nplant = "case1"\n[params]\nkk1 = 0.4\n'
+BAD = 'name = "bad"\nplant = "case1"\n[params]\nkk1 = 0.4\n'  # needs the plant: JAX
+TOP = 'name = "top"\nplant = "case1"\nsweeep = {}\n'  # refused before JAX is imported
 
 
 def iblf(args, env, cwd) -> tuple[float, subprocess.CompletedProcess]:
@@ -90,13 +92,15 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="iblf-startup-") as tmp:
         tmp = Path(tmp)
         (tmp / "bad.toml").write_text(BAD)
+        (tmp / "top.toml").write_text(TOP)
         env = {**env, "IBLF_CACHE_DIR": str(tmp / "cache"), "JAX_LOG_COMPILES": "1"}
         lines = [
             "| what | wall s | programs | cache hits | XLA compile s |",
             "|---|---|---|---|---|",
         ]
         for label, args in (("iblf --help", ["--help"]), ("iblf sweep --help", ["sweep", "--help"]),
-                            ("refused config", ["sweep", "bad.toml"])):  # fmt: skip
+                            ("config refused at its top level", ["sweep", "top.toml"]),
+                            ("config refused in [params]", ["sweep", "bad.toml"])):  # fmt: skip
             times = [iblf(args, env, tmp)[0] for _ in range(a.repeats)]
             lines.append(f"| {label} | {statistics.median(times):.2f} | | | |")
         short = ["--set", "simulation.t_final=2", "--set", "simulation.settle_time=1"]

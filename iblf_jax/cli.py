@@ -136,10 +136,25 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _simulate(args) -> None:
+def _load_config(args):
+    """`config.load_config` of the command's config and `--set` overrides (its top level
+    already checked by `_precheck`, before the process set-up imported JAX)."""
     from iblf_jax.config import load_config
 
-    cfg = load_config(args.config, args.overrides)  # before the heavy imports: a refusal is quick
+    return load_config(args.config, args.overrides)
+
+
+def _precheck(args) -> None:
+    """`schema.raw.precheck` for a command that takes a config: a file that is not TOML,
+    a misspelt top-level key or a bad name is refused before JAX is imported."""
+    if COMMANDS.get(args.command) in _TAKES_CONFIG:
+        from iblf_jax.schema.raw import precheck
+
+        precheck(args.config, args.overrides)
+
+
+def _simulate(args) -> None:
+    cfg = _load_config(args)  # before the heavy imports: a refusal is quick
     from iblf_jax.run import simulate_config
     from iblf_jax.status import OK_LABEL
 
@@ -153,9 +168,9 @@ def _simulate(args) -> None:
 
 
 def _sweep(args) -> None:
-    from iblf_jax.config import load_config, with_samples
+    from iblf_jax.config import with_samples
 
-    cfg = load_config(args.config, args.overrides)
+    cfg = _load_config(args)
     from iblf_jax.sweep.runner import run_sweep
     from iblf_jax.sweep.summary import written_headline
 
@@ -231,9 +246,7 @@ def _audit_warning(out) -> None:
 
 
 def _sensitivity(args) -> None:
-    from iblf_jax.config import load_config
-
-    cfg = load_config(args.config, args.overrides)
+    cfg = _load_config(args)
     from iblf_jax.sensitivity import sensitivity
 
     if not getattr(args, "resume", False):
@@ -245,9 +258,7 @@ def _sensitivity(args) -> None:
 
 
 def _search(args) -> None:
-    from iblf_jax.config import load_config
-
-    cfg = load_config(args.config, args.overrides)
+    cfg = _load_config(args)
     from iblf_jax.search import search
 
     rules = _rules(args, cfg, "search")
@@ -279,9 +290,7 @@ def _judge(args, out, rules) -> int:
 
 
 def _probability(args) -> None:
-    from iblf_jax.config import load_config
-
-    cfg = load_config(args.config, args.overrides)
+    cfg = _load_config(args)
     from iblf_jax.probability import probability
     from iblf_jax.probability.run import summary_line
 
@@ -309,6 +318,7 @@ def _reproduce(args) -> None:
 COMMANDS = {"simulate": _simulate, "sweep": _sweep, "summarize": _summarize,
             "reproduce": _reproduce, "sensitivity": _sensitivity, "search": _search,
             "probability": _probability, "check": _check, "compare": _compare}  # fmt: skip
+_TAKES_CONFIG = (_simulate, _sweep, _sensitivity, _search, _probability)  # `_load_config`
 
 
 _INTERRUPTED = []  # set by `_interrupt`: a KeyboardInterrupt that some library swallowed
@@ -413,8 +423,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         args = _parser().parse_args(argv)
-        _setup_process(handled)
         try:
+            _precheck(args)
+            _setup_process(handled)
             code = COMMANDS[args.command](args) or 0  # 1: an expectation failed (check)
             if _INTERRUPTED:  # the interrupt was swallowed on its way up: still an interrupt
                 raise KeyboardInterrupt

@@ -7,8 +7,6 @@ allowed; nothing is written before a config has passed.
 from __future__ import annotations
 
 import math
-import re
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -28,21 +26,24 @@ from iblf_jax.schema.probability import (
     parse_probability,
     probability_items,
 )
+from iblf_jax.schema.raw import (
+    apply_overrides,
+    check_top,
+    parse_override,
+    read_toml,
+    table,
+)
 from iblf_jax.schema.search import Search, check_box, parse_search, search_items
 from iblf_jax.schema.sensitivity import SENSITIVITY_OUTPUTS, Sensitivity, parse_sensitivity
 from iblf_jax.schema.simulation import Simulation, controller_name, parse_simulation
 from iblf_jax.schema.sweep import STATIC_KEYS, Sweep, parse_sweep
-from iblf_jax.schema.values import check_keys, finite, integer
+from iblf_jax.schema.values import finite, integer
 
 __all__ = [
     "SENSITIVITY_OUTPUTS", "STATIC_KEYS", "Config", "Execution", "Sensitivity", "Simulation",
     "Sweep", "apply_overrides", "load_config", "parse_config", "parse_override", "to_toml",
     "with_samples",
 ]  # fmt: skip
-
-_NAME = re.compile(r"[A-Za-z0-9_\-][A-Za-z0-9_.\-]*")
-TOP_KEYS = ("name", "plant", "params", "simulation", "sweep", "sensitivity", "execution", "search",
-            "probability", "expect")  # fmt: skip
 
 
 # Names no parameter may have: a static setting ([params] refuses it, so the written
@@ -162,53 +163,6 @@ def _check_values(params: Mapping[str, float], vary: Mapping[str, VarySpec], pla
 # ---------------------------------------------------------------- parsing
 
 
-def _table(raw: Mapping, key: str) -> Mapping:
-    value = raw.get(key, {})
-    if not isinstance(value, Mapping):
-        raise IblfError(f"[{key}] must be a table, got {value!r}")
-    return value
-
-
-def parse_override(item: str) -> tuple[str, Any]:
-    """`"NAME=VALUE"` -> `(NAME, value)`; VALUE is read as a TOML value, never `eval`ed.
-
-    A bare word that is not TOML (`--set simulation.dtype=float32`) is taken as a string.
-    """
-    if "=" not in item:
-        raise IblfError(f"--set {item!r}: expected NAME=VALUE")
-    name, text = (s.strip() for s in item.split("=", 1))
-    if not name:
-        raise IblfError(f"--set {item!r}: empty NAME")
-    try:
-        value = tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = text
-    return name, value
-
-
-def apply_overrides(raw: Mapping, overrides: Sequence[str]) -> dict:
-    """Put `--set` overrides into a raw config dict.
-
-    A flat parameter name (`k1`) goes to `[params]`; a dotted name sets a key in a table
-    (`simulation.dt`, `sweep.samples`); `name` and `plant` set the top-level keys.
-    """
-    out = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in raw.items()}
-    for item in overrides:
-        name, value = parse_override(item)
-        if name in ("name", "plant"):
-            out[name] = value
-        elif "." in name:
-            table, key = name.split(".", 1)
-            tables = ("simulation", "sweep", "params", "sensitivity", "execution", "search",
-                      "probability", "expect")  # fmt: skip
-            if table not in tables:
-                raise IblfError(f"--set {name}: tables are {', '.join(tables)}")
-            out.setdefault(table, {})[key] = value
-        else:
-            out.setdefault("params", {})[name] = value
-    return out
-
-
 def _owner_hint(name: str, plant: Plant, controller: str) -> str:
     """`" (it belongs to simulation.controller = 'blf')"` for another controller's parameter."""
     owners = [c for c in CONTROLLERS if c != controller and name in param_names(plant, c)]
@@ -231,25 +185,15 @@ def _check_vary_names(raw: Mapping, plant: Plant, controller: str, allowed) -> N
 def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
     """Validate a raw TOML dict (plus overrides) into a `Config`."""
     raw = apply_overrides(raw, overrides)
-    check_keys(raw, TOP_KEYS, "")
-    name = raw.get("name")
-    if not isinstance(name, str) or not _NAME.fullmatch(name):
-        raise IblfError(
-            f"name = {name!r}: must be a folder name of letters, digits, '_', '-' and '.', "
-            "not starting with '.'"
-        )
-    if "plant" not in raw:
-        raise IblfError('plant: missing; e.g. plant = "case1" or plant = "manipulator"')
-    if not isinstance(raw["plant"], str):
-        raise IblfError(f"plant = {raw['plant']!r}: must be a plant name (a string)")
+    check_top(raw)
     plant = get_plant(raw["plant"])
-    sim_table = _table(raw, "simulation")
+    sim_table = table(raw, "simulation")
     controller = controller_name(sim_table.get("controller", "iblf"))  # first: it decides the
     # parameter names
     simulation = parse_simulation(sim_table)
     check_model(plant, controller, simulation.dtype, _RESERVED)  # before any default is computed
     allowed = param_names(plant, controller)
-    given = _table(raw, "params")
+    given = table(raw, "params")
     params = default_params(plant, controller)
     for key, value in given.items():
         if key in STATIC_KEYS:
@@ -264,10 +208,10 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
             )
         params[key] = finite(f"params.{key}", value)
     _check_vary_names(raw, plant, controller, allowed)
-    sweep = parse_sweep(_table(raw, "sweep"), allowed) if "sweep" in raw else None
+    sweep = parse_sweep(table(raw, "sweep"), allowed) if "sweep" in raw else None
     _check_values(params, sweep.vary if sweep else {}, plant)
-    sens = parse_sensitivity(_table(raw, "sensitivity")) if "sensitivity" in raw else None
-    execution = parse_execution(_table(raw, "execution"))
+    sens = parse_sensitivity(table(raw, "sensitivity")) if "sensitivity" in raw else None
+    execution = parse_execution(table(raw, "execution"))
     if sweep is not None and sweep.drop_failed and simulation.integrator == "tsit5":
         raise IblfError(
             'sweep.drop_failed = true with simulation.integrator = "tsit5" is not '
@@ -306,30 +250,15 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
         from iblf_jax.metrics import metric_names
 
         expect = parse_expect(raw["expect"], metric_names(plant, controller))
-    return Config(name=name, plant=raw["plant"], params=params, simulation=simulation, sweep=sweep,
+    return Config(name=raw["name"], plant=raw["plant"], params=params, simulation=simulation,
+                  sweep=sweep,
                   sensitivity=sens, execution=execution, search=search,
                   probability=probability, expect=expect)  # fmt: skip
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
     """Read a TOML config file and validate it (docs/design.md §5)."""
-    path = Path(path)
-    if path.is_dir():
-        raise IblfError(f"config file {str(path)!r} is a folder, not a TOML file")
-    if not path.exists():
-        raise IblfError(f"config file {str(path)!r} does not exist")
-    try:
-        raw = tomllib.loads(path.read_bytes().decode("utf-8"))
-    except OSError as err:
-        raise IblfError(f"config file {str(path)!r}: cannot read it ({err.strerror})") from None
-    except UnicodeDecodeError as err:
-        raise IblfError(
-            f"config file {str(path)!r}: not UTF-8 text (byte {err.object[err.start]:#04x} "
-            f"at offset {err.start})"
-        ) from None
-    except tomllib.TOMLDecodeError as err:
-        raise IblfError(f"{path}: not valid TOML: {err}") from None
-    return parse_config(raw, overrides)
+    return parse_config(read_toml(path), overrides)
 
 
 def with_samples(cfg: Config, samples: int) -> Config:

@@ -1,8 +1,9 @@
 """The `iblf` command's start-up: what it imports, and from where.
 
-- `iblf --help` and `iblf sweep --help` import neither JAX nor scipy nor matplotlib, a
-  config refused at load imports neither scipy nor matplotlib, and neither does `import
-  iblf_jax.config` (each checked on `sys.modules` of a fresh interpreter).
+- `iblf --help`, `iblf sweep --help` and a config refused at its top level import
+  neither JAX nor scipy nor matplotlib, a config refused further in imports neither
+  scipy nor matplotlib, and neither does `import iblf_jax.config` (each checked on
+  `sys.modules` of a fresh interpreter).
 - The working folder never shadows a module: a `random.py`, `json.py` or `numpy.py` there
   is never imported by the command; it serves only a config's `"pkg.mod:NAME"` reference
   whose top-level name nothing else on the import path has (`iblf_jax/references.py`).
@@ -62,19 +63,23 @@ def iblf_script() -> str:
 def test_help_and_a_refused_config_import_nothing_heavy(tmp_path):
     hostile_folder(tmp_path)
     (tmp_path / "bad.toml").write_text(BAD)
+    (tmp_path / "top.toml").write_text('name = "top"\nplant = "case1"\nsweeep = {}\n')
     lines = [("--help", ["--help"]), ("sweep --help", ["sweep", "--help"]),
+             ("refused at the top", ["sweep", "top.toml", "--out", "o"]),
              ("refused", ["sweep", "bad.toml", "--out", "o"])]  # fmt: skip
     done = subprocess.run([sys.executable, "-P", "-c", PROBE, json.dumps(lines)], cwd=tmp_path,
                           capture_output=True, text=True, timeout=300)  # fmt: skip
     assert done.returncode == 0, done.stderr
     seen = json.loads(done.stdout.strip().splitlines()[-1])
-    assert seen == {"--help": [0, []], "sweep --help": [0, []], "refused": [2, ["jax"]],
-                    "import iblf_jax.config": [0, ["jax"]]}  # fmt: skip
+    assert seen == {"--help": [0, []], "sweep --help": [0, []], "refused at the top": [2, []],
+                    "refused": [2, ["jax"]], "import iblf_jax.config": [0, ["jax"]]}  # fmt: skip
     assert done.stderr.strip().splitlines() == [
+        "iblf sweep: error: unknown key sweeep; allowed: name, plant, params, simulation, "
+        "sweep, sensitivity, execution, search, probability, expect",
         "iblf sweep: error: params.kk1 is not a parameter of plant 'case1' with "
         "simulation.controller = 'iblf'; allowed: k1, k2, k3, tau1, tau2, p1, p2, c_theta1, "
         "c_theta2, kc1, kc2, uc, b_hat, x1_0, x2_0, u_0, yd_amp, yd_freq, d_amp, d_freq, "
-        "d_phase, a1, a2, a3"
+        "d_phase, a1, a2, a3",
     ]
     assert not (tmp_path / "o").exists()
 
