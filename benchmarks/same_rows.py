@@ -26,7 +26,8 @@ HERE = Path(__file__).resolve().parents[1]
 
 # (label, config, extra arguments): the smoke sweep (frozen, float64, with its audit), the
 # main job's located projection on a short horizon, the search box in float32, and the
-# main job with the error-controlled step (its audit at a tenth of the tolerances).
+# main job with the error-controlled step (its audit at a tenth of the tolerances), and
+# its chunk of 128 on a pool of 32 lanes, refilled and shrunk (`lane_pool`).
 SWEEPS = (
     ("smoke", "configs/smoke.toml", []),
     ("located", "configs/case1_robustness.toml",
@@ -38,6 +39,10 @@ SWEEPS = (
     ("tsit5", "configs/case1_robustness.toml",
      ["--samples", "16", "--set", "simulation.t_final=1.0", "--set", "simulation.settle_time=0.5",
       "--set", "simulation.integrator=tsit5", "--set", "simulation.audit=4"]),
+    ("tsit5-pool", "configs/case1_robustness.toml",
+     ["--samples", "128", "--set", "simulation.t_final=1.0", "--set", "simulation.settle_time=0.5",
+      "--set", "simulation.integrator=tsit5", "--set", "sweep.chunk_size=128",
+      "--set", "simulation.audit=8"]),
 )  # fmt: skip
 
 

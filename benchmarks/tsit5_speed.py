@@ -16,7 +16,9 @@ moving between ok and failed):
 
 A run is `dt_study.py`'s `INTEGRATOR[/PROJECTION][@DTYPE]:DT[~TOL]` (`~TOL`: tsit5's
 `rtol = atol`; its `DT` is the output grid of the rows). Not a test: the numbers depend
-on the machine and its load (print `uptime` with them).
+on the machine and its load (print `uptime` with them). `tsit5+pool@...` times what a
+sweep's chunk runs (`batching.run_padded`: the pool of lanes refilled as samples finish,
+`lane_pool`), where `tsit5@...` is the one vmapped loop, per device.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from dt_study import parse_run
 
 from iblf_jax import adaptive
 from iblf_jax import metrics as mt
-from iblf_jax.batching import batch_sharding, batched_rollout
+from iblf_jax.batching import batch_sharding, batched_rollout, run_padded
 from iblf_jax.config import load_config, with_samples
 from iblf_jax.sweep.audit import compare
 from iblf_jax.sweep.chunks import sample_table
@@ -58,12 +60,14 @@ def counted(spec, mesh):
 
 
 def timed(fn):
+    """`(first call s, second call s, second call's CPU s, output)`: the CPU seconds of
+    the process (every device's thread) are what a run costs on a shared machine."""
     t0 = time.perf_counter()
     fn()  # compile and warm up
     first = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     out = fn()
-    return first, time.perf_counter() - t0, out
+    return first, time.perf_counter() - t0, time.process_time() - c0, out
 
 
 def as_rows(table: pd.DataFrame, cols: dict, spec) -> pd.DataFrame:
@@ -83,7 +87,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=1024)
     ap.add_argument("--t-final", type=float, default=40.0)
-    ap.add_argument("--runs", default="rk4/located@float64:1.25e-3,tsit5@float64:1.25e-3~1e-6")
+    ap.add_argument(
+        "--runs",
+        default="rk4/located@float64:1.25e-3,tsit5@float64:1.25e-3~1e-6,"
+        "tsit5+pool@float64:1.25e-3~1e-6",
+    )
     ap.add_argument("--ref", default="rk4/located@float64:3.125e-4")
     a = ap.parse_args()
     cfg = shorter(with_samples(load_config(CONFIG), a.samples), a.t_final)
@@ -92,11 +100,15 @@ def main() -> None:
     pad = np.concatenate([np.arange(len(table)), np.full(size - len(table), len(table) - 1)])
 
     def run_of(run: str):
-        step, dt, _, c = parse_run(cfg, run)
+        step, dt, _, c = parse_run(cfg, run.replace("+pool", ""))
+        step += "+pool" if "+pool" in run else ""
         spec = c.spec()
         params = {n: np.asarray(table[n].to_numpy()[pad], spec.jnp_dtype)
                   for n in spec.param_names}  # fmt: skip
         params = jax.device_put(params, sharding)
+        if step.endswith("+pool"):  # what a sweep's chunk runs (`lane_pool`)
+            host = {n: np.asarray(table[n].to_numpy(), spec.jnp_dtype) for n in spec.param_names}
+            return step, dt, c, spec, lambda: run_padded(spec, host, size)
         if spec.integrator == "tsit5":
             fn = counted(spec, sharding.mesh)
         else:
@@ -107,17 +119,19 @@ def main() -> None:
     ref = as_rows(table, ref_fn(), ref_spec)
     print(f"{a.samples} samples of {CONFIG} over {a.t_final:g} s, "
           f"{len(jax.local_devices())} CPU devices; reference {a.ref}\n")  # fmt: skip
-    print("| step | dt (output grid), tol | first call, s | s | samples/s | failed | "
+    print("| step | dt (output grid), tol | first call, s | s | CPU s | samples/s | failed | "
           "RHS evaluations per sample: median, slowest | largest audit difference "
           "against the reference | ok <-> failed | passes |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for run in a.runs.split(","):
         step, dt, c, spec, fn = run_of(run)
-        first, seconds, cols = timed(fn)
+        first, seconds, cpu, cols = timed(fn)
         rows = as_rows(table, cols, spec)
         if "attempts" in cols:
             evals = 7 * np.asarray(cols["attempts"])[: len(table)]
             ev = f"{np.median(evals):.0f}, {evals.max():.0f}"
+        elif spec.integrator == "tsit5":
+            ev = "those of the loop above"  # the same steps, lane by lane
         else:
             ev = f"{4 * spec.n_steps} (+ split steps)"
         numbers = compare(rows, ref, c, c.simulation.audit_tol)
@@ -125,7 +139,8 @@ def main() -> None:
         top = max(checked, key=lambda m: m.max_rel)
         passes = not numbers["flagged_ids"]
         failed = int(np.sum(rows["status"] != "ok"))
-        print(f"| {step} | {dt} | {first:.1f} | {seconds:.1f} | {len(table) / seconds:.1f} | "
+        print(f"| {step} | {dt} | {first:.1f} | {seconds:.1f} | {cpu:.1f} | "
+              f"{len(table) / seconds:.1f} | "
               f"{failed} | {ev} | {top.max_rel:.1e} (`{top.metric}`, sample {top.sample_id}) "
               f"| {numbers['outcome_changed']:.1%} | {'yes' if passes else 'no'} |",
               flush=True)  # fmt: skip

@@ -153,8 +153,9 @@ def events(att: tsit5.Attempt, y: State, p: Params, spec: Spec, h):
     )
 
 
-def _initial(p: Params, spec: Spec) -> Loop:
-    """The loop's start: `integrate.initial_carry` with the instant `t = 0` folded."""
+def initial_loop(p: Params, spec: Spec) -> Loop:
+    """The loop's start (`run_loop`'s first carry): `integrate.initial_carry` with the
+    instant `t = 0` folded."""
     dtype = spec.jnp_dtype
     carry = initial_carry(p, spec)
     zero = jnp.zeros((), dtype)
@@ -170,7 +171,8 @@ def _initial(p: Params, spec: Spec) -> Loop:
     )  # fmt: skip
 
 
-def _active(lp: Loop, spec: Spec):
+def in_progress(lp: Loop, spec: Spec):
+    """Whether a sample's loop has attempts left to take (`run_loop` would go on)."""
     t_end = jnp.asarray(spec.t_final, lp.t.dtype)
     return (lp.carry.status.code == mt.OK) & (lp.t < t_end) & (lp.attempts < spec.max_steps)
 
@@ -180,7 +182,7 @@ def _body(lp: Loop, p: Params, spec: Spec, every: int | None = None) -> Loop:
     dtype = lp.t.dtype
     t_final = jnp.asarray(spec.t_final, dtype)
     dt = jnp.asarray(spec.dt, dtype)
-    active = _active(lp, spec)
+    active = in_progress(lp, spec)
     t, y = lp.t, lp.carry.y
     h = jnp.minimum(lp.h, t_final - t)
     last = lp.h >= t_final - t
@@ -284,11 +286,16 @@ def _write(rec, y, k, take, spec: Spec, every: int):
     return states, written.at[slot].set(True, mode="drop")
 
 
-def run_loop(lp: Loop, p: Params, spec: Spec, every: int | None = None) -> Loop:
+def run_loop(lp: Loop, p: Params, spec: Spec, every: int | None = None, until=None) -> Loop:
     """The while loop to `t_final`, a failure or `spec.max_steps` attempts (recording
-    every `every`-th output instant into `lp.rec` where given)."""
+    every `every`-th output instant into `lp.rec` where given); with `until` (traced),
+    it also stops after that many attempts in all: a segment of the loop, which
+    `segments.adaptive_segmented_rollout` continues from the returned carry with the
+    same arithmetic, attempt by attempt."""
     body = lambda c: _body(c, p, spec, every)  # noqa: E731
-    return jax.lax.while_loop(lambda c: _active(c, spec), body, lp)
+    if until is None:
+        return jax.lax.while_loop(lambda c: in_progress(c, spec), body, lp)
+    return jax.lax.while_loop(lambda c: in_progress(c, spec) & (c.attempts < until), body, lp)
 
 
 def finish(lp: Loop, p: Params, spec: Spec) -> dict[str, jnp.ndarray]:
@@ -305,14 +312,14 @@ def finish(lp: Loop, p: Params, spec: Spec) -> dict[str, jnp.ndarray]:
 
 def simulate(p: Params, spec: Spec) -> dict[str, jnp.ndarray]:
     """One error-controlled run, reduced to the metric columns of docs/design.md §4."""
-    return finish(run_loop(_initial(p, spec), p, spec), p, spec)
+    return finish(run_loop(initial_loop(p, spec), p, spec), p, spec)
 
 
 def simulate_recorded(p: Params, spec: Spec, every: int):
     """`simulate`, plus the trajectory at the output instants `k dt` of every `every`-th
     `k` and at `t_final`, on the interpolant (`integrate.simulate_recorded`'s `Record`;
     after a failure the frozen state, `alive` false)."""
-    lp = _initial(p, spec)
+    lp = initial_loop(p, spec)
     slots = _record_slots(spec, every)
     states = jax.tree.map(lambda a: jnp.broadcast_to(a, (slots, *a.shape)), lp.carry.y)
     written = jnp.zeros(slots, bool).at[0].set(lp.carry.status.code == mt.OK)
@@ -335,5 +342,5 @@ def simulate_recorded(p: Params, spec: Spec, every: int):
 def evaluations(p: Params, spec: Spec) -> dict[str, jnp.ndarray]:
     """`simulate`'s columns plus `attempts` and `accepted` (the right-hand-side
     evaluations of a run are 7 per attempt): for the benchmarks and the tests."""
-    lp = run_loop(_initial(p, spec), p, spec)
+    lp = run_loop(initial_loop(p, spec), p, spec)
     return {**finish(lp, p, spec), "attempts": lp.attempts, "accepted": lp.accepted}

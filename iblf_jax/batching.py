@@ -7,7 +7,8 @@ the search, the probability estimators and the benchmarks.
   arrays (`integrate.simulate_batch`, per device under `jax.shard_map` for the located
   projection).
 - `run_padded(spec, params, size)`: numpy parameters of `m <= size` samples in, padded
-  with repeats of the last sample, run, and the `m` real rows of raw output columns out.
+  with repeats of the last sample, run (an error-controlled step on a refilled pool of
+  lanes, `lane_pool`), and the `m` real rows of raw output columns out.
 
 Why `LANES`: XLA:CPU runs a batch in SIMD vectors (up to 16 float32 lanes with AVX-512)
 plus a scalar remainder loop, whose sin/cos/log1p round differently in the last bit;
@@ -25,6 +26,7 @@ import jax
 import numpy as np
 
 from iblf_jax.integrate import simulate_batch
+from iblf_jax.lane_pool import pool_rollout
 from iblf_jax.params import Spec, program_key, with_traced
 from iblf_jax.segments import segmented_rollout
 
@@ -94,14 +96,19 @@ def run_padded(
 
     `drop_failed`: run the horizon in segments with the failed samples dropped between
     them (`segments.segmented_rollout`: the same rows, to rounding once compacted, for
-    the cost of the survivors and a compile per bucketed batch size).
+    the cost of the survivors and a compile per bucketed batch size). An
+    error-controlled `spec` (`integrator = "tsit5"`) always runs on a pool of lanes
+    refilled as its samples finish (`lane_pool.pool_rollout`: the same rows bit for bit,
+    for about the cost of the mean sample instead of the slowest).
     """
     m = len(next(iter(params.values())))
     sharding, padded = batch_sharding(size, devices)
     pad = pad_index(m, padded)
     dtype = spec.jnp_dtype
     batch = {n: np.asarray(np.asarray(v)[pad], dtype=dtype) for n, v in params.items()}
-    if drop_failed:
+    if spec.integrator == "tsit5":  # on a pool of lanes refilled as samples finish
+        cols = pool_rollout(spec, batch, lambda n: batch_sharding(n, devices))
+    elif drop_failed:
         cols = segmented_rollout(spec, batch, lambda n: batch_sharding(n, devices))
     else:
         batch = jax.device_put(batch, sharding)

@@ -214,8 +214,8 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
     execution = parse_execution(table(raw, "execution"))
     if sweep is not None and sweep.drop_failed and simulation.integrator == "tsit5":
         raise IblfError(
-            'sweep.drop_failed = true with simulation.integrator = "tsit5" is not '
-            "supported yet (segments of a fixed step); leave out drop_failed"
+            'sweep.drop_failed = true with simulation.integrator = "tsit5": its batches '
+            "already drop every finished sample (a refilled pool of lanes); leave out drop_failed"
         )
     if sweep is not None and sweep.drop_failed and simulation.coarse_dt is not None:
         raise IblfError(

@@ -20,7 +20,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("base", ("iblf_jax", "errors", "status", "bounds", "process", "references", "files",
               "intervals", "signals", "adaptation", "barrier", "rbf", "plants", "controllers",
               "params", "closed_loop", "rk4", "rk4_factored", "carry", "integrate", "segments",
-              "batching", "metrics", "model_checks")),
+              "lane_pool", "batching", "metrics", "model_checks")),
     ("box and schema", ("designs", "schema")),
     ("config", ("config",)),
     ("figures of a run", ("report",)),

@@ -147,6 +147,11 @@ def test_drop_failed_is_in_the_fingerprint_only_when_on(tmp_path):
     [
         ({"drop_failed": "yes"}, {}, "sweep.drop_failed"),
         ({"drop_failed": True}, {"coarse_dt": 4e-3, "coarse_from": 0.2}, "graded step"),
+        (
+            {"drop_failed": True},
+            {"integrator": "tsit5", "projection": "located"},
+            "already drop every finished sample",
+        ),
     ],
 )
 def test_bad_drop_failed_settings_are_refused(sweep, simulation, message):

@@ -38,8 +38,10 @@ from test_projection import metrics_of, switching_reference
 import iblf_jax as ib
 from iblf_jax import adaptive
 from iblf_jax import metrics as mt
+from iblf_jax.batching import batch_sharding, batched_rollout, run_padded
 from iblf_jax.config import load_config, parse_config, to_toml
 from iblf_jax.errors import IblfError
+from iblf_jax.lane_pool import pool_rollout, pool_size, shrunk
 from iblf_jax.params import program_key, with_traced
 from iblf_jax.status import OK_LABEL
 from iblf_jax.steps import tsit5
@@ -247,6 +249,52 @@ def test_max_steps_is_a_status():
     assert np.all((capped["t_fail"][over] > 0) & (capped["t_fail"][over] < T_FINAL))
     for name in ("status", "t_fail", *mt.metric_names(ib.CASE1, "iblf")):
         np.testing.assert_array_equal(capped[name][~over], full[name][~over], err_msg=name)
+
+
+def _pool_cases() -> dict[str, np.ndarray]:
+    """48 samples: the 16 lanes, then 32 more of test_located's batch (from 47 to about
+    700 attempts each at rtol 1e-6: they finish in different segments of the pool)."""
+    batch, first = _batch(), lanes()
+    rest = [i for i in range(64) if i not in (*FAILING, *CAUGHT)][14 : 14 + 32]
+    return {k: np.concatenate([v, batch[k][rest]]) for k, v in first.items()}
+
+
+@pytest.mark.parametrize("max_steps", [None, 150])
+def test_a_pool_of_lanes_refilled_as_samples_finish_gives_the_one_loops_rows(max_steps):
+    """`lane_pool`: 48 samples on one device (lane blocks of 16) through
+    `batching.run_padded` (what a sweep's chunk runs: a pool of 16 lanes, refilled
+    between segments of 32 attempts as samples finish) and on a pool of 32 that shrinks
+    to 16 once nothing waits, against `batched_rollout`'s one vmapped loop over all 48 on
+    the same device: every column bit for bit; with `max_steps = 150` some samples stop
+    short (status `max_steps`) inside a segment."""
+    spec = _spec(rtol=1e-6, **({} if max_steps is None else {"max_steps": max_steps}))
+    cases = {k: np.asarray(v, spec.jnp_dtype) for k, v in _pool_cases().items()}
+    device = jax.devices()[:1]
+    sharding, size = batch_sharding(48, device)
+    assert size == 48 and batch_sharding(1, device)[1] == 16
+    one = jax.device_get(batched_rollout(spec)(jax.device_put(cases, sharding)))
+    shard = lambda m: batch_sharding(m, device)  # noqa: E731
+    pools = {"run_padded": run_padded(spec, cases, 48, device),
+             "pool of 32": pool_rollout(spec, cases, shard, pool=32)}  # fmt: skip
+    if max_steps is not None:
+        stopped = np.asarray(one["status"]) == mt.MAX_STEPS
+        assert 3 <= stopped.sum() < 40
+    for label, cols in pools.items():
+        assert set(cols) == set(one), label
+        for name, want in one.items():
+            np.testing.assert_array_equal(np.asarray(cols[name]), np.asarray(want),
+                                          err_msg=f"{label}: {name}")  # fmt: skip
+
+
+def test_pool_sizes():
+    """A quarter of the batch in whole blocks (at least one block, at most the batch);
+    shrunk by halves rounded up to whole blocks while the half holds the running lanes."""
+    assert [pool_size(n, 32) for n in (32, 64, 128, 1024, 1056)] == [32, 32, 32, 256, 288]
+    assert pool_size(48, 16) == 16
+    assert shrunk(256, 100, 32) == 128 and shrunk(256, 40, 32) == 64
+    assert shrunk(256, 3, 32) == 32 and shrunk(96, 10, 32) == 32  # 96, 64, 32
+    assert shrunk(288, 150, 32) == 160 and shrunk(288, 161, 32) == 288
+    assert shrunk(128, 128, 32) == 128
 
 
 # ---------------------------------------------------------------------------------------
