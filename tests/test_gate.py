@@ -85,7 +85,8 @@ def verdicts(folder, **rules):
 
 def test_worst_and_quantiles_are_the_order_statistics(tmp_path):
     rows = make_rows(40)
-    rows.loc[3, "z1_tail_max"] = np.nan  # no value: left out, not counted as 0 or worst
+    rows.loc[3, "status"] = "infeasible"  # failed before settle_time: no tail value
+    rows.loc[3, "z1_tail_max"] = np.nan
     rows.loc[5, "status"] = "infeasible"
     rows.loc[5, "z1_tail_max"] = 99.0  # a failed sample's error is not an ok sample's worst
     folder = write_folder(tmp_path / "f", rows)
@@ -101,13 +102,33 @@ def test_worst_and_quantiles_are_the_order_statistics(tmp_path):
     assert v["m"].sample == rows.margin_rel_min.idxmin()
     assert v["m"].measured.startswith(f"{rows.margin_rel_min.min():.4g} (worst over all")
     assert v["t"].sample == ok.z1_tail_max.idxmax() != 5
-    assert v["ta"].sample == 5  # over all samples: the failed one's 99
+    assert v["ta"].sample == 3  # over all samples: the one without a value, worse than 99
+    assert not v["ta"].passed and "no value" in v["ta"].measured
     tail = ok.z1_tail_max.to_numpy()
     assert f"{order_stat(tail, 0.95):.4g}" in v["q"].measured
     assert rows.z1_tail_max[v["q"].sample] == order_stat(tail, 0.95)
     assert rows.margin_rel_min[v["q5"].sample] == order_stat(rows.margin_rel_min.to_numpy(), 0.05)
     assert rows.u_abs_max[v["med"].sample] == order_stat(ok.u_abs_max.to_numpy(), 0.5)
-    assert all(x.passed for x in v.values())
+    assert all(x.passed for k, x in v.items() if k != "ta")
+
+
+def test_a_sample_without_a_value_is_the_worst(tmp_path):
+    # Samples 2 and 7 failed at t = 0: no margin at all (NaN), their real margin below
+    # any number. A worst-case rule over all samples fails on them, whatever its
+    # threshold; a quantile ranks them lowest; the ok pool does not hold them.
+    rows = make_rows(16, seed=4)
+    for i in (2, 7):
+        rows.loc[i, ["status", "margin_rel_min", "z1_tail_max"]] = ["infeasible", np.nan, np.nan]
+    folder = write_folder(tmp_path / "f", rows)
+    v = verdicts(folder, m="margin_rel_min >= -100", q="margin_rel_min.q05 >= -100",
+                 med="margin_rel_min.median >= -100", ok="margin_rel_min.ok >= -100",
+                 t="z1_tail_max.all <= 100")  # fmt: skip
+    assert not v["m"].passed and v["m"].sample == 2 and "no value" in v["m"].measured
+    assert [s for s, _ in v["m"].failing][:2] == [2, 7]  # listed first, worst first
+    assert not v["q"].passed and v["q"].sample in (2, 7)  # x_(1) of 16
+    ranked = np.sort(np.where(rows.margin_rel_min.isna(), -np.inf, rows.margin_rel_min))
+    assert rows.margin_rel_min[v["med"].sample] == ranked[7] and v["med"].passed
+    assert v["ok"].passed and not v["t"].passed and v["t"].sample == 2
 
 
 def test_quantile_interval_covers_at_least_95_percent():
@@ -194,6 +215,8 @@ BAD_RULES = [
     ("a", "margin_rel_min >= A - 0.01", "iblf compare"),
     ("p", "failure_probability <= 1e-3", "`iblf probability` result folder"),
     ("x", "falsified == maybe", "falsified == false"),
+    ("c2", "count.failed <= 1.5", "whole number"),
+    ("c3", "count.failed <= -1", "whole number"),
 ]
 
 
@@ -228,6 +251,14 @@ def test_bad_tables_and_folders_are_one_line_and_exit_2(tmp_path, capsys):
         assert cli.main(argv) == 2, argv
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and why in err, (argv, err)
+
+
+@pytest.mark.parametrize("name", ["", " m", "a\nb", "a\u0001"])
+def test_a_rules_name_is_printable_text(name):
+    # The name is the verdict's line and the JUnit test case: a newline would split the
+    # line, a control character makes XML that does not parse.
+    with pytest.raises(IblfError, match="must be printable text"):
+        parse_expect({name: "margin_rel_min >= 0"}, METRICS)
 
 
 def test_a_config_refuses_a_bad_rule_at_load():
@@ -388,14 +419,22 @@ def test_failure_probability_is_judged_on_its_upper_bound(tmp_path):
 
     subset = other_folder(tmp_path / "subset", {"meta.json": json.dumps(
         {"command": "iblf probability", "estimate": 1e-3, "cov": 0.25})})  # fmt: skip
+    # plain Monte Carlo, 17 of 64 failed, its config's interval at level 0.5 (which the
+    # rule must not take for the 95 % bound)
     mc = other_folder(tmp_path / "mc", {"meta.json": json.dumps(
-        {"command": "iblf probability", "estimate": 2e-3, "cov": 0.2,
-         "interval": [1e-3, 4e-3]})})  # fmt: skip
-    # subset: upper = 1e-3 (1 + 1.96 * 0.25) = 1.49e-3; plain Monte Carlo: the interval's 4e-3
+        {"command": "iblf probability", "estimator": "montecarlo", "estimate": 17 / 64,
+         "cov": 0.2, "failed": 17, "simulations": 64, "interval": [0.22, 0.31],
+         "level": 0.5})})  # fmt: skip
+    # subset: upper = 1e-3 (1 + 1.96 * 0.25) = 1.49e-3; plain Monte Carlo: scipy's exact 95 %
     v = verdicts(subset, a="failure_probability <= 1.5e-3", b="failure_probability <= 1.48e-3")
     assert (v["a"].passed, v["b"].passed) == (True, False)
-    v = verdicts(mc, a="failure_probability <= 4.1e-3", b="failure_probability <= 3.9e-3")
-    assert (v["a"].passed, v["b"].passed) == (True, False)
+    from scipy.stats import binomtest
+
+    high = binomtest(17, 64).proportion_ci(0.95, method="exact").high  # 0.391
+    v = verdicts(mc, a=f"failure_probability <= {high + 1e-4}", b="failure_probability <= 0.35",
+                 c=f"failure_probability <= {high - 1e-4}")  # fmt: skip
+    assert (v["a"].passed, v["b"].passed, v["c"].passed) == (True, False, False)
+    assert "17 of 64 failed" in v["a"].measured
     with pytest.raises(IblfError, match="needs an `iblf sweep` result folder"):
         verdicts(mc, m="margin_rel_min >= 0")
 
@@ -412,11 +451,37 @@ def test_a_search_verdict(tmp_path):
     assert verdicts(found, f="falsified == true")["f"].passed
 
 
+def test_damaged_probability_and_search_folders_are_one_line_and_exit_2(tmp_path, capsys):
+    import json
+
+    base = {"command": "iblf probability", "estimate": 0.1, "cov": 0.2}
+    metas = [[1, 2], base | {"cov": "x"}, base | {"failed": "x", "simulations": 10},
+             base | {"failed": 11, "simulations": 10}, base | {"failed": 3},
+             {"command": "iblf probability", "cov": 0.2}, base | {"estimate": None}]  # fmt: skip
+    table = pd.DataFrame({"method": ["random"], "reached": [0.5]})
+    searches = [({"value": "abc"}, table), ([1, 2], table),
+                ({"value": 0.1}, table.drop(columns="reached")),
+                ({"value": 0.1}, table.assign(reached=["lots"]))]  # fmt: skip
+    probability = rules_file(tmp_path / "p.toml", p="failure_probability <= 0.5")
+    search = rules_file(tmp_path / "s.toml", f="falsified == false")
+    cases = [(other_folder(tmp_path / f"p{i}", {"meta.json": json.dumps(m)}), probability)
+             for i, m in enumerate(metas)]  # fmt: skip
+    cases += [(other_folder(tmp_path / f"s{i}", {"worst.json": json.dumps(w), "table.parquet": t}),
+               search) for i, (w, t) in enumerate(searches)]  # fmt: skip
+    for folder, rules in cases:
+        assert cli.main(["check", str(folder), "--expect", str(rules)]) == 2, folder
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "not a finished" in err, (folder, err)
+        assert "iblf sweep" not in err  # never taken for a partial sweep
+    assert cli.main(["check", str(cases[-1][0])]) == 2  # no --expect: it keeps no rules
+    assert "keeps no expect.toml" in capsys.readouterr().err
+
+
 def test_a_junit_path_that_cannot_be_written_is_refused_first(tmp_path, capsys):
     folder = write_folder(tmp_path / "f", make_rows(8))
     rules = rules_file(tmp_path / "r.toml", m="margin_rel_min >= 0")
     (tmp_path / "file").write_text("")
-    for where in (tmp_path, tmp_path / "file" / "x.xml"):
+    for where in (tmp_path, tmp_path / "file" / "x.xml", Path("/dev/null")):
         assert cli.main(["check", str(folder), "--expect", str(rules), "--junit", str(where)]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "--junit" in err

@@ -21,6 +21,7 @@ import pandas as pd
 from iblf_jax.errors import IblfError
 from iblf_jax.gate.folders import Folder, folder_expect, open_folder, rerun_line, sweep_rows
 from iblf_jax.gate.measure import Measure, failed_mask, measure
+from iblf_jax.intervals import clopper_pearson
 from iblf_jax.schema.expect import LEVEL, Expect, Rule, check_judgeable
 from iblf_jax.status import OK_LABEL
 
@@ -81,6 +82,8 @@ def _fmt(v: float) -> str:
 def describe(rule: Rule, m: Measure, reference: float | None = None) -> str:
     """The measured value in words: `0.771 (95 % interval 0.62 .. 0.88; 37 of 48, judged
     on the lower end)`, `0.0341 (worst over all samples, sample 12)`."""
+    if math.isnan(m.value) and m.sample is not None:  # a sample without a value decides it
+        return f"no value ({m.note}; sample {m.sample} failed before it had one)"
     if math.isnan(m.value):
         return f"not measured ({m.note})"
     what = f"{int(m.value)}" if rule.kind == "count" else _fmt(m.value)
@@ -110,8 +113,9 @@ def _failing_samples(rule: Rule, rows: pd.DataFrame, m: Measure, folder: Folder,
         wrong = v < bound if rule.op in (">=", ">") else v > bound
         if rule.op in (">", "<"):
             wrong = wrong | (v == bound)
-        bad = sel[wrong.fillna(False)]
-        bad = bad.sort_values(rule.metric, ascending=rule.op in (">=", ">"), kind="stable")
+        bad = sel[wrong | v.isna()]  # a sample without a value is the worst (measure.py)
+        bad = bad.sort_values(rule.metric, ascending=rule.op in (">=", ">"), kind="stable",
+                              na_position="first")  # fmt: skip
     return [
         (int(r["sample_id"]), rerun_line(folder, r)) for _, r in bad.head(MAX_LISTED).iterrows()
     ]
@@ -148,26 +152,59 @@ def judge_rows(rule: Rule, rows: pd.DataFrame, folder: Folder,
 
 
 def _probability(rule: Rule, folder: Folder) -> Verdict:
-    """`failure_probability <= x` on the folder's upper 95 % bound: the exact interval of
-    plain Monte Carlo, else `P (1 + 1.96 c.o.v.)` (the normal approximation the c.o.v.
-    gives; a subset or importance-sampling estimate has no exact interval)."""
-    try:
-        meta = json.loads((folder.out / "meta.json").read_text())
-        estimate = float(meta["estimate"])
-    except (OSError, ValueError, KeyError, TypeError):
-        raise IblfError(f"{folder.out}/meta.json: unreadable or without the estimate: "
-                        "not a finished `iblf probability` folder") from None  # fmt: skip
-    if "interval" in meta:
-        upper, how = float(meta["interval"][1]), "exact (Clopper-Pearson) upper 95 % bound"
+    """`failure_probability <= x` on the folder's upper 95 % bound: for plain Monte Carlo
+    the exact (Clopper-Pearson) one from its counts, whatever interval its config asked
+    for; for an estimator that found no failure the one-sided bound of its first level;
+    else `P (1 + 1.96 c.o.v.)` (the normal approximation the c.o.v. gives: a subset or
+    importance-sampling estimate has no exact interval)."""
+    meta = _probability_record(folder)
+    estimate = meta["estimate"]
+    if "failed" in meta:
+        k, n = int(meta["failed"]), int(meta["simulations"])
+        upper = clopper_pearson(k, n, LEVEL).high
+        how = f"exact (Clopper-Pearson) upper {100 * LEVEL:g} % bound, {k} of {n} failed"
+    elif estimate == 0 and "upper_bound_95" in meta:
+        upper = meta["upper_bound_95"]
+        how = "one-sided 95 % bound of its first level: no failure found"
     else:
-        cov = float(meta.get("cov", math.nan))
-        upper, how = (
-            estimate * (1 + 1.96 * cov),
-            f"upper bound P (1 + 1.96 c.o.v.), c.o.v. {cov:.3g}",
-        )
+        cov = meta["cov"]
+        upper = estimate * (1 + 1.96 * cov)
+        how = f"upper bound P (1 + 1.96 c.o.v.), c.o.v. {cov:.3g}"
     passed = rule.passes(upper)
     text = f"{_fmt(upper)} ({how}; estimate {_fmt(estimate)})"
     return Verdict(rule, passed, text, rerun="" if passed else _first_failure(folder))
+
+
+def _probability_record(folder: Folder) -> dict:
+    """What `_probability` reads of a probability folder's `meta.json`, checked: numbers
+    where numbers belong, or one line saying the folder is not a finished one."""
+    path = folder.out / "meta.json"
+    bad = IblfError(f"{path}: unreadable, damaged or without the estimate: not a finished "
+                    "`iblf probability` folder")  # fmt: skip
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError):
+        raise bad from None
+    if not isinstance(meta, dict):
+        raise bad
+    out = {}
+    for key in ("estimate", "cov", "failed", "simulations", "upper_bound_95"):
+        if key not in meta:
+            continue
+        value = meta[key]
+        if isinstance(value, bool) or not isinstance(value, int | float) or math.isnan(value):
+            raise bad
+        out[key] = value
+    counts = ("failed", "simulations")
+    if "estimate" not in out or ("failed" in out) != ("simulations" in out):
+        raise bad
+    if "failed" in out and not all(float(out[c]).is_integer() and out[c] >= 0 for c in counts):
+        raise bad
+    if "failed" in out and out["failed"] > out["simulations"]:
+        raise bad
+    if "failed" not in out and "cov" not in out:
+        raise bad
+    return out
 
 
 def _first_failure(folder: Folder) -> str:
@@ -181,19 +218,37 @@ def _first_failure(folder: Folder) -> str:
 
 def _search(rule: Rule, folder: Folder) -> Verdict:
     """`falsified == false`: did any trial of any method reach the search's threshold?"""
+    reached, best, command = _search_record(folder)
+    falsified = any(v > 0 for v in reached.values())
+    per = ", ".join(f"{k} {v:.0%} of trials" for k, v in reached.items())
+    text = (f"{'falsified' if falsified else 'not falsified'} (threshold reached by {per}; "
+            f"best value {_fmt(best)})")  # fmt: skip
+    passed = rule.passes(falsified)
+    return Verdict(rule, passed, text, rerun="" if passed else command)
+
+
+def _search_record(folder: Folder) -> tuple[dict[str, float], float, str]:
+    """`(method -> fraction of trials that reached the threshold, best value, its re-run
+    line)` of a search folder's `table.parquet` and `worst.json`, checked, or one line
+    saying the folder is not a finished one."""
+    bad = IblfError(f"{folder.out}: table.parquet or worst.json unreadable or damaged: not a "
+                    "finished `iblf search` folder")  # fmt: skip
     try:
         table = pd.read_parquet(folder.out / "table.parquet")
         worst = json.loads((folder.out / "worst.json").read_text())
     except (OSError, ValueError):
-        raise IblfError(f"{folder.out}: table.parquet or worst.json unreadable: not a finished "
-                        "`iblf search` folder") from None  # fmt: skip
-    reached = {str(r["method"]): float(r["reached"]) for _, r in table.iterrows()}
-    falsified = any(v > 0 for v in reached.values())
-    per = ", ".join(f"{k} {v:.0%} of trials" for k, v in reached.items())
-    text = (f"{'falsified' if falsified else 'not falsified'} (threshold reached by {per}; "
-            f"best value {_fmt(float(worst.get('value', math.nan)))})")  # fmt: skip
-    passed = rule.passes(falsified)
-    return Verdict(rule, passed, text, rerun="" if passed else str(worst.get("command", "")))
+        raise bad from None
+    if not isinstance(worst, dict) or not {"method", "reached"} <= set(table.columns):
+        raise bad
+    try:
+        reached = {str(m): float(r) for m, r in zip(table["method"], table["reached"], strict=True)}
+        best = float(worst.get("value", math.nan))
+    except (TypeError, ValueError):
+        raise bad from None
+    if not reached or any(not 0 <= v <= 1 for v in reached.values()):
+        raise bad
+    command = worst.get("command", "")
+    return reached, best, command if isinstance(command, str) else ""
 
 
 # ---------------------------------------------------------------- the folder
@@ -237,6 +292,8 @@ def report_path(path: str | Path) -> Path:
     path = Path(path)
     if path.is_dir():
         raise IblfError(f"--junit {path}: a folder; give the report's file name")
+    if path.exists() and not path.is_file():  # a device or a pipe: never replaced by a file
+        raise IblfError(f"--junit {path}: not a regular file; give the report's file name")
     for parent in path.parents:
         if parent.exists():
             if not parent.is_dir():

@@ -43,12 +43,18 @@ class Folder:
 def _kind(out: Path) -> str:
     if (out / "worst.json").is_file() and (out / "table.parquet").is_file():
         return "search"
+    path = out / "meta.json"
     try:
-        meta = json.loads((out / "meta.json").read_text())
+        meta = json.loads(path.read_text())
     except (OSError, ValueError):
-        meta = {}
-    if meta.get("command") == "iblf probability" or (out / "levels.parquet").is_file():
+        meta = None
+    if not isinstance(meta, dict):
+        meta = None
+    if (meta or {}).get("command") == "iblf probability" or (out / "levels.parquet").is_file():
         return "probability"
+    if meta is None and path.exists() and not (out / "samples").is_dir():
+        raise IblfError(f"{path}: damaged, and the folder holds no sweep parts: not a "
+                        "finished result folder")  # fmt: skip
     return "sweep"
 
 
@@ -116,6 +122,9 @@ def folder_expect(folder: Folder, expect: str | Path | Expect | None) -> Expect:
     if expect is not None:
         return read_expect(expect, folder.metric_names)
     stored = Store(folder.out).expect_path
+    if not stored.is_file() and folder.kind != "sweep":
+        raise IblfError(f"{folder.out}: an `iblf {folder.kind}` folder keeps no expect.toml; "
+                        "pass --expect FILE (the config it ran, with [expect])")  # fmt: skip
     if not stored.is_file():
         raise IblfError(f"{folder.out}: no expectations (no expect.toml: its config had no "
                         "[expect] table); pass --expect FILE")  # fmt: skip

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 
+from iblf_jax.errors import IblfError
 from iblf_jax.files import write_atomic
 
 
@@ -50,4 +51,9 @@ def junit_xml(suite: str, verdicts: Sequence) -> bytes:
 def write_junit(path: str | Path, suite: str, verdicts: Sequence) -> Path:
     """Write the report atomically to `path`."""
     data = junit_xml(suite, verdicts)
-    return write_atomic(Path(path), lambda f: f.write(data))
+    try:
+        return write_atomic(Path(path), lambda f: f.write(data))
+    except OSError as err:
+        raise IblfError(
+            f"--junit {path}: cannot write the report ({err.strerror or err})"
+        ) from None

@@ -1,8 +1,9 @@
 """What a rule measures on a sweep's rows: the value, its interval, the value the rule
 is judged on and the sample that decides it (pure functions of a table, no I/O).
 
-- the worst of a metric: its minimum (a margin) or maximum (an error), NaNs left out,
-  ties to the first `sample_id`; no interval (a worst case is not an estimate);
+- the worst of a metric: its minimum (a margin) or maximum (an error), ties to the
+  first `sample_id`; no interval (a worst case is not an estimate); a sample without a
+  value (NaN: failed before the metric was defined) is the worst of all;
 - a quantile `qNN`: the value of a sample (the inverted empirical CDF, no
   interpolation), with the distribution-free 95 % interval of order statistics;
 - `feasible`, `failed`: the fraction with its exact (Clopper-Pearson) 95 % interval,
@@ -87,23 +88,30 @@ def measure(rule: Rule, rows: pd.DataFrame) -> Measure:
 
 
 def _metric(rule: Rule, rows: pd.DataFrame) -> Measure:
+    """A metric's worst or quantile over its pool. A sample without a value (NaN: it
+    failed before the metric was defined, at `t = 0` for a margin, before
+    `settle_time` for a tail metric) counts as the worst value there is: it decides a
+    worst-case rule, which then fails, and ranks below every margin (above every error)
+    in a quantile."""
     sel = pool(rows, rule)
     values = sel[rule.metric].to_numpy(dtype=float)
-    keep = ~np.isnan(values)
-    values, ids = values[keep], sel["sample_id"].to_numpy()[keep]
+    ids = sel["sample_id"].to_numpy()
     n = len(values)
     over = f"over {'all' if rule.pool == 'all' else 'ok'} samples"
-    dropped = int((~keep).sum())
-    note = over + (f", {dropped} without a value left out" if dropped else "")
     if n == 0:
-        return Measure(math.nan, math.nan, n=0, note=f"no sample {over} has a value")
+        return Measure(math.nan, math.nan, n=0, note=f"no sample {over}")
+    missing = np.isnan(values)
+    note = over + (f", {int(missing.sum())} without a value counted as the worst" if missing.any()
+                   else "")  # fmt: skip
+    worst = -math.inf if is_margin(rule.metric) else math.inf
+    ranked = np.where(missing, worst, values)  # a missing value is the worst
     if rule.stat == "worst":
-        i = int(np.argmin(values) if is_margin(rule.metric) else np.argmax(values))
+        i = int(np.argmin(ranked) if is_margin(rule.metric) else np.argmax(ranked))
         return Measure(float(values[i]), float(values[i]), n=n, sample=int(ids[i]),
                        note=f"worst {note}")  # fmt: skip
-    order = np.argsort(values, kind="stable")
+    order = np.argsort(ranked, kind="stable")
     k = max(1, math.ceil(rule.q * n - 1e-12))  # inverted CDF: smallest x with F(x) >= q
     i = order[k - 1]
-    low, high = quantile_interval(values[order], rule.q)
+    low, high = quantile_interval(ranked[order], rule.q)
     return Measure(float(values[i]), float(values[i]), low, high, n, int(ids[i]),
                    note=f"{rule.stat} {note}")  # fmt: skip

@@ -21,7 +21,8 @@ Grammar: `QUANTITY OP VALUE`, `OP` one of `>= <= > < ==`.
   (Clopper-Pearson) 95 % interval; `failed` (`<=`): the fraction of the others, judged on
   the upper end.
 - `count.STATUS` (`<=`; `>=` for `count.ok`), `STATUS` a status or `failed`.
-- `failure_probability` (`<=`): an `iblf probability` folder's upper 95 % bound.
+- `failure_probability` (`<=`): an `iblf probability` folder's upper 95 % bound (exact
+  from the counts of plain Monte Carlo, whatever interval its config printed).
 - `falsified == false` (or `true`): an `iblf search` folder's verdict.
 - `VALUE` is a number (`true`/`false` for `falsified`), or `A`, `A + x`, `A - x`: the same
   quantity in folder A of `iblf compare A B` (the rule is judged on B).
@@ -181,6 +182,10 @@ def _metric_rule(name: str, text: str, parts: list[str], op: str,
 
 def parse_rule(name: str, text, metric_names: Sequence[str]) -> Rule:
     """One `[expect]` entry `name = text`, parsed and checked against the folder's metrics."""
+    if not name or not name.isprintable() or name != name.strip():
+        raise IblfError(f"[expect] key {name!r}: a rule's name (its line and its JUnit test "
+                        "case) must be printable text, not empty, without surrounding "
+                        "spaces")  # fmt: skip
     if not isinstance(text, str):
         raise IblfError(f"expect.{name} = {text!r}: must be a rule as a string, e.g. "
                         '"margin_rel_min >= 0.02" (a dotted key makes a table: quote '
@@ -214,6 +219,9 @@ def parse_rule(name: str, text, metric_names: Sequence[str]) -> Rule:
         if len(parts) != 2 or parts[1] not in statuses:
             raise _fail(name, text, f"count.STATUS: STATUS is one of {', '.join(statuses)}")
         _direction(name, text, op, parts[1] == OK_LABEL, f"count.{parts[1]}")
+        if not relative and not (value >= 0 and float(value).is_integer()):
+            raise _fail(name, text, f"count.{parts[1]} is a count: the threshold must be a "
+                        "whole number >= 0")  # fmt: skip
         fields = {"kind": "count", "status": parts[1]}
     elif parts[0] in ("falsified", "feasible", "failed", "failure_probability"):
         raise _fail(name, text, f"{parts[0]} takes no '.{'.'.join(parts[1:])}'")
