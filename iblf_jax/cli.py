@@ -146,7 +146,13 @@ def _load_config(args):
 
 def _precheck(args) -> None:
     """`schema.raw.precheck` for a command that takes a config: a file that is not TOML,
-    a misspelt top-level key or a bad name is refused before JAX is imported."""
+    a misspelt top-level key or a bad name is refused before JAX is imported; so is an
+    empty `--out`."""
+    from iblf_jax.errors import IblfError
+
+    out = getattr(args, "out", None)
+    if out is not None and not out.strip():  # "" would be the current folder
+        raise IblfError(f"--out {out!r}: an empty folder name; give a folder (. for this one)")
     if COMMANDS.get(args.command) in _TAKES_CONFIG:
         from iblf_jax.schema.raw import precheck
 

@@ -93,6 +93,11 @@ def search(cfg) -> Estimate | None:
     return of_sample_steps(forward * spec.steps_total, spec.dtype, gradient * spec.steps_total)
 
 
+def _count(k: int, what: str) -> str:
+    """`1 level`, `3 levels`."""
+    return f"{k} {what}" + ("" if k == 1 else "s")
+
+
 def probability(cfg) -> Estimate | None:
     """`iblf probability` of `cfg` at the most simulations its settings allow: `samples`
     (montecarlo); `N + (max_levels - 1)(1 - p0) N` (subset: every level run, every chain
@@ -102,16 +107,19 @@ def probability(cfg) -> Estimate | None:
     s, spec = cfg.probability or Probability(), cfg.spec()
     n, levels = s.per_level, s.max_levels
     if s.estimator == "montecarlo":
-        sims, how = s.samples, f"{s.samples} samples"
+        sims, how = s.samples, _count(s.samples, "sample")
     elif s.estimator == "ce":
         sims = levels * n + s.final_samples
-        how = f"{levels} levels of {n} and {s.final_samples} for the estimate"
+        how = f"{_count(levels, 'level')} of {n} and {s.final_samples} for the estimate"
     else:
-        sims = n + (levels - 1) * (n - round(s.p0 * n))
-        how = f"{levels} levels of {n}"
+        moved = n - round(s.p0 * n)  # each later level moves its chains' new states only
+        sims = n + (levels - 1) * moved
+        how = f"{n} at the first level" + (
+            f" and {moved} at each of {_count(levels - 1, 'more level')}" if levels > 1 else ""
+        )
         if s.estimator == "subset-is":
             sims += s.final_samples
-            how += f" and {s.final_samples} importance samples"
+            how += f", then {_count(s.final_samples, 'importance sample')}"
     est = of_sample_steps(float(sims) * spec.steps_total, spec.dtype)
     if est is None:
         return None

@@ -90,7 +90,9 @@ def load(ref: str, key: str) -> object:
         module = _import(module_name)
     except IblfError as err:
         raise IblfError(f"{key} = {ref!r}: {err}") from None
-    except (Exception, SystemExit) as err:  # not KeyboardInterrupt: Ctrl-C stays Ctrl-C
+    except KeyboardInterrupt:  # Ctrl-C stays Ctrl-C
+        raise
+    except BaseException as err:  # SystemExit, GeneratorExit, a module's own BaseException
         text = str(err).splitlines()[0] if str(err) else ""
         why = type(err).__name__ + (f": {text}" if text else "")
         if _is_missing(err, module_name):

@@ -119,7 +119,9 @@ def test_every_command_refuses_bad_input_with_2_before_any_work(tmp_path, capsys
         (["sweep", str(path), "--samples", "0", "--out", out], "samples"),
         (["sensitivity", str(plain), "--out", out], "[sweep.vary]"),
         (["search", str(path), "--out", out], "[search]"),
-        (["summarize", out], "not a sweep folder"),
+        (["summarize", out], "does not exist"),
+        (["sweep", str(path), "--out", ""], "an empty folder name"),
+        (["search", str(path), "--out", " "], "an empty folder name"),
     ]
     for argv, word in cases:
         code = cli.main(argv)

@@ -55,6 +55,20 @@ def test_a_probability_run_is_estimated_at_its_most_simulations(settings, sims):
         assert estimate.probability(long).seconds > 100 * 3600
 
 
+@pytest.mark.parametrize(("settings", "text"), [
+    ({"estimator": "montecarlo", "samples": 1}, "at most 1 simulations: 1 sample;"),
+    ({"estimator": "subset", "per_level": 20, "p0": 0.5, "max_levels": 3},
+     "at most 40 simulations: 20 at the first level and 10 at each of 2 more levels;"),
+    ({"estimator": "subset-is", "per_level": 20, "max_levels": 1, "final_samples": 20},
+     "at most 40 simulations: 20 at the first level, then 20 importance samples;"),
+    ({"estimator": "ce", "per_level": 20, "max_levels": 1, "final_samples": 2},
+     "at most 22 simulations: 1 level of 20 and 2 for the estimate;"),
+])  # fmt: skip
+def test_the_estimates_breakdown_adds_up_and_reads_right(settings, text):
+    """The words say how the count is made (the parts add up to it), singular for one."""
+    assert text in estimate.probability(parse_config(raw(probability=settings))).basis
+
+
 def test_small_and_close_times_read_right():
     """No "about 0 s, above confirm_above_s = 0 s": small times keep two digits, and an
     estimate that rounds like the limit is shown with the digits that tell them apart."""

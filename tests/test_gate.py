@@ -435,6 +435,12 @@ def test_failure_probability_is_judged_on_its_upper_bound(tmp_path):
                  c=f"failure_probability <= {high - 1e-4}")  # fmt: skip
     assert (v["a"].passed, v["b"].passed, v["c"].passed) == (True, False, False)
     assert "17 of 64 failed" in v["a"].measured
+    # a subset-type run that found no failure: its first level's one-sided 95 % bound
+    none = other_folder(tmp_path / "none", {"meta.json": json.dumps(
+        {"command": "iblf probability", "estimate": 0.0, "cov": math.inf,
+         "upper_bound_95": 0.139})})  # fmt: skip
+    v = verdicts(none, a="failure_probability <= 0.5", b="failure_probability <= 0.1")
+    assert (v["a"].passed, v["b"].passed) == (True, False)
     with pytest.raises(IblfError, match="needs an `iblf sweep` result folder"):
         verdicts(mc, m="margin_rel_min >= 0")
 

@@ -753,6 +753,15 @@ def test_iblf_probability_resume(tmp_path, capsys, monkeypatch):
     damaged = tmp_path / "damaged"  # the same interrupted run, its meta.json damaged
     shutil.copytree(out, damaged)
     (damaged / "meta.json").write_text('{"command": "iblf probability", "sta')
+    edited = tmp_path / "edited"  # the same interrupted run, its config.toml edited by hand
+    shutil.copytree(out, edited)
+    text = (out / "config.toml").read_text()
+    (edited / "config.toml").write_text(text.replace("seed = 4", "seed = 9"))
+    assert (edited / "config.toml").read_text() != text
+    capsys.readouterr()
+    prun._check_resume(prun.Store(edited), text)  # progress.npz proves the given config
+    assert "was changed after the run started" in capsys.readouterr().err
+    assert (edited / "config.toml").read_text() == text
     assert main(["probability", str(src), "--out", str(out), "--resume", "--quiet"]) == 0
     assert not (out / "progress.npz").exists()
     for name in ("levels.parquet", "failures.parquet"):

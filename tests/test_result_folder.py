@@ -539,3 +539,31 @@ def test_the_other_commands_default_folders_are_ignored_by_a_sweep(
         run_sweep(config(), None, quiet=True, report=False, overwrite=True)
     with pytest.raises(ValueError, match="is not empty"):
         run_sweep(config(), None, quiet=True, report=False)
+
+
+@pytest.mark.parametrize(("command", "marks"), [
+    ("probability", ("progress.npz",)), ("probability", ("levels.parquet", "probability.md")),
+    ("search", ("trials/",)), ("search", ("worst.json", "history.parquet")),
+])  # fmt: skip
+def test_another_commands_folder_is_never_resumed_or_summarized_as_a_sweep(
+    tmp_path, capsys, command, marks
+):
+    """A probability or search folder (its config.toml and a file only that command
+    writes) is refused by `iblf sweep --resume`, `--overwrite` and `iblf summarize` in
+    one line naming the command that wrote it, and nothing in it changes."""
+    smoke = str(SMOKE)
+    out = tmp_path / "their folder"
+    out.mkdir()
+    (out / "config.toml").write_text(to_toml(load_config(smoke)))
+    for m in marks:
+        (out / m).mkdir() if m.endswith("/") else (out / m).write_text("")
+    before = sorted(p.name for p in out.rglob("*"))
+    for argv in (["sweep", smoke, "--out", str(out), "--resume", "--quiet"],
+                 ["sweep", smoke, "--out", str(out), "--overwrite", "--quiet"],
+                 ["summarize", str(out)]):  # fmt: skip
+        assert cli.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"is an `iblf {command}` result folder" in err, err
+    assert sorted(p.name for p in out.rglob("*")) == before
+    assert cli.main(["summarize", str(tmp_path / "nowhere")]) == 2
+    assert "does not exist" in capsys.readouterr().err

@@ -139,6 +139,8 @@ def test_a_reference_in_the_working_folder_resolves_without_shadowing(folder):
     [
         ("import sys\nsys.exit(3)\n", "SystemExit: 3"),
         ("raise SystemExit\n", "SystemExit"),
+        ("class Stop(BaseException):\n    pass\nraise Stop('own')\n", "Stop: own"),
+        ("raise GeneratorExit\n", "GeneratorExit"),
         ("raise ValueError('bad\\nvalue')\n", "ValueError: bad"),
         ("import no_such_module_of_the_user\n",
          "ModuleNotFoundError: No module named 'no_such_module_of_the_user'"),

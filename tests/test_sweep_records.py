@@ -236,3 +236,21 @@ def test_a_hand_edited_config_toml_is_named_and_the_fix_given(tmp_path, capsys):
     assert (out / "config.toml").read_text() == original
     assert json.loads((out / "meta.json").read_text())["complete"] is True
     summarize(out, figures=False)
+
+
+def test_a_config_toml_that_no_longer_loads_is_named_as_edited(tmp_path):
+    """Garbage written over `config.toml` after its parts: `summarize` says it was
+    changed after the parts were written, why it does not load now, and the line that
+    puts the original back (which, run by bash, makes the folder whole again)."""
+    out = tmp_path / "G"
+    run_sweep(config(), out, quiet=True, report=False, max_parts=1)
+    original = (out / "config.toml").read_text()
+    (out / "config.toml").write_text("garbage [[[\n")
+    with pytest.raises(IblfError) as refused:
+        summarize(out, figures=False)
+    msg = str(refused.value)
+    assert "was changed after its parts were written" in msg and "does not load" in msg
+    fix = re.search(r"put it back with `([^`]*)`", msg).group(1)
+    subprocess.run(["bash", "-c", fix], check=True, cwd=tmp_path)
+    assert (out / "config.toml").read_text() == original
+    summarize(out, figures=False)

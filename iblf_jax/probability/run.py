@@ -55,7 +55,14 @@ from iblf_jax.probability.montecarlo import (
 from iblf_jax.probability.subset import SubsetResult, subset_simulation
 from iblf_jax.schema.probability import Probability
 from iblf_jax.schema.search import Search
-from iblf_jax.sweep.store import DAMAGED_RE, Store, fingerprint, new_invocation_id, now_iso
+from iblf_jax.sweep.store import (
+    DAMAGED_RE,
+    Store,
+    config_diff,
+    fingerprint,
+    new_invocation_id,
+    now_iso,
+)
 
 OUTPUTS = ("config.toml", "meta.json", "levels.parquet", "failures.parquet",
            "probability.md", "probability.png", "progress.npz")  # fmt: skip
@@ -552,13 +559,29 @@ def _require_run(out: Path) -> None:
                          "run without --resume")  # fmt: skip
 
 
+def _progress_fingerprint(store: Store) -> str | None:
+    """The fingerprint of the config whose run `progress.npz` holds (None: none there)."""
+    try:
+        with np.load(store.out / PROGRESS, allow_pickle=False) as z:
+            return json.loads(str(z["__json__"])).get("fingerprint")
+    except (OSError, ValueError, KeyError, AttributeError):
+        return None
+
+
 def _check_resume(store: Store, text: str) -> None:
     """Under the lock: `--resume` needs this config's unfinished run in the folder."""
     _require_run(store.out)
+    if store.read_config_text() != text and _progress_fingerprint(store) == fingerprint(text):
+        print(f"iblf probability: {store.config_path} was changed after the run started "
+              f"({config_diff(text, store.read_config_text(), ('written', 'now'))}); its "
+              f"{PROGRESS} proves the given config, which is put back",
+              file=sys.stderr)  # fmt: skip
+        store.write_config(text)
     if store.read_config_text() != text:
-        raise IblfError(f"--resume: the config differs from the one in {store.config_path}; "
-                         "resume with the same config, or use --overwrite to start "
-                         "again")  # fmt: skip
+        raise IblfError(f"--resume: the config differs from the one in {store.config_path} "
+                        f"({config_diff(store.read_config_text(), text)}); resume with the "
+                        "config the run was started with, or use --overwrite to start "
+                        "again")  # fmt: skip
     if store.read_meta().get("state") == "complete":
         raise IblfError(f"--resume: the run in {store.out} is complete; nothing to resume "
                          "(use --overwrite to run it again)")  # fmt: skip

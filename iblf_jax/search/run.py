@@ -207,7 +207,7 @@ def table_markdown(tab: pd.DataFrame, cfg: Config, target: float) -> str:
         + (", feasible samples only" if s.require_ok else "")
         + f"; threshold {thr:g} (reached when the {'value >=' if ob.Objective(s.objective, direction=s.direction).sign < 0 else 'value <='} it);"  # noqa: E501
         + (" a sample that crossed a constraint reaches it too;" if objective_of(cfg).event else "")
-        + f" budget {s.budget} simulations per trial, {s.trials} trials per method.",
+        + f" budget {s.budget} simulations per trial, {s.trials} trial{'s' * (s.trials != 1)} per method.",  # noqa: E501
         "",
         "| " + " | ".join(tab.columns) + " |",
         "|" + "---|" * len(tab.columns),

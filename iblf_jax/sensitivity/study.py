@@ -122,7 +122,7 @@ def sensitivity(
     derived = sensitivity_config(cfg)
     out = Path(out) if out is not None else Path("results") / cfg.name / "sensitivity"
     run_sweep(derived, out, resume=resume, overwrite=overwrite, quiet=quiet, report=False,
-              also_owned=FILES)  # fmt: skip
+              also_owned=FILES, command="sensitivity")  # fmt: skip
     result = analyse(out)
     if not quiet:
         print(result.markdown)

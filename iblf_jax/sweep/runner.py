@@ -92,6 +92,10 @@ def _precheck(store: Store, resume: bool, overwrite: bool) -> None:
     if store.out.exists() and not store.out.is_dir():
         raise IblfError(f"output folder {str(store.out)!r} is a file, not a folder")
     store.check_shape()
+    if (other := store.other_command()) is not None and (resume or overwrite):
+        raise IblfError(f"{store.out} is an `iblf {other}` result folder, not a sweep's: "
+                        f"resume it with `iblf {other} CONFIG --resume --out DIR`, or give "
+                        "the sweep another --out")  # fmt: skip
     if resume and not store.ever_owned():
         raise IblfError(f"--resume: {store.out} holds no sweep (no config.toml); run without it")
     if not resume and not overwrite and store.contents():
@@ -285,6 +289,7 @@ def run_sweep(
     scheduler: str | None = None,
     executor=None,
     also_owned: tuple[str, ...] = (),
+    command: str = "sweep",
 ) -> Path:
     """`iblf sweep`: run every missing chunk of a sweep and write its results to `out`.
 
@@ -295,7 +300,9 @@ def run_sweep(
     and the notes about re-run parts. Raises `IncompleteSweep` (after writing every
     other part and `meta.json`) when some chunks failed on every try. `also_owned`:
     top-level files the calling command writes beside the sweep, which `overwrite` may
-    delete with the sweep's own (under the lock). Returns the folder.
+    delete with the sweep's own (under the lock); `command`: the command an interrupted
+    run's resume line names (`sensitivity` runs its design through here). Returns the
+    folder.
     """
     if resume and overwrite:
         raise IblfError("--resume and --overwrite exclude each other")
@@ -334,7 +341,7 @@ def run_sweep(
             complete = rows == plan.samples
             store.write_meta(_meta(plan, store, meta, complete, tally.failed))
             if tally.state == "interrupted":
-                line = shell_line(["iblf", "sweep", "CONFIG", "--resume", "--out", out])
+                line = shell_line(["iblf", command, "CONFIG", "--resume", "--out", out])
                 print(f"interrupted: {out} is resumable with `{line}`", file=sys.stderr)
         if tally.failed:
             raise _incomplete(tally.failed, len(tasks), out)

@@ -78,6 +78,11 @@ TMP_RE = re.compile(r"\..+\.[A-Za-z0-9_]+\.tmp")  # `write_atomic`'s temporary n
 # `search`, `sensitivity`) and those their re-run lines write beside them (`search-worst`,
 # `probability-failure3`, `sensitivity-sample7`): a sweep in `results/NAME` neither
 # counts them as its content nor deletes them.
+# Files at the top of another command's result folder that a sweep never writes.
+OTHER_FOLDERS = (
+    ("probability", ("progress.npz", "levels.parquet", "probability.md")),
+    ("search", ("trials", "worst.json", "history.parquet")),
+)
 DAMAGED = "meta.json.damaged-{}"  # a damaged meta.json, kept aside (`Store.set_aside_meta`)
 DAMAGED_RE = re.compile(r"meta\.json\.damaged-[0-9TZ-]+")
 NESTED_RE = re.compile(r"(probability|search|sensitivity)(-worst|-failure\d+|-sample\d+)?")
@@ -177,6 +182,15 @@ class Store:
 
     def exists(self) -> bool:
         return self.config_path.is_file()
+
+    def other_command(self) -> str | None:
+        """The other command whose result folder this is (`probability`, `search`), from
+        the files only that command writes at its top level; None for a sweep's folder
+        (a sensitivity folder is one) or an empty one."""
+        for command, names in OTHER_FOLDERS:
+            if any((self.out / n).exists() for n in names):
+                return command
+        return None
 
     def ever_owned(self) -> bool:
         """Has a run held this folder (its `config.toml` or its lock file is there)?"""
@@ -417,7 +431,13 @@ class Store:
         try:
             return parse_config(tomllib.loads(text)), text
         except (ValueError, UnicodeDecodeError) as err:
-            raise IblfError(f"{self.config_path}: {err}") from None
+            why = str(err).splitlines()[0] if str(err) else type(err).__name__
+            edit = self.config_edit(fingerprint(text))
+            if edit is not None:  # edited by hand after the parts were written
+                raise IblfError(
+                    f"{edit.describe()} (as it is now it does not load: {why})"
+                ) from None
+            raise IblfError(f"{self.config_path}: {why}") from None
 
     def write_config(self, text: str) -> None:
         write_text_atomic(self.config_path, text)

@@ -324,6 +324,12 @@ def summarize(out: str | Path, figures: bool = True, store: Store | None = None)
     """
     store = store or Store(out)
     out = store.out
+    if not out.is_dir():
+        raise IblfError(f"result folder {str(out)!r} does not exist or is not a folder")
+    if (other := store.other_command()) is not None:
+        raise IblfError(f"{out} is an `iblf {other}` result folder, not a sweep's: its "
+                        f"report is {'probability.md' if other == 'probability' else 'worst.md'}, "
+                        "written by that command")  # fmt: skip
     if not store.config_path.is_file():
         raise IblfError(f"{out}: not a sweep folder (no config.toml)")
     cfg, text = store.read_config()
