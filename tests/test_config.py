@@ -314,6 +314,7 @@ def test_error_in_a_file_names_the_key(tmp_path):
         (["solver.dt=0.01"], r"solver\.dt.*simulation, sweep, params"),
         (["k1"], r"'k1'.*NAME=VALUE"),
         (["=0.4"], r"empty NAME"),
+        (["sweep.samples=4", "sweep.samples.x=1"], r"sweep\.samples is a value, not a table"),
     ],
 )
 def test_bad_override_is_an_error(overrides, match):
@@ -442,6 +443,12 @@ def test_overrides_take_effect():
     assert parse_config(raw(), ["params.k2=1.5"]).params["k2"] == 1.5
     # an override on a config without [simulation] creates it
     assert parse_config(raw(), ["simulation.t_final=20"]).simulation.t_final == 20.0
+    # a key of a table inside a table, checked as the file's own would be
+    (name, spec), *_ = base.sweep.vary.items()
+    low = parse_config(tomllib.loads(path.read_text()), [f"sweep.vary.{name}.low=0.06"])
+    assert low.sweep.vary[name].low == 0.06 and low.sweep.vary[name].high == spec.high
+    with pytest.raises(ValueError, match=key(f"sweep.vary.{name}.low = nan")):
+        load_config(path, [f"sweep.vary.{name}.low=nan"])
 
 
 def test_overrides_do_not_mutate_the_raw_dict():

@@ -71,21 +71,33 @@ def apply_overrides(raw: Mapping, overrides: Sequence[str]) -> dict:
     """Put `--set` overrides into a raw config dict.
 
     A flat parameter name (`k1`) goes to `[params]`; a dotted name sets a key in a table
-    (`simulation.dt`, `sweep.samples`); `name` and `plant` set the top-level keys.
+    (`simulation.dt`, `sweep.samples`), or in a table inside it
+    (`sweep.vary.k1.low`); `name` and `plant` set the top-level keys.
     """
-    out = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in raw.items()}
+    out = _copy(raw)
     for item in overrides:
         name, value = parse_override(item)
         if name in ("name", "plant"):
             out[name] = value
         elif "." in name:
-            tab, key = name.split(".", 1)
-            if tab not in TABLES:
+            *tables, key = name.split(".")
+            if tables[0] not in TABLES:
                 raise IblfError(f"--set {name}: tables are {', '.join(TABLES)}")
-            out.setdefault(tab, {})[key] = value
+            where = out
+            for i, tab in enumerate(tables):
+                where = where.setdefault(tab, {})
+                if not isinstance(where, dict):
+                    raise IblfError(f"--set {name}: {'.'.join(tables[: i + 1])} is a value, "
+                                    "not a table")  # fmt: skip
+            where[key] = value
         else:
             out.setdefault("params", {})[name] = value
     return out
+
+
+def _copy(table: Mapping) -> dict:
+    """A copy of a raw config whose tables (at any depth) may be written."""
+    return {k: (_copy(v) if isinstance(v, Mapping) else v) for k, v in table.items()}
 
 
 def check_top(raw: Mapping) -> None:
