@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import os
 import shlex
 import tomllib
 from pathlib import Path
@@ -487,7 +488,8 @@ def test_a_junit_path_that_cannot_be_written_is_refused_first(tmp_path, capsys):
     folder = write_folder(tmp_path / "f", make_rows(8))
     rules = rules_file(tmp_path / "r.toml", m="margin_rel_min >= 0")
     (tmp_path / "file").write_text("")
-    for where in (tmp_path, tmp_path / "file" / "x.xml", Path("/dev/null")):
+    os.mkfifo(tmp_path / "pipe")  # not a regular file: never replaced by the report
+    for where in (tmp_path, tmp_path / "file" / "x.xml", tmp_path / "pipe"):
         assert cli.main(["check", str(folder), "--expect", str(rules), "--junit", str(where)]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "--junit" in err

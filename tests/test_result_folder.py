@@ -345,7 +345,7 @@ def test_filesystem_errors_are_one_line_and_exit_2(tmp_path, capsys):
         (["reproduce", "--out", str(a_file)], "is a file"),
         (["sweep", str(tmp_path), "--out", str(tmp_path / "o")], "is a folder, not a TOML file"),
         (["sweep", str(bad_utf8)], f"{bad_utf8}"),
-        (["summarize", str(tmp_path / "missing")], "not a sweep folder"),
+        (["summarize", str(tmp_path / "missing")], "does not exist"),
     ]
     for args, words in cases:
         code, _, err = run_cli(args, capsys)

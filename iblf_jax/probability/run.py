@@ -564,7 +564,7 @@ def _progress_fingerprint(store: Store) -> str | None:
     try:
         with np.load(store.out / PROGRESS, allow_pickle=False) as z:
             return json.loads(str(z["__json__"])).get("fingerprint")
-    except (OSError, ValueError, KeyError, AttributeError):
+    except (OSError, EOFError, ValueError, KeyError, AttributeError):  # not a progress file
         return None
 
 
