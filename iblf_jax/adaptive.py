@@ -290,8 +290,8 @@ def run_loop(lp: Loop, p: Params, spec: Spec, every: int | None = None, until=No
     """The while loop to `t_final`, a failure or `spec.max_steps` attempts (recording
     every `every`-th output instant into `lp.rec` where given); with `until` (traced),
     it also stops after that many attempts in all: a segment of the loop, which
-    `segments.adaptive_segmented_rollout` continues from the returned carry with the
-    same arithmetic, attempt by attempt."""
+    `lane_pool.pool_rollout` continues from the returned carry with the same
+    arithmetic, attempt by attempt."""
     body = lambda c: _body(c, p, spec, every)  # noqa: E731
     if until is None:
         return jax.lax.while_loop(lambda c: in_progress(c, spec), body, lp)
