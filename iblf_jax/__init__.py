@@ -24,7 +24,7 @@ _EXPORTS = {
     "Plant": "iblf_jax.plants",
     "get_plant": "iblf_jax.plants",
     "register": "iblf_jax.plants",
-    "RBFNetwork": "iblf_jax.rbf",
+    "RBFNetwork": "iblf_jax.rbf_grid",
     "setup": "iblf_jax.process",
 }
 

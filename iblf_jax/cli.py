@@ -137,24 +137,25 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _load_config(args):
-    """`config.load_config` of the command's config and `--set` overrides (its top level
-    already checked by `_precheck`, before the process set-up imported JAX)."""
+    """`config.load_config` of the command's config and `--set` overrides (as far as it
+    can be, checked by `_precheck`, before the process set-up imported JAX)."""
     from iblf_jax.config import load_config
 
     return load_config(args.config, args.overrides)
 
 
 def _precheck(args) -> None:
-    """`schema.raw.precheck` for a command that takes a config: a file that is not TOML,
-    a misspelt top-level key or a bad name is refused before JAX is imported; so is an
-    empty `--out`."""
+    """`config.precheck` for a command that takes a config: a file that is not TOML, a bad
+    top-level key, table, parameter or value of a built-in plant and controller (for a
+    user's plant or controller: its top level) is refused before JAX is imported; so is
+    an empty `--out`."""
     from iblf_jax.errors import IblfError
 
     out = getattr(args, "out", None)
     if out is not None and not out.strip():  # "" would be the current folder
         raise IblfError(f"--out {out!r}: an empty folder name; give a folder (. for this one)")
     if COMMANDS.get(args.command) in _TAKES_CONFIG:
-        from iblf_jax.schema.raw import precheck
+        from iblf_jax.config import precheck
 
         precheck(args.config, args.overrides)
 

@@ -12,12 +12,13 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from iblf_jax.columns import metric_names
 from iblf_jax.designs.sampling import check_design
 from iblf_jax.designs.vary import Choice, Range, VarySpec
 from iblf_jax.errors import IblfError
-from iblf_jax.model_checks import check_model
 from iblf_jax.params import CONTROLLERS, Spec, default_params, param_names
-from iblf_jax.plants import Plant, get_plant
+from iblf_jax.plants import BUILTIN, Plant, get_plant
+from iblf_jax.references import is_reference
 from iblf_jax.schema.execution import Execution, parse_execution
 from iblf_jax.schema.expect import Expect, parse_expect
 from iblf_jax.schema.probability import (
@@ -163,6 +164,18 @@ def _check_values(params: Mapping[str, float], vary: Mapping[str, VarySpec], pla
 # ---------------------------------------------------------------- parsing
 
 
+def _check_model(plant: Plant, controller: str, dtype: str) -> None:
+    """`model_checks.check_model` of a user's plant or controller (it imports JAX to trace
+    their functions). A built-in plant with a built-in controller passes it by
+    construction (`tests/test_user_models.py` checks every pair), so a config of theirs
+    is read without JAX: the `iblf` command refuses it before loading JAX."""
+    if BUILTIN.get(plant.name) is plant and controller in CONTROLLERS:
+        return
+    from iblf_jax.model_checks import check_model
+
+    check_model(plant, controller, dtype, _RESERVED)
+
+
 def _owner_hint(name: str, plant: Plant, controller: str) -> str:
     """`" (it belongs to simulation.controller = 'blf')"` for another controller's parameter."""
     owners = [c for c in CONTROLLERS if c != controller and name in param_names(plant, c)]
@@ -191,7 +204,7 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
     controller = controller_name(sim_table.get("controller", "iblf"))  # first: it decides the
     # parameter names
     simulation = parse_simulation(sim_table)
-    check_model(plant, controller, simulation.dtype, _RESERVED)  # before any default is computed
+    _check_model(plant, controller, simulation.dtype)  # before any default is computed
     allowed = param_names(plant, controller)
     given = table(raw, "params")
     params = default_params(plant, controller)
@@ -224,8 +237,6 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
         )
     search = None
     if "search" in raw:
-        from iblf_jax.metrics import metric_names
-
         search = parse_search(raw["search"], metric_names(plant, controller))
         if "gradient" in search.methods and simulation.coarse_dt is not None:
             raise IblfError(
@@ -247,8 +258,6 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
         check_box(sweep.vary)
     expect = None
     if "expect" in raw:
-        from iblf_jax.metrics import metric_names
-
         expect = parse_expect(raw["expect"], metric_names(plant, controller))
     return Config(name=raw["name"], plant=raw["plant"], params=params, simulation=simulation,
                   sweep=sweep,
@@ -259,6 +268,20 @@ def parse_config(raw: Mapping, overrides: Sequence[str] = ()) -> Config:
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
     """Read a TOML config file and validate it (docs/design.md §5)."""
     return parse_config(read_toml(path), overrides)
+
+
+def precheck(path: str | Path, overrides: Sequence[str] = ()) -> None:
+    """What `load_config` refuses, as far as it is checked without importing JAX: all of
+    it for a built-in plant and controller; for a user's plant or controller (their
+    modules import JAX) the file, the overrides and the top level.
+    The `iblf` command runs it before its process set-up loads JAX."""
+    raw = apply_overrides(read_toml(path), overrides)
+    check_top(raw)
+    sim = raw.get("simulation", {})
+    controller = sim.get("controller", "iblf") if isinstance(sim, Mapping) else "iblf"
+    if is_reference(raw["plant"]) or (isinstance(controller, str) and is_reference(controller)):
+        return
+    parse_config(raw)
 
 
 def with_samples(cfg: Config, samples: int) -> Config:

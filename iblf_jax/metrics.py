@@ -12,6 +12,8 @@ import numpy as np
 
 from iblf_jax.bounds import state_bounds
 from iblf_jax.closed_loop import Outputs, State
+from iblf_jax.columns import metric_names
+from iblf_jax.controllers import error_bounded
 from iblf_jax.controllers.base import Controller
 from iblf_jax.params import Params, Spec
 from iblf_jax.plants.base import Plant
@@ -26,12 +28,10 @@ OK, STATE_VIOLATION, INPUT_VIOLATION, INFEASIBLE, NONFINITE, MAX_STEPS = map(int
 def fail_var_names(plant: Plant, controller: str) -> tuple[str, ...]:
     """Names that `fail_var` indexes: the bounded quantities, then the weights, then (for
     a controller with bounds on its errors, `blf`) `z1..z{n+1}`."""
-    from iblf_jax.controllers import get_controller
-
     n = plant.order
     bounded = [f"x{i}" for i in range(1, n + 1)] + ["u"]
     bounded += [f"alpha{i}d" for i in range(1, n + 1)]
-    errors = _error_names(n) if get_controller(controller).ERROR_BOUNDED else ()
+    errors = _error_names(n) if error_bounded(controller) else ()
     return (*bounded, *(f"theta{i}" for i in plant.learned), *errors)
 
 
@@ -203,25 +203,6 @@ def update(run: Running, out: Outputs, state: State, p: Params, step, alive, spe
         count=run.count + weighted(1.0),
     )
     return Running(*(jnp.where(alive, a, b) for a, b in zip(new, run, strict=True)))
-
-
-def metric_names(plant: Plant, controller: str) -> tuple[str, ...]:
-    """The numeric metric columns of docs/design.md §4 for this plant and controller, in
-    table order (a controller with bounds on its errors, `blf`, adds `margin_z1` ..
-    `margin_z{n+1}`: `kb_i - |z_i|`, the last in units of u)."""
-    from iblf_jax.controllers import get_controller
-
-    n = plant.order
-    names = [f"margin_x{i}" for i in range(1, n + 1)] + ["margin_u"]
-    names += [f"margin_alpha{i}d" for i in range(1, n + 1)]
-    if get_controller(controller).ERROR_BOUNDED:
-        names += [f"margin_z{i}" for i in range(1, n + 2)]
-    names += ["margin_rel_min", "z1_max", "z1_tail_max", "z1_tail_rms", "z1_iae"]
-    names += [f"f_err{i}_tail_max" for i in plant.learned]
-    names += [f"theta{i}_ratio_max" for i in plant.learned]
-    names += [f"filter_err{i}_max" for i in range(1, n + 1)]
-    names += ["u_abs_max", "udot_abs_max", "u_rms"]
-    return tuple(names)
 
 
 def finalize(run: Running, p: Params, spec: Spec) -> dict[str, jnp.ndarray]:

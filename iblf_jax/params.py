@@ -13,17 +13,20 @@ import copy
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
-import jax.numpy as jnp
 import numpy as np
 
 from iblf_jax.controllers import NAMES as CONTROLLERS
-from iblf_jax.controllers import get_controller
+from iblf_jax.controllers import extra_defaults, extra_param_names, get_controller
 from iblf_jax.errors import IblfError
 from iblf_jax.plants.base import Plant
 from iblf_jax.references import is_reference
 
-Params = dict[str, jnp.ndarray]
+if TYPE_CHECKING:
+    import jax
+
+Params = dict[str, "jax.Array"]
 
 # "located": frozen, with the instant a network reaches its ball located inside the step
 # (docs/design.md §1.9, iblf_jax/located.py).
@@ -63,7 +66,7 @@ def param_names(plant: Plant, controller: str = "iblf") -> tuple[str, ...]:
     names += [f"c_theta{i}" for i in plant.learned]
     names += [f"kc{i}" for i in range(1, n + 1)]
     names += ["uc", "b_hat"]
-    names += get_controller(controller).extra_param_names(n)
+    names += extra_param_names(controller, n)
     names += [f"x{i}_0" for i in range(1, n + 1)]
     names += ["u_0", "yd_amp", "yd_freq", "d_amp", "d_freq", "d_phase"]
     names += [name for name, _ in plant.constants]
@@ -91,7 +94,7 @@ def default_params(plant: Plant, controller: str = "iblf") -> dict[str, float]:
     """
     given = dict(plant.defaults)
     values = dict(plant.constants)
-    extra = get_controller(controller).extra_param_names(plant.order)
+    extra = extra_param_names(controller, plant.order)
     for name in param_names(plant):
         if name in values:
             continue
@@ -103,7 +106,7 @@ def default_params(plant: Plant, controller: str = "iblf") -> dict[str, float]:
     if unknown:
         raise IblfError(f"plant {plant.name!r}: defaults for unknown names {sorted(unknown)}")
     if extra:
-        values.update(get_controller(controller).extra_defaults(values, plant.order))
+        values.update(extra_defaults(controller, values, plant.order))
     return {name: float(values[name]) for name in param_names(plant, controller)}
 
 
@@ -200,7 +203,7 @@ class Spec:
         from iblf_jax.process import require_x64
 
         require_x64(self.dtype)
-        return jnp.dtype(self.dtype)
+        return np.dtype(self.dtype)
 
     @property
     def param_names(self) -> tuple[str, ...]:
@@ -304,4 +307,6 @@ def as_params(values: Mapping[str, float | np.ndarray], spec: Spec) -> Params:
     extra = [n for n in values if n not in names]
     if missing or extra:
         raise IblfError(f"parameters: missing {missing}, unknown {extra}")
+    import jax.numpy as jnp  # here: a config is read without JAX (iblf_jax.config)
+
     return {n: jnp.asarray(values[n], dtype=spec.jnp_dtype) for n in names}

@@ -18,8 +18,8 @@ PACKAGE = Path(__file__).resolve().parent.parent / "iblf_jax"
 # Lowest first. A name is a module or a package (then every module below it).
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("base", ("iblf_jax", "errors", "status", "bounds", "process", "references", "files",
-              "intervals", "signals", "adaptation", "barrier", "rbf", "plants", "controllers",
-              "params", "closed_loop", "rk4", "rk4_factored", "carry", "integrate", "segments",
+              "intervals", "signals", "adaptation", "barrier", "rbf_grid", "rbf", "plants",
+              "controllers", "columns", "params", "closed_loop", "rk4", "rk4_factored", "carry", "integrate", "segments",
               "lane_pool", "batching", "metrics", "model_checks")),
     ("box and schema", ("designs", "schema")),
     ("config", ("config",)),

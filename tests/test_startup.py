@@ -1,9 +1,11 @@
 """The `iblf` command's start-up: what it imports, and from where.
 
-- `iblf --help`, `iblf sweep --help` and a config refused at its top level import
-  neither JAX nor scipy nor matplotlib, a config refused further in imports neither
-  scipy nor matplotlib, and neither does `import iblf_jax.config` (each checked on
-  `sys.modules` of a fresh interpreter).
+- `iblf --help`, `iblf sweep --help` and a config of the built-in plants and
+  controllers refused anywhere (its top level, a table's key, a parameter, a value, a
+  sweep's box, a search's metric) import neither JAX nor scipy nor matplotlib, and
+  neither do `import iblf_jax.config` and loading the shipped configs; a user's plant
+  refused in `[params]` imports JAX (its module does) but neither scipy nor matplotlib
+  (each checked on `sys.modules` of a fresh interpreter).
 - The working folder never shadows a module: a `random.py`, `json.py` or `numpy.py` there
   is never imported by the command; it serves only a config's `"pkg.mod:NAME"` reference
   whose top-level name nothing else on the import path has (`iblf_jax/references.py`).
@@ -25,24 +27,39 @@ from iblf_jax import cli, references
 from iblf_jax.errors import IblfError
 
 BAD = 'name = "bad"\nplant = "case1"\n[params]\nkk1 = 0.4\n'
+REPO = Path(__file__).resolve().parents[1]
+# A user's plant module: Case 1's plant under another name (its module imports JAX).
+OWN_PLANT = """
+from dataclasses import replace
 
-# Each command line in turn through `cli.main` (the console script's own path), then the
-# heavy modules loaded so far; `-P` keeps the working folder off the import path, as the
+import jax.numpy as jnp  # what a user's plant module does
+
+from iblf_jax.plants.case1 import CASE1
+
+PLANT = replace(CASE1, name="own")
+"""
+
+# `import iblf_jax.config`, the shipped configs loaded, then each command line in turn
+# through `cli.main` (the console script's own path), each with the heavy modules loaded
+# so far; `-P` keeps the working folder off the import path, as the
 # console script has it.
 PROBE = r"""
 import json, sys
 from iblf_jax import cli
 heavy = lambda: sorted(m for m in ("jax", "scipy", "matplotlib") if m in sys.modules)
-seen = {}
-for name, argv in json.loads(sys.argv[1]):
+seen, lines, shipped = {}, json.loads(sys.argv[1]), sys.argv[2:]
+import iblf_jax.config
+seen["import iblf_jax.config"] = [0, heavy()]
+for path in shipped:
+    iblf_jax.config.load_config(path)
+seen["the shipped configs loaded"] = [0, heavy()]
+for name, argv in lines:
     sys.argv = ["iblf", *argv]
     try:
         code = cli.main()
     except SystemExit as done:  # argparse's --help
         code = done.code
     seen[name] = [code, heavy()]
-import iblf_jax.config
-seen["import iblf_jax.config"] = [0, heavy()]
 print(json.dumps(seen))
 """
 
@@ -60,27 +77,60 @@ def iblf_script() -> str:
     return str(exe) if exe.exists() else shutil.which("iblf")
 
 
+# A config of the built-in models refused further in, and the line that refuses it.
+REFUSED = {
+    "a table's key": ('[simulation]\ndtt = 0.1\n', "unknown key simulation.dtt; allowed: "),
+    "a parameter": ("[params]\nkk1 = 0.4\n", "params.kk1 is not a parameter of plant 'case1'"),
+    "a negative time constant": ("[params]\ntau1 = -0.1\n", "params.tau1 = -0.1: tau1 must be > 0"),
+    "an initial state outside": ("[params]\nx1_0 = 0.9\n",
+                                 "params.x1_0 = 0.9: the initial state must satisfy |x1_0| < kc1"),
+    "another controller's parameter": ("[params]\nkb1 = 0.4\n",
+                                       "(it belongs to simulation.controller = 'blf')"),
+    "a sweep's box": ("[sweep]\nsamples = 8\n[sweep.vary]\ntau1 = { low = -1.0, high = 1.0 }\n",
+                      "sweep.vary.tau1 = -1.0: tau1 must be > 0"),
+    "an [expect] metric": ('[sweep]\nsamples = 8\n[sweep.vary]\nk1 = { low = 0.4, high = 0.6 }\n'
+                           '[expect]\nm = "margin_q >= 0"\n', "margin_q"),
+}  # fmt: skip
+
+
 def test_help_and_a_refused_config_import_nothing_heavy(tmp_path):
     hostile_folder(tmp_path)
-    (tmp_path / "bad.toml").write_text(BAD)
     (tmp_path / "top.toml").write_text('name = "top"\nplant = "case1"\nsweeep = {}\n')
     lines = [("--help", ["--help"]), ("sweep --help", ["sweep", "--help"]),
-             ("refused at the top", ["sweep", "top.toml", "--out", "o"]),
-             ("refused", ["sweep", "bad.toml", "--out", "o"])]  # fmt: skip
-    done = subprocess.run([sys.executable, "-P", "-c", PROBE, json.dumps(lines)], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=300)  # fmt: skip
+             ("refused at the top", ["sweep", "top.toml", "--out", "o"])]  # fmt: skip
+    for i, (what, (text, _)) in enumerate(REFUSED.items()):
+        (tmp_path / f"bad{i}.toml").write_text(f'name = "bad"\nplant = "case1"\n{text}')
+        lines.append((what, ["sweep", f"bad{i}.toml", "--out", "o"]))
+    own = 'name = "own"\nplant = "own_plant_mod:PLANT"\n[params]\nkk1 = 0.4\n'
+    (tmp_path / "own.toml").write_text(own)
+    (tmp_path / "own_plant_mod.py").write_text(OWN_PLANT)
+    lines.append(("a user's plant refused in [params]", ["sweep", "own.toml", "--out", "o"]))
+    shipped = [str(p) for p in sorted(REPO.glob("configs/*.toml"))]
+    assert len(shipped) >= 5
+    done = subprocess.run([sys.executable, "-P", "-c", PROBE, json.dumps(lines), *shipped],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert done.returncode == 0, done.stderr
     seen = json.loads(done.stdout.strip().splitlines()[-1])
     assert seen == {"--help": [0, []], "sweep --help": [0, []], "refused at the top": [2, []],
-                    "refused": [2, ["jax"]], "import iblf_jax.config": [0, ["jax"]]}  # fmt: skip
-    assert done.stderr.strip().splitlines() == [
+                    **{what: [2, []] for what in REFUSED},
+                    "a user's plant refused in [params]": [2, ["jax"]],
+                    "import iblf_jax.config": [0, []],
+                    "the shipped configs loaded": [0, []]}  # fmt: skip
+    errors = done.stderr.strip().splitlines()
+    assert len(errors) == len(lines) - 2  # one line per refused config
+    assert errors[0] == (
         "iblf sweep: error: unknown key sweeep; allowed: name, plant, params, simulation, "
-        "sweep, sensitivity, execution, search, probability, expect",
+        "sweep, sensitivity, execution, search, probability, expect"
+    )
+    for line, (_, expected) in zip(errors[1:], REFUSED.values(), strict=False):
+        assert line.startswith("iblf sweep: error: ") and expected in line, line
+    assert errors[2] == (
         "iblf sweep: error: params.kk1 is not a parameter of plant 'case1' with "
         "simulation.controller = 'iblf'; allowed: k1, k2, k3, tau1, tau2, p1, p2, c_theta1, "
         "c_theta2, kc1, kc2, uc, b_hat, x1_0, x2_0, u_0, yd_amp, yd_freq, d_amp, d_freq, "
-        "d_phase, a1, a2, a3",
-    ]
+        "d_phase, a1, a2, a3"
+    )
+    assert errors[-1].startswith("iblf sweep: error: params.kk1 is not a parameter of plant")
     assert not (tmp_path / "o").exists()
 
 

@@ -366,8 +366,10 @@ def test_a_users_plant_and_controller_that_fit_load(hostile):
 @pytest.mark.parametrize("controller", ["iblf", "blf", "quadratic"])
 @pytest.mark.parametrize("plant", ["case1", "manipulator"])
 def test_the_built_in_models_pass_the_checks_they_skip_at_load(plant, controller):
-    from iblf_jax.model_checks import _check_functions
+    from iblf_jax.config import _RESERVED
+    from iblf_jax.model_checks import _check_functions, check_names
 
+    check_names(ib.get_plant(plant), controller, _RESERVED)
     _check_functions(ib.get_plant(plant), controller, "float64")
 
 

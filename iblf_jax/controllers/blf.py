@@ -14,32 +14,15 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from iblf_jax.barrier import barrier_gain
+from iblf_jax.controllers import catalog
 from iblf_jax.controllers.base import Law
 from iblf_jax.controllers.errors import error_backstepping
 from iblf_jax.signals import reference
 
 CHECKED = ("x", "u")  # plus the error bounds below; alpha_{i,d} is unbounded here
-ERROR_BOUNDED = True
-
-
-def extra_param_names(n: int) -> tuple[str, ...]:
-    """`kb1..kb{n+1}`: bounds on `z_1..z_n` and, in units of u, on `z_{n+1} / b_hat`."""
-    return tuple(f"kb{i}" for i in range(1, n + 2))
-
-
-def extra_defaults(values: dict[str, float], n: int) -> dict[str, float]:
-    """The transformed-constraint rule (B6) of `docs/baselines.md` from the nominal values.
-
-    `kb_1 = kc_1 - |yd_amp|` (then `|z_1| < kb_1` gives `|x_1| < kc_1` for every `t`);
-    `kb_i = kc_i / 2` for `2 <= i <= n` and `kb_{n+1} = uc / 2`: half of each bound for the
-    error, half for the filtered virtual control it tracks (`|x_i| < kc_i` holds while
-    `|alpha_{i-1,d}| < kc_i - kb_i`).
-    """
-    out = {"kb1": values["kc1"] - abs(values["yd_amp"])}
-    for i in range(2, n + 1):
-        out[f"kb{i}"] = 0.5 * values[f"kc{i}"]
-    out[f"kb{n + 1}"] = 0.5 * values["uc"]
-    return {k: round(v, 12) for k, v in out.items()}  # 0.3, not 0.30000000000000004
+ERROR_BOUNDED = catalog.ERROR_BOUNDED["blf"]  # True
+extra_param_names = catalog.blf_param_names  # kb1..kb{n+1}
+extra_defaults = catalog.blf_defaults  # rule (B6) of docs/baselines.md
 
 
 def error_bounds(p, n: int) -> jnp.ndarray:

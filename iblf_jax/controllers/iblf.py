@@ -12,21 +12,15 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from iblf_jax.barrier import barrier_gain, rho
+from iblf_jax.controllers import catalog
 from iblf_jax.controllers.base import Law, Steps
 
 # The bounded quantities whose crossing ends a run (metrics.violations): the IBLF's law is
 # defined while |x_i| < kc_i, |v| < vc and |alpha_{i,d}| < kc_{i+1} (docs/design.md §3.2).
 CHECKED = ("x", "u", "alpha_d")
-ERROR_BOUNDED = False  # no bounds on the errors z_i of their own
-
-
-def extra_param_names(n: int) -> tuple[str, ...]:
-    """Flat parameters beyond docs/design.md §5.1 that this controller needs: none."""
-    return ()
-
-
-def extra_defaults(values: dict[str, float], n: int) -> dict[str, float]:
-    return {}
+ERROR_BOUNDED = catalog.ERROR_BOUNDED["iblf"]  # False: no bounds on the errors z_i
+extra_param_names = catalog.no_param_names  # none beyond docs/design.md §5.1
+extra_defaults = catalog.no_defaults
 
 
 def virtual_controls(x, alpha_d, yd, yd_dot, fhat, beta, p, *, init: bool = False) -> Steps:

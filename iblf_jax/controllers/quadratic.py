@@ -9,19 +9,14 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from iblf_jax.controllers import catalog
 from iblf_jax.controllers.base import Law
 from iblf_jax.controllers.errors import error_backstepping
 
 CHECKED = ("x",)  # the plant's input is clipped (never crosses); no error bounds
-ERROR_BOUNDED = False
-
-
-def extra_param_names(n: int) -> tuple[str, ...]:
-    return ()
-
-
-def extra_defaults(values: dict[str, float], n: int) -> dict[str, float]:
-    return {}
+ERROR_BOUNDED = catalog.ERROR_BOUNDED["quadratic"]  # False
+extra_param_names = catalog.no_param_names
+extra_defaults = catalog.no_defaults
 
 
 def control_law(x, v, alpha_d, yd, yd_dot, fhat, p, *, init: bool = False) -> Law:

@@ -4,16 +4,19 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-
-import jax.numpy as jnp
+from typing import TYPE_CHECKING
 
 from iblf_jax.errors import IblfError
-from iblf_jax.rbf import RBFNetwork
+from iblf_jax.rbf_grid import RBFNetwork
 
-# f(x, p) -> (f_1(x_1), ..., f_n(x_1..x_n)) as one array of shape (n,).
-Drift = Callable[[jnp.ndarray, Mapping[str, jnp.ndarray]], jnp.ndarray]
+if TYPE_CHECKING:
+    import jax
+
+# f(x, p) -> (f_1(x_1), ..., f_n(x_1..x_n)) as one array of shape (n,): JAX arrays (the
+# module itself imports no JAX: a config is read without it).
+Drift = Callable[["jax.Array", Mapping[str, "jax.Array"]], "jax.Array"]
 # b(p) -> the plant's input gain, a scalar.
-InputGain = Callable[[Mapping[str, jnp.ndarray]], jnp.ndarray]
+InputGain = Callable[[Mapping[str, "jax.Array"]], "jax.Array"]
 
 
 @dataclass(frozen=True)

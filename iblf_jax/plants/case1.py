@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
 from iblf_jax.plants.base import Plant
-from iblf_jax.rbf import RBFNetwork
+from iblf_jax.rbf_grid import RBFNetwork
 
 
 def _drift(x, p):
+    import jax.numpy as jnp  # here, not above: the plant is read without JAX
+
     x1, x2 = x[0], x[1]
     f1 = p["a1"] * x1 * x1  # eq. (48)
     f2 = p["a2"] * x1 * x2 + p["a3"] * x1  # eq. (49)

@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
 from iblf_jax.plants.base import Plant
-from iblf_jax.rbf import RBFNetwork
+from iblf_jax.rbf_grid import RBFNetwork
 
 
 def _drift(x, p):
+    import jax.numpy as jnp  # here, not above: the plant is read without JAX
+
     f1 = jnp.zeros_like(x[0])  # x1' = x2: f_1 = 0, known to the controller (no NN1)
     f2 = -(p["m"] * p["g"] * p["l"] / (2.0 * p["M"])) * jnp.sin(x[0])  # eq. (57)
     return jnp.stack([f1, f2])

@@ -1,7 +1,7 @@
 """The config file as TOML, before any table is parsed: reading it, the `--set` overrides,
-and the top level (its keys, `name`, `plant`). Imports nothing heavy, so that the `iblf`
-command refuses a misspelt top-level key, a bad name or a file that is not TOML before
-JAX is loaded (`precheck`); `iblf_jax.config` runs the same checks in the same order.
+and the top level (its keys, `name`, `plant`). Imports nothing heavy: the `iblf` command
+refuses a misspelt top-level key, a bad name or a file that is not TOML before JAX is
+loaded (`iblf_jax.config.precheck`).
 """
 
 from __future__ import annotations
@@ -113,9 +113,3 @@ def check_top(raw: Mapping) -> None:
         raise IblfError('plant: missing; e.g. plant = "case1" or plant = "manipulator"')
     if not isinstance(raw["plant"], str):
         raise IblfError(f"plant = {raw['plant']!r}: must be a plant name (a string)")
-
-
-def precheck(path: str | Path, overrides: Sequence[str] = ()) -> None:
-    """What `iblf_jax.config.load_config` refuses first, without importing JAX: the file,
-    the overrides and the top level. The full check is `load_config` itself."""
-    check_top(apply_overrides(read_toml(path), overrides))
