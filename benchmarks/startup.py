@@ -5,8 +5,9 @@
     python benchmarks/startup.py --source DIR       # another checkout's iblf_jax (PYTHONPATH)
 
 Prints one markdown table: the wall time of `iblf --help`, `iblf sweep --help` and a
-config refused at its top level and one refused in `[params]` (median of `--repeats`
-fresh processes), then `iblf simulate
+config refused at its top level, one of a built-in plant refused in `[params]` (no JAX)
+and one of a user's plant refused there (its module imports JAX), and of `import jax`
+alone (median of `--repeats` fresh processes), then `iblf simulate
 CONFIG` twice into fresh folders with a fresh compilation cache (`IBLF_CACHE_DIR` in a
 temporary folder): the first run compiles, the second reads the cache. JAX's compile
 log (`JAX_LOG_COMPILES=1`) gives, for each run, the programs compiled, those read from
@@ -30,8 +31,10 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-BAD = 'name = "bad"\nplant = "case1"\n[params]\nkk1 = 0.4\n'  # needs the plant: JAX
+BAD = 'name = "bad"\nplant = "case1"\n[params]\nkk1 = 0.4\n'  # a built-in plant: no JAX
 TOP = 'name = "top"\nplant = "case1"\nsweeep = {}\n'  # refused before JAX is imported
+OWN = 'name = "own"\nplant = "own_plant:PLANT"\n[params]\nkk1 = 0.4\n'  # its module: JAX
+OWN_PLANT = "import jax\nfrom iblf_jax.plants.case1 import CASE1 as PLANT\n"
 
 
 def iblf(args, env, cwd) -> tuple[float, subprocess.CompletedProcess]:
@@ -39,6 +42,12 @@ def iblf(args, env, cwd) -> tuple[float, subprocess.CompletedProcess]:
     t0 = time.perf_counter()
     done = subprocess.run([str(exe), *args], env=env, cwd=cwd, capture_output=True, text=True)
     return time.perf_counter() - t0, done
+
+
+def python(args, env, cwd) -> float:
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, *args], env=env, cwd=cwd, capture_output=True, check=True)
+    return time.perf_counter() - t0
 
 
 def compile_log(stderr: str) -> tuple[int, int, float]:
@@ -93,16 +102,22 @@ def main() -> None:
         tmp = Path(tmp)
         (tmp / "bad.toml").write_text(BAD)
         (tmp / "top.toml").write_text(TOP)
+        (tmp / "own.toml").write_text(OWN)
+        (tmp / "own_plant.py").write_text(OWN_PLANT)
         env = {**env, "IBLF_CACHE_DIR": str(tmp / "cache"), "JAX_LOG_COMPILES": "1"}
         lines = [
             "| what | wall s | programs | cache hits | XLA compile s |",
             "|---|---|---|---|---|",
         ]
-        for label, args in (("iblf --help", ["--help"]), ("iblf sweep --help", ["sweep", "--help"]),
-                            ("config refused at its top level", ["sweep", "top.toml"]),
-                            ("config refused in [params]", ["sweep", "bad.toml"])):  # fmt: skip
+        quick_lines = (("iblf --help", ["--help"]), ("iblf sweep --help", ["sweep", "--help"]),
+                       ("config refused at its top level", ["sweep", "top.toml"]),
+                       ("config refused in [params]", ["sweep", "bad.toml"]),
+                       ("a user's plant refused in [params]", ["sweep", "own.toml"]))  # fmt: skip
+        for label, args in quick_lines:
             times = [iblf(args, env, tmp)[0] for _ in range(a.repeats)]
             lines.append(f"| {label} | {statistics.median(times):.2f} | | | |")
+        times = [python(["-c", "import jax"], env, tmp) for _ in range(a.repeats)]
+        lines.append(f"| `python -c 'import jax'` alone | {statistics.median(times):.2f} | | | |")
         short = ["--set", "simulation.t_final=2", "--set", "simulation.settle_time=1"]
         for run in ("first", "second"):
             args = ["simulate", a.config, "--out", str(tmp / run), *(short if a.quick else [])]
