@@ -147,17 +147,19 @@ def _load_config(args):
 def _precheck(args) -> None:
     """`config.precheck` for a command that takes a config: a file that is not TOML, a bad
     top-level key, table, parameter or value of a built-in plant and controller (for a
-    user's plant or controller: its top level) is refused before JAX is imported; so is
-    an empty `--out`."""
+    user's plant or controller: its top level) is refused before JAX is imported; so are
+    a bad `--samples` and an empty `--out`."""
     from iblf_jax.errors import IblfError
 
     out = getattr(args, "out", None)
     if out is not None and not out.strip():  # "" would be the current folder
         raise IblfError(f"--out {out!r}: an empty folder name; give a folder (. for this one)")
     if COMMANDS.get(args.command) in _TAKES_CONFIG:
-        from iblf_jax.config import precheck
+        from iblf_jax.config import precheck, with_samples
 
-        precheck(args.config, args.overrides)
+        cfg = precheck(args.config, args.overrides)
+        if cfg is not None and getattr(args, "samples", None) is not None:
+            with_samples(cfg, args.samples)
 
 
 def _simulate(args) -> None:

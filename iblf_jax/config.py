@@ -270,18 +270,18 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
     return parse_config(read_toml(path), overrides)
 
 
-def precheck(path: str | Path, overrides: Sequence[str] = ()) -> None:
+def precheck(path: str | Path, overrides: Sequence[str] = ()) -> Config | None:
     """What `load_config` refuses, as far as it is checked without importing JAX: all of
-    it for a built-in plant and controller; for a user's plant or controller (their
-    modules import JAX) the file, the overrides and the top level.
-    The `iblf` command runs it before its process set-up loads JAX."""
+    it for a built-in plant and controller (the `Config`, as `load_config` gives it); for
+    a user's plant or controller (their modules import JAX) the file, the overrides and
+    the top level (None). The `iblf` command runs it before its process set-up loads JAX."""
     raw = apply_overrides(read_toml(path), overrides)
     check_top(raw)
     sim = raw.get("simulation", {})
     controller = sim.get("controller", "iblf") if isinstance(sim, Mapping) else "iblf"
     if is_reference(raw["plant"]) or (isinstance(controller, str) and is_reference(controller)):
-        return
-    parse_config(raw)
+        return None
+    return parse_config(raw)
 
 
 def with_samples(cfg: Config, samples: int) -> Config:

@@ -19,8 +19,9 @@ PACKAGE = Path(__file__).resolve().parent.parent / "iblf_jax"
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("base", ("iblf_jax", "errors", "status", "bounds", "process", "references", "files",
               "intervals", "signals", "adaptation", "barrier", "rbf_grid", "rbf", "plants",
-              "controllers", "columns", "params", "closed_loop", "rk4", "rk4_factored", "carry", "integrate", "segments",
-              "lane_pool", "batching", "metrics", "model_checks")),
+              "controllers", "columns", "params", "closed_loop", "rk4", "rk4_factored",
+              "carry", "integrate", "segments", "lane_pool", "batching", "metrics",
+              "model_checks")),
     ("box and schema", ("designs", "schema")),
     ("config", ("config",)),
     ("figures of a run", ("report",)),

@@ -2,10 +2,10 @@
 
 - `iblf --help`, `iblf sweep --help` and a config of the built-in plants and
   controllers refused anywhere (its top level, a table's key, a parameter, a value, a
-  sweep's box, a search's metric) import neither JAX nor scipy nor matplotlib, and
-  neither do `import iblf_jax.config` and loading the shipped configs; a user's plant
-  refused in `[params]` imports JAX (its module does) but neither scipy nor matplotlib
-  (each checked on `sys.modules` of a fresh interpreter).
+  sweep's box, an `[expect]` metric, `--samples`) import neither JAX nor scipy nor
+  matplotlib, and neither do `import iblf_jax.config` and loading the shipped configs;
+  a user's plant refused in `[params]` imports JAX (its module does) but neither scipy
+  nor matplotlib (each checked on `sys.modules` of a fresh interpreter).
 - The working folder never shadows a module: a `random.py`, `json.py` or `numpy.py` there
   is never imported by the command; it serves only a config's `"pkg.mod:NAME"` reference
   whose top-level name nothing else on the import path has (`iblf_jax/references.py`).
@@ -101,6 +101,8 @@ def test_help_and_a_refused_config_import_nothing_heavy(tmp_path):
     for i, (what, (text, _)) in enumerate(REFUSED.items()):
         (tmp_path / f"bad{i}.toml").write_text(f'name = "bad"\nplant = "case1"\n{text}')
         lines.append((what, ["sweep", f"bad{i}.toml", "--out", "o"]))
+    smoke = str(REPO / "configs" / "smoke.toml")
+    lines.append(("a bad --samples", ["sweep", smoke, "--samples", "0", "--out", "o"]))
     own = 'name = "own"\nplant = "own_plant_mod:PLANT"\n[params]\nkk1 = 0.4\n'
     (tmp_path / "own.toml").write_text(own)
     (tmp_path / "own_plant_mod.py").write_text(OWN_PLANT)
@@ -112,7 +114,7 @@ def test_help_and_a_refused_config_import_nothing_heavy(tmp_path):
     assert done.returncode == 0, done.stderr
     seen = json.loads(done.stdout.strip().splitlines()[-1])
     assert seen == {"--help": [0, []], "sweep --help": [0, []], "refused at the top": [2, []],
-                    **{what: [2, []] for what in REFUSED},
+                    **{what: [2, []] for what in REFUSED}, "a bad --samples": [2, []],
                     "a user's plant refused in [params]": [2, ["jax"]],
                     "import iblf_jax.config": [0, []],
                     "the shipped configs loaded": [0, []]}  # fmt: skip
@@ -130,6 +132,7 @@ def test_help_and_a_refused_config_import_nothing_heavy(tmp_path):
         "c_theta2, kc1, kc2, uc, b_hat, x1_0, x2_0, u_0, yd_amp, yd_freq, d_amp, d_freq, "
         "d_phase, a1, a2, a3"
     )
+    assert errors[-2] == "iblf sweep: error: --samples = 0: must be an integer >= 1"
     assert errors[-1].startswith("iblf sweep: error: params.kk1 is not a parameter of plant")
     assert not (tmp_path / "o").exists()
 
