@@ -255,10 +255,17 @@ def _check_functions(plant: Plant, controller: str, dtype: str) -> None:
         u = _trace(f"{cl}: {name}(u, p)", getattr(law, name), scalar, p)
         _expect(f"{cl}: {name}(u, p)", u, (), "the scalar input", f)
     theta = tuple(jax.ShapeDtypeStruct((net.size,), f) for net in plant.networks if net is not None)
+    state = State(vec, scalar, vec, theta)
+    m = _trace(f"{cl}: error_margins(t, state, p)", law.error_margins, scalar, state, p)
     if law.ERROR_BOUNDED:
-        state = State(vec, scalar, vec, theta)
-        m = _trace(f"{cl}: error_margins(t, state, p)", law.error_margins, scalar, state, p)
         _expect(f"{cl}: error_margins(t, state, p)", m, (n + 1,), "bound - |z_i|, i = 1..n+1", f)
+    elif tuple(getattr(m, "shape", (None,))) != (0,):  # margins nothing would check
+        got = f"shape {tuple(m.shape)}" if hasattr(m, "shape") else f"a {type(m).__name__}"
+        raise IblfError(
+            f"{cl}: ERROR_BOUNDED = False, but error_margins(t, state, p) returned {got}; "
+            f"needed: an empty array, or ERROR_BOUNDED = True (then {n + 1} margins, "
+            "bound - |z_i|, which end a run when crossed)"
+        )
 
     # the closed loop as the rollout calls it: its rates must have the state's shapes
     both = f"{pl} with {cl}"

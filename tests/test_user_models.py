@@ -242,6 +242,10 @@ class Letters(Law):
 class Bounded(Law):  # claims bounds on the errors, returns one margin
     ERROR_BOUNDED = True
     error_margins = staticmethod(lambda t, state, p: jnp.zeros(1))
+
+
+class Unbounded(Law):  # claims no bounds on the errors, returns margins (never checked)
+    error_margins = staticmethod(lambda t, state, p: jnp.full(3, -1.0))
 """
 
 
@@ -337,6 +341,8 @@ def test_a_plant_function_of_the_wrong_shape_is_refused_at_load(hostile, plant, 
          "TypeError: "),
         ("Letters", "CHECKED = 'xu'; needed: a tuple of some of ['x', 'u', 'alpha_d']"),
         ("Bounded", "error_margins(t, state, p) returned shape (1,); needed: shape (3,)"),
+        ("Unbounded", "ERROR_BOUNDED = False, but error_margins(t, state, p) returned shape "
+         "(3,); needed: an empty array, or ERROR_BOUNDED = True"),
     ],
 )  # fmt: skip
 def test_a_controller_returning_the_wrong_thing_is_refused_at_load(hostile, controller, message):
