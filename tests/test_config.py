@@ -22,6 +22,7 @@ from iblf_jax.config import (
     with_samples,
 )
 from iblf_jax.designs.vary import Choice, Range
+from iblf_jax.errors import IblfError
 from iblf_jax.params import default_params, param_names
 from iblf_jax.plants import get_plant
 
@@ -458,6 +459,21 @@ def test_overrides_do_not_mutate_the_raw_dict():
     assert r == before
     assert out["params"]["k1"] == 0.4 and out["simulation"]["dt"] == 2e-3
     assert out["sweep"] == {"samples": 8}
+
+
+@pytest.mark.parametrize(
+    ("items", "message"),
+    [
+        (["k1=0.4", "k1=0.5"], "--set k1=0.4 and --set k1=0.5: params.k1 given twice"),
+        (["k1=0.4", "params.k1=0.5"], "--set k1=0.4 and --set params.k1=0.5: params.k1 given"),
+        (["simulation.dt=1e-3", "simulation.dt=2e-3"], "simulation.dt given twice with two"),
+        (["name=a", "name=b"], "--set name=a and --set name=b: name given twice"),
+    ],
+)
+def test_one_setting_given_twice_with_two_values_is_refused(items, message):
+    with pytest.raises(IblfError, match=re.escape(message)):
+        apply_overrides(raw(), items)
+    assert apply_overrides(raw(), [items[0], items[0]]) == apply_overrides(raw(), items[:1])
 
 
 @pytest.mark.parametrize(

@@ -72,11 +72,22 @@ def apply_overrides(raw: Mapping, overrides: Sequence[str]) -> dict:
 
     A flat parameter name (`k1`) goes to `[params]`; a dotted name sets a key in a table
     (`simulation.dt`, `sweep.samples`), or in a table inside it
-    (`sweep.vary.k1.low`); `name` and `plant` set the top-level keys.
+    (`sweep.vary.k1.low`); `name` and `plant` set the top-level keys. One setting given
+    twice with two values (`k1=0.4` and `params.k1=0.5`) is refused: which was meant?
     """
     out = _copy(raw)
+    given: dict[tuple[str, ...], tuple[str, Any]] = {}
     for item in overrides:
         name, value = parse_override(item)
+        where = (
+            tuple(name.split(".")) if "." in name or name in ("name", "plant") else ("params", name)
+        )
+        if where in given and given[where][1] != value:
+            raise IblfError(
+                f"--set {given[where][0]} and --set {item.strip()}: {'.'.join(where)} given "
+                "twice with two values; give it once"
+            )
+        given[where] = (item.strip(), value)
         if name in ("name", "plant"):
             out[name] = value
         elif "." in name:
