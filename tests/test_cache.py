@@ -75,7 +75,13 @@ def test_a_second_run_compiles_nothing_and_writes_the_same_trajectory(tmp_path):
 
 
 def test_a_folder_others_can_write_is_refused_in_one_line(tmp_path):
-    (tmp_path / "bad.toml").write_text(BAD)
+    # A config refused after the process set-up: a user's plant (a config of the built-in
+    # ones is refused before it), here Case 1's under another name, with a bad parameter.
+    (tmp_path / "own_plant.py").write_text(
+        "from dataclasses import replace\n\nfrom iblf_jax.plants.case1 import CASE1\n\n"
+        "PLANT = replace(CASE1, name='own')\n"
+    )
+    (tmp_path / "bad.toml").write_text(BAD.replace('"case1"', '"own_plant:PLANT"'))
     shared = tmp_path / "shared"
     shared.mkdir()
     shared.chmod(0o777)
