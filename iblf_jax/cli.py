@@ -137,8 +137,10 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _load_config(args):
-    """`config.load_config` of the command's config and `--set` overrides (as far as it
-    can be, checked by `_precheck`, before the process set-up imported JAX)."""
+    """The command's config with its `--set` overrides: the one `_precheck` read before the
+    process set-up imported JAX (a built-in plant and controller), else `load_config`'s."""
+    if getattr(args, "prechecked", None) is not None:
+        return args.prechecked
     from iblf_jax.config import load_config
 
     return load_config(args.config, args.overrides)
@@ -157,9 +159,9 @@ def _precheck(args) -> None:
     if COMMANDS.get(args.command) in _TAKES_CONFIG:
         from iblf_jax.config import precheck, with_samples
 
-        cfg = precheck(args.config, args.overrides)
-        if cfg is not None and getattr(args, "samples", None) is not None:
-            with_samples(cfg, args.samples)
+        args.prechecked = precheck(args.config, args.overrides)  # None: a user's models
+        if args.prechecked is not None and getattr(args, "samples", None) is not None:
+            with_samples(args.prechecked, args.samples)
 
 
 def _simulate(args) -> None:
