@@ -16,6 +16,9 @@ turn it on; importing the package does not.
   of `JAX_PLATFORMS`: XLA compiles CPU code for the host's own instruction set, which
   JAX's key does not record, so a home folder shared by a cluster's login and compute
   nodes would otherwise hand one node code built for another.
+- **Whole single runs.** Its `executables/` subfolder keeps the executable of each
+  single recorded run (`iblf simulate`) under a key computed without tracing
+  (`iblf_jax/executables.py`), so a second run neither traces nor compiles it.
 - **Trusted code.** A cached executable runs as the user: the folder is created private
   (mode 0700), and a folder owned by another user or writable by anyone else (group
   included) is not used: one line says why and the command runs without the cache.
@@ -98,12 +101,16 @@ def use_compilation_cache(environ=os.environ) -> str | None:
     root = cache_root(environ)
     if root is None:
         return None
+    from iblf_jax import executables
+
     folder = root / machine_folder(environ)
-    for each in (root, folder):
+    kept = folder / "executables"  # whole single runs (iblf_jax/executables.py)
+    for each in (root, folder, kept):
         problem = private_folder(each)
         if problem:
             return f"{problem}; running without it (set {ENV}=off to turn it off)"
     jax.config.update("jax_compilation_cache_dir", str(folder))
+    executables.set_folder(kept)
     if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in environ:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME_S)
     return None

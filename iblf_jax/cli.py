@@ -409,6 +409,24 @@ def _early_handlers(console: bool) -> list[int]:
     return handled
 
 
+def _one_line_warnings() -> None:
+    """The package's own warnings (`IblfWarning`) as `iblf: warning: MESSAGE`; any
+    other as Python shows it."""
+    import warnings
+
+    from iblf_jax.errors import IblfWarning
+
+    shown = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, IblfWarning):
+            print(f"iblf: warning: {message}", file=sys.stderr)
+        else:
+            shown(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
+
+
 def _setup_process(handled: list[int]) -> None:
     """The command's process, once its arguments are read: `iblf_jax.setup()` (CPU
     devices, float64), the user's compilation cache (`iblf_jax/cache.py`), then the
@@ -417,6 +435,7 @@ def _setup_process(handled: list[int]) -> None:
     from iblf_jax.process import setup
 
     setup(compilation_cache=False)
+    _one_line_warnings()
     problem = use_compilation_cache()
     if problem:
         print(f"iblf: warning: {problem}", file=sys.stderr)

@@ -276,7 +276,12 @@ def _compiled(key: Spec, record_every: int | None):
     if record_every is None:
         run = lambda p, traced: simulate(p, with_traced(key, traced))  # noqa: E731
         run.__name__ = "simulate"
-    else:
-        run = lambda p, traced: simulate_recorded(p, with_traced(key, traced), record_every)  # noqa: E731
-        run.__name__ = "simulate_recorded"
+        return jax.jit(run)
+    return recorded_program(key, record_every)
+
+
+def recorded_program(key: Spec, record_every: int, name: str = "simulate_recorded"):
+    """The jitted recorded run of a `program_key` key, its program named `jit_NAME`."""
+    run = lambda p, traced: simulate_recorded(p, with_traced(key, traced), record_every)  # noqa: E731
+    run.__name__ = name
     return jax.jit(run)

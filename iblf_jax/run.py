@@ -12,11 +12,12 @@ import jax
 import numpy as np
 import pandas as pd
 
+from iblf_jax import executables
 from iblf_jax import metrics as mt
 from iblf_jax.config import Config
 from iblf_jax.files import write_atomic, write_text_atomic
-from iblf_jax.integrate import Record, compiled_simulate
-from iblf_jax.params import as_params
+from iblf_jax.integrate import Record, compiled_simulate, recorded_program
+from iblf_jax.params import as_params, program_key
 from iblf_jax.sweep.store import owned_output
 
 
@@ -55,7 +56,12 @@ def run_single(cfg: Config):
     """Run one config's recorded simulation; returns `(metrics row, trajectory table)`."""
     spec = replace(cfg.spec(), step="reference")  # a single run: the plain RK4 step
     p = as_params(cfg.params, spec)
-    cols, rec = compiled_simulate(spec, cfg.record_every)(p)
+    key, traced = program_key(spec, horizon=False)
+    cols, rec = executables.run_cached(
+        key, cfg.record_every, (p, traced),
+        make_jit=lambda name: recorded_program(key, cfg.record_every, name),
+        traced_run=lambda: compiled_simulate(spec, cfg.record_every)(p),
+    )  # fmt: skip
     row = mt.decode(jax.device_get(cols), spec.plant)
     return {
         k: v.item() if isinstance(v, np.ndarray) else v for k, v in row.items()

@@ -51,27 +51,38 @@ def compiles(log: str) -> tuple[list[str], list[str]]:
 
 
 def test_a_second_run_compiles_nothing_and_writes_the_same_trajectory(tmp_path):
+    """The first run compiles its programs (the recorded run under its entry's name,
+    `iblf_jax/executables.py`); the second reads the small ones from JAX's cache and
+    loads the run's whole executable: it neither traces nor compiles it. Both write the
+    trajectory of a run without any cache (`off`), bit for bit."""
     root = tmp_path / "cache"
-    env = own_cache_env(root, JAX_LOG_COMPILES="1")
     runs = {}
-    for name in ("cold", "warm"):
+    for name, where in (("cold", root), ("warm", root), ("off", "off")):
         out = tmp_path / name
         done = iblf(["simulate", str(REPO / "configs/smoke.toml"), "--out", str(out), *SHORT],
-                    env, tmp_path)  # fmt: skip
+                    own_cache_env(where, JAX_LOG_COMPILES="1"), tmp_path)  # fmt: skip
         assert done.returncode == 0, done.stderr
         runs[name] = (out, *compiles(done.stderr))
     (cold, cold_wanted, cold_hits), (warm, warm_wanted, warm_hits) = runs["cold"], runs["warm"]
-    assert "jit_simulate_recorded" in cold_wanted and cold_hits == []
-    assert sorted(warm_hits) == sorted(warm_wanted) == sorted(cold_wanted)
-    assert_frame_equal(pd.read_parquet(warm / "trajectory.parquet"),
-                       pd.read_parquet(cold / "trajectory.parquet"), check_exact=True)  # fmt: skip
-    metrics = [json.loads((out / "metrics.json").read_text()) for out in (cold, warm)]
-    assert metrics[0]["metrics"] == metrics[1]["metrics"]
-    (machine,) = root.iterdir()  # one machine's folder, both private
+    recorded = [w for w in cold_wanted if w.startswith("jit_simulate_recorded_")]
+    assert len(recorded) == 1 and cold_hits == [] and "jit_simulate_recorded" in runs["off"][1]
+    assert sorted(warm_hits) == sorted(warm_wanted) == sorted(set(cold_wanted) - set(recorded))
+    for out in (cold, warm):
+        assert_frame_equal(pd.read_parquet(out / "trajectory.parquet"),
+                           pd.read_parquet(runs["off"][0] / "trajectory.parquet"),
+                           check_exact=True)  # fmt: skip
+    metrics = [
+        json.loads((out / "metrics.json").read_text()) for out in (cold, warm, runs["off"][0])
+    ]
+    assert metrics[0]["metrics"] == metrics[1]["metrics"] == metrics[2]["metrics"]
+    env = own_cache_env(root)
+    (machine,) = root.iterdir()  # one machine's folder, all private
     assert machine.name == cache.machine_folder(env)
-    for folder in (root, machine):
+    for folder in (root, machine, machine / "executables"):
         assert stat.S_IMODE(folder.stat().st_mode) == 0o700
     assert any(p.name.startswith("jit_simulate_recorded") for p in machine.iterdir())
+    (entry,) = (machine / "executables").iterdir()
+    assert entry.name.startswith("simulate_recorded-")
 
 
 def test_a_folder_others_can_write_is_refused_in_one_line(tmp_path):

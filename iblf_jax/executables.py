@@ -1,0 +1,193 @@
+"""Single runs kept compiled: a second `iblf simulate` neither traces nor compiles.
+
+JAX's persistent compilation cache (`iblf_jax/cache.py`) saves the compile, but every
+process still traces and lowers the program to find its key: about 1 s of a second
+`iblf simulate configs/case1_paper.toml`. This cache keeps the whole executable of a
+single recorded run (`run.run_single`) under a key computed without tracing, in the same
+private folder (`<cache>/<machine>/executables/`), and loads it back in about 0.3 s.
+
+- **Only what the key covers.** The key hashes every source file of the package, the
+  versions of JAX, jaxlib and NumPy, the backend and its device, `XLA_FLAGS`, JAX's
+  configuration, the program's settings (`params.program_key`: the plant and controller
+  by name, the step, the dtype, the step count) and the arguments' tree, shapes and
+  dtypes. So only the built-in plants and controllers use it: a user's plant or
+  controller is code outside the package, traced as before (JAX's cache still saves
+  its compile).
+- **Bit for bit.** A hit runs the executable XLA compiled for the same program on the
+  first run. Its program is named after the key (`jit_simulate_recorded_<key>` in JAX's
+  compile log), so JAX's own cache does not hand back an executable loaded from disk to
+  be stored again: such an executable serializes without its kernels (XLA:CPU). Where
+  it does (an entry deleted while JAX's stayed), the program is compiled once more
+  under a new name, and that executable is kept.
+- **Damage.** An entry that does not load, or fails when run, is deleted with a
+  one-line warning and the run goes the traced way; the rows are the same.
+- **Trusted code**, as JAX's cache: the folder is the compilation cache's, created
+  private and not used when others can write it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import os
+import pickle
+import secrets
+import warnings
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from iblf_jax.errors import IblfWarning
+from iblf_jax.files import write_atomic
+
+FORMAT = 1  # the layout of an entry: (FORMAT, executable, input tree, output tree)
+_folder: list[Path | None] = [None]  # set by `cache.use_compilation_cache`
+_jax_cache_hits = [0]  # counted by `_listen` while this module compiles
+
+
+def set_folder(folder: Path | None) -> None:
+    """Where entries live (None: nowhere, the cache is off)."""
+    _folder[0] = folder
+
+
+def folder() -> Path | None:
+    return _folder[0]
+
+
+@functools.cache
+def source_digest() -> str:
+    """A hash of every Python source file of the package, by path and content."""
+    return digest_of(Path(__file__).resolve().parent)
+
+
+def digest_of(root: Path) -> str:
+    """A hash of every `*.py` file under `root`, by relative path and content."""
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+# JAX settings that cannot change a program: its logging and the compilation cache's own.
+_IRRELEVANT = frozenset(
+    f"jax_{name}" for name in (
+        "log_compiles", "explain_cache_misses", "log_checkpoint_residuals", "logging_level",
+        "debug_log_modules", "compiler_detailed_logging_min_ops", "compilation_cache_dir",
+        "enable_compilation_cache", "compilation_cache_max_size",
+        "compilation_cache_check_contents", "raise_persistent_cache_errors",
+        "persistent_cache_min_compile_time_secs", "persistent_cache_min_entry_size_bytes",
+    )
+)  # fmt: skip
+
+
+def _settings(key) -> list[str] | None:
+    """The program's settings as stable text, or None when the spec holds code from
+    outside the package (a user's plant or controller)."""
+    from iblf_jax.controllers.catalog import NAMES
+    from iblf_jax.plants import BUILTIN
+
+    if BUILTIN.get(key.plant.name) is not key.plant or key.controller not in NAMES:
+        return None
+    return [f"{f.name}={key.plant.name if f.name == 'plant' else repr(getattr(key, f.name))}"
+            for f in dataclasses.fields(key)]  # fmt: skip
+
+
+def entry_key(key, record_every: int, args) -> str | None:
+    """The hex key of the executable of `simulate_recorded(key, record_every)` for `args`,
+    or None when the cache cannot vouch for it (`_settings`)."""
+    import jaxlib
+
+    settings = _settings(key)
+    if settings is None or jax.config.jax_default_device is not None:
+        return None  # code from outside the package; a device of the user's choosing
+    leaves, tree = jax.tree.flatten(args)
+    avals = [(np.shape(x), str(getattr(x, "dtype", type(x).__name__))) for x in leaves]
+    device = jax.devices()[0]
+    config = sorted((k, repr(v)) for k, v in jax.config.values.items() if k not in _IRRELEVANT)
+    parts = [f"format={FORMAT}", source_digest(), jax.__version__, jaxlib.__version__,
+             np.__version__, device.platform, device.client.platform_version,
+             device.device_kind, os.environ.get("XLA_FLAGS", ""), repr(config), *settings,
+             f"record_every={record_every}", str(tree),
+             repr(avals)]  # fmt: skip
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:32]
+
+
+def _listen(event: str, **kwargs) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _jax_cache_hits[0] += 1
+
+
+@functools.cache
+def _listening() -> None:
+    jax.monitoring.register_event_listener(_listen)
+
+
+def _load(path: Path):
+    """The executable in `path`, None when there is none (a damaged one is deleted)."""
+    from jax.experimental.serialize_executable import deserialize_and_load
+
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return None
+    try:
+        fmt, blob, in_tree, out_tree = pickle.loads(data)
+        if fmt != FORMAT:
+            raise ValueError(f"format {fmt!r}")
+        return deserialize_and_load(blob, in_tree, out_tree, execution_devices=jax.devices()[:1])
+    except Exception as err:  # any damage: the entry goes, the run traces as before
+        _discard(path, err)
+        return None
+
+
+def _discard(path: Path, err: BaseException) -> None:
+    first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    warnings.warn(
+        f"deleted the unusable cached executable {path} ({first})", IblfWarning, stacklevel=3
+    )
+    path.unlink(missing_ok=True)
+
+
+def _compile_and_store(make_jit, name: str, args, path: Path):
+    """Compile the program afresh and store it (unless JAX's cache supplied it)."""
+    from jax.experimental.serialize_executable import serialize
+
+    _listening()
+    before = _jax_cache_hits[0]
+    compiled = make_jit(name).lower(*args).compile()
+    if _jax_cache_hits[0] != before:
+        # JAX's cache had the program (this entry was deleted, or damaged): its copy
+        # serializes without its kernels, so compile once more under a name it has not seen.
+        compiled = make_jit(f"{name}_{secrets.token_hex(4)}").lower(*args).compile()
+    try:
+        blob, in_tree, out_tree = serialize(compiled)
+        data = pickle.dumps((FORMAT, blob, in_tree, out_tree))
+    except Exception as err:  # a backend or program that cannot be serialized: not kept
+        warnings.warn(f"could not keep the executable in {path} ({err})", IblfWarning, stacklevel=3)
+        return compiled
+    try:
+        write_atomic(path, lambda f: f.write(data))
+    except OSError as err:
+        warnings.warn(f"could not keep the executable in {path} ({err})", IblfWarning, stacklevel=3)
+    return compiled
+
+
+def run_cached(key, record_every: int, args, make_jit, traced_run):
+    """Run `make_jit(name)(*args)` through the cache: load the stored executable, or
+    compile and store it; `traced_run()` (the usual jitted path) when the cache is off or
+    cannot vouch for the program."""
+    top = folder()
+    digest = None if top is None else entry_key(key, record_every, args)
+    if digest is None:
+        return traced_run()
+    path = top / f"simulate_recorded-{digest}.pkl"
+    compiled = _load(path)
+    if compiled is not None:
+        try:
+            return jax.block_until_ready(compiled(*args))
+        except jax.errors.JaxRuntimeError as err:  # stored but unusable: the traced way
+            _discard(path, err)
+            return traced_run()
+    return _compile_and_store(make_jit, f"simulate_recorded_{digest[:12]}", args, path)(*args)

@@ -1,0 +1,162 @@
+"""Single runs kept compiled (`iblf_jax/executables.py`).
+
+A stored executable, loaded back, gives the traced program's outputs bit for bit; the
+key changes with every setting that changes the program and with the package's sources;
+a user's plant, a damaged entry and an executable JAX's own cache handed back are never
+used or stored. `tests/test_cache.py` checks the same through two `iblf simulate`
+processes (the second traces and compiles nothing).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import jax
+import numpy as np
+import pytest
+
+import iblf_jax as ib
+from iblf_jax import executables
+from iblf_jax.errors import IblfWarning
+from iblf_jax.integrate import compiled_simulate, recorded_program
+from iblf_jax.params import program_key
+
+EVERY = 10
+
+
+def case(**spec_kw):
+    spec = ib.Spec.from_times(ib.CASE1, 0.3, 1e-3, 0.1, step="reference", **spec_kw)
+    key, traced = program_key(spec, horizon=False)
+    return spec, key, (ib.as_params(ib.default_params(ib.CASE1), spec), traced)
+
+
+def run(spec, key, args, every=EVERY):
+    return executables.run_cached(
+        key, every, args, make_jit=lambda name: recorded_program(key, every, name),
+        traced_run=lambda: compiled_simulate(spec, every)(args[0]),
+    )  # fmt: skip
+
+
+def assert_same_bits(a, b):
+    a, b = jax.tree.leaves(jax.device_get(a)), jax.tree.leaves(jax.device_get(b))
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.dtype == y.dtype and x.shape == y.shape
+        assert x.tobytes() == y.tobytes()
+
+
+@pytest.fixture(scope="module")
+def stored(tmp_path_factory):
+    """One entry, compiled and stored once for the file: `(file name, bytes)`; and the
+    traced program's outputs for the same arguments."""
+    folder = tmp_path_factory.mktemp("kept")
+    spec, key, args = case()
+    mp = pytest.MonkeyPatch()
+    mp.setattr(executables, "_folder", [folder])
+    try:
+        first = run(spec, key, args)
+    finally:
+        mp.undo()
+    (entry,) = folder.iterdir()
+    return entry.name, entry.read_bytes(), first, compiled_simulate(spec, EVERY)(args[0])
+
+
+@pytest.fixture
+def kept(tmp_path, monkeypatch):
+    """The cache in a fresh folder for one test."""
+    monkeypatch.setattr(executables, "_folder", [tmp_path])
+    return tmp_path
+
+
+def test_a_stored_run_loads_back_bit_for_bit(stored, kept, monkeypatch):
+    name, data, first, reference = stored
+    spec, key, args = case()
+    assert name == f"simulate_recorded-{executables.entry_key(key, EVERY, args)}.pkl"
+    (kept / name).write_bytes(data)
+
+    def no_compile(*a, **k):
+        raise AssertionError("compiled although the executable is stored")
+
+    monkeypatch.setattr(executables, "_compile_and_store", no_compile)
+    assert_same_bits(first, reference)  # the first run, compiled under its own name
+    assert_same_bits(run(spec, key, args), reference)  # loaded back
+    # Parameter values are arguments: other values run the same stored program.
+    p = {**args[0], "k1": args[0]["k1"] * 2}
+    assert executables.entry_key(key, EVERY, (p, args[1])) == executables.entry_key(
+        key, EVERY, args
+    )
+    assert_same_bits(run(spec, key, (p, args[1])), compiled_simulate(spec, EVERY)(p))
+    assert [p.name for p in kept.iterdir()] == [name]
+
+
+@pytest.mark.parametrize(
+    "change",
+    [{"dt": 2e-3}, {"dtype": "float32"}, {"controller": "blf"}, {"projection": "located"},
+     {"n_steps": 200}, "record_every", "sources"],
+    ids=str,
+)  # fmt: skip
+def test_the_key_changes_with_the_program(change, monkeypatch):
+    spec, key, args = case()
+    base = executables.entry_key(key, EVERY, args)
+    every = EVERY
+    if change == "record_every":
+        every = 5
+    elif change == "sources":
+        monkeypatch.setattr(executables, "source_digest", lambda: "another package")
+    else:
+        other = replace(spec, **change)
+        key, traced = program_key(other, horizon=False)
+        values = ib.default_params(ib.CASE1, other.controller)
+        args = (ib.as_params(values, other), traced)
+    assert executables.entry_key(key, every, args) not in (None, base)
+
+
+def test_the_source_digest_sees_every_file(tmp_path):
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "a.py").write_text("x = 1\n")
+    (tmp_path / "sub" / "b.py").write_text("y = 2\n")
+    first = executables.digest_of(tmp_path)
+    (tmp_path / "sub" / "b.py").write_text("y = 3\n")
+    edited = executables.digest_of(tmp_path)
+    (tmp_path / "sub" / "b.py").rename(tmp_path / "sub" / "c.py")
+    renamed = executables.digest_of(tmp_path)
+    assert len({first, edited, renamed}) == 3
+
+
+def test_a_users_plant_is_not_kept(kept):
+    mine = replace(ib.CASE1, name="mine")  # the same functions, but not the package's
+    spec = ib.Spec.from_times(mine, 0.3, 1e-3, 0.1, step="reference")
+    key, traced = program_key(spec, horizon=False)
+    args = (ib.as_params(ib.default_params(mine), spec), traced)
+    assert executables.entry_key(key, EVERY, args) is None
+    assert_same_bits(run(spec, key, args), compiled_simulate(spec, EVERY)(args[0]))
+    assert list(kept.iterdir()) == []  # nothing kept
+
+
+def test_a_damaged_entry_is_deleted_and_compiled_again(stored, kept):
+    """A damaged entry is deleted; JAX's own cache then still holds the program (the
+    `stored` fixture compiled it in this process), and its copy serializes without its
+    kernels (XLA:CPU): the program is compiled once more under a name JAX's cache has not
+    seen, and that executable is kept."""
+    name, _, _, reference = stored
+    _spec, key, args = case()
+    (kept / name).write_bytes(b"not a pickle")
+    names = []
+
+    def make_jit(program):
+        names.append(program)
+        return recorded_program(key, EVERY, program)
+
+    with pytest.warns(IblfWarning, match="deleted the unusable cached executable"):
+        out = executables.run_cached(key, EVERY, args, make_jit=make_jit, traced_run=None)
+    assert_same_bits(out, reference)
+    assert len(names) == 2 and names[1].startswith(names[0] + "_")
+    assert_same_bits(executables._load(kept / name)(*args), reference)
+
+
+def test_off_without_a_folder(monkeypatch):
+    monkeypatch.setattr(executables, "_folder", [None])
+    _spec, key, args = case()
+    out = executables.run_cached(key, EVERY, args, make_jit=None, traced_run=lambda: "traced")
+    assert out == "traced"
