@@ -35,6 +35,10 @@ BAD = 'name = "bad"\nplant = "case1"\n[params]\nkk1 = 0.4\n'  # a built-in plant
 TOP = 'name = "top"\nplant = "case1"\nsweeep = {}\n'  # refused before JAX is imported
 OWN = 'name = "own"\nplant = "own_plant:PLANT"\n[params]\nkk1 = 0.4\n'  # its module: JAX
 OWN_PLANT = "import jax\nfrom iblf_jax.plants.case1 import CASE1 as PLANT\n"
+VERSIONS = (
+    "import importlib.metadata as m\nprint(', '.join(f'{p} {m.version(p)}' for p in "
+    "('jax', 'jaxlib', 'ml_dtypes', 'numpy', 'matplotlib')))"
+)
 
 
 def iblf(args, env, cwd) -> tuple[float, subprocess.CompletedProcess]:
@@ -116,8 +120,10 @@ def main() -> None:
         for label, args in quick_lines:
             times = [iblf(args, env, tmp)[0] for _ in range(a.repeats)]
             lines.append(f"| {label} | {statistics.median(times):.2f} | | | |")
-        times = [python(["-c", "import jax"], env, tmp) for _ in range(a.repeats)]
-        lines.append(f"| `python -c 'import jax'` alone | {statistics.median(times):.2f} | | | |")
+        for module in ("jax", "ml_dtypes"):
+            times = [python(["-c", f"import {module}"], env, tmp) for _ in range(a.repeats)]
+            label = f"`python -c 'import {module}'` alone"
+            lines.append(f"| {label} | {statistics.median(times):.2f} | | | |")
         short = ["--set", "simulation.t_final=2", "--set", "simulation.settle_time=1"]
         for run in ("first", "second"):
             args = ["simulate", a.config, "--out", str(tmp / run), *(short if a.quick else [])]
@@ -128,10 +134,15 @@ def main() -> None:
             lines.append(f"| simulate, {run} run | {wall:.1f} | {wanted} | {hits} | {secs:.1f} |")
         cache = tmp / "cache"
         size = f"{folder_mib(cache):.1f} MiB" if cache.exists() else "no cache"
+        kept = list(cache.glob("*/executables"))
+        size += f", of which whole executables {folder_mib(kept[0]):.1f} MiB" if kept else ""
         lines.append(f"\ncompilation cache after both runs: {size}\n")
         lines += ["| figure | fixed layout s | constrained + tight s |", "|---|---|---|"]
         for name, fixed, former in figure_times(tmp / "first", Path(a.config)):
             lines.append(f"| {name} | {fixed:.2f} | {former:.2f} |")
+    versions = subprocess.run([sys.executable, "-c", VERSIONS], env=env, capture_output=True,
+                              text=True, check=True).stdout.strip()  # fmt: skip
+    print(f"{versions}\n")
     print("\n".join(lines))
 
 

@@ -169,7 +169,9 @@ def _simulate(args) -> None:
     from iblf_jax.run import simulate_config
     from iblf_jax.status import OK_LABEL
 
-    result = simulate_config(cfg, args.out, overwrite=args.overwrite)
+    result = simulate_config(
+        cfg, args.out, overwrite=args.overwrite, drawer=getattr(args, "drawer", None)
+    )
     m = result.metrics
     print(f"{cfg.name}: status {m['status']}"
           + (f" ({m['fail_var']} at t = {m['t_fail']:g} s)" if m["status"] != OK_LABEL else "")
@@ -451,10 +453,12 @@ def main(argv: list[str] | None = None) -> int:
     handled = _early_handlers(console=argv is None)
     from iblf_jax.errors import IblfError
 
+    args = None
     try:
         args = _parser().parse_args(argv)
         try:
             _precheck(args)
+            args.drawer = _start_drawer(args, console=argv is None)
             _setup_process(handled)
             code = COMMANDS[args.command](args) or 0  # 1: an expectation failed (check)
             if _INTERRUPTED:  # the interrupt was swallowed on its way up: still an interrupt
@@ -471,11 +475,30 @@ def main(argv: list[str] | None = None) -> int:
         print(f"iblf: interrupted{term}" + (f"; {err}" if str(err) else ""), file=sys.stderr)
         code = _exit_code(_INTERRUPTED)
         if argv is None:  # the console script: end now, before XLA's threads are torn down
+            _end_drawer(args)
             sys.stdout.flush()
             sys.stderr.flush()
             os._exit(code)
         return code
+    finally:
+        _end_drawer(args)
     return code
+
+
+def _start_drawer(args, console: bool):
+    """`iblf simulate`'s figure process (`iblf_jax/drawer.py`), forked before JAX loads:
+    the console command only, and a config already read (the built-in models)."""
+    if not console or args.command != "simulate" or getattr(args, "prechecked", None) is None:
+        return None
+    from iblf_jax import drawer
+
+    return drawer.start(args.prechecked)
+
+
+def _end_drawer(args) -> None:
+    helper = getattr(args, "drawer", None)
+    if helper is not None:
+        helper.close()
 
 
 if __name__ == "__main__":

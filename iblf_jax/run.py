@@ -80,21 +80,27 @@ OUTPUTS = ("trajectory.parquet", "metrics.json", "*.png")
 
 
 def simulate_config(
-    cfg: Config, out: str | Path | None = None, figures: bool = True, *, overwrite: bool = False
+    cfg: Config,
+    out: str | Path | None = None,
+    figures: bool = True,
+    *,
+    overwrite: bool = False,
+    drawer=None,
 ) -> RunResult:
     """`iblf simulate`: write `trajectory.parquet`, `metrics.json` and PNG figures to `out`
     (default `results/NAME`).
 
     The run owns `out` while it writes (the owner lock `out/.lock`: a second writer is
     refused, naming this one). A non-empty `out` needs `overwrite`, which replaces only
-    the files a run writes.
+    the files a run writes. `drawer` (the command's, `iblf_jax/drawer.py`) draws the
+    figures in a process of its own; without one they are drawn here.
     """
     out = Path(out) if out is not None else Path("results") / cfg.name
     with owned_output(out, OUTPUTS, overwrite, "iblf simulate", "write a simulation"):
-        return simulate_into(cfg, out, figures)
+        return simulate_into(cfg, out, figures, drawer)
 
 
-def simulate_into(cfg: Config, out: Path, figures: bool = True) -> RunResult:
+def simulate_into(cfg: Config, out: Path, figures: bool = True, drawer=None) -> RunResult:
     """Run `cfg` and write its files into `out`, a folder the caller owns and has prepared
     (`simulate_config` for one run, `reproduce` for its four)."""
     from iblf_jax import report
@@ -111,6 +117,6 @@ def simulate_into(cfg: Config, out: Path, figures: bool = True) -> RunResult:
     if cfg.simulation.coarse_dt is not None:  # a graded step (docs/design.md §3.7)
         meta.update(coarse_dt=cfg.simulation.coarse_dt, coarse_from=cfg.simulation.coarse_from)
     write_text_atomic(out / "metrics.json", json.dumps(meta, indent=2))
-    if figures:
+    if figures and (drawer is None or drawer.draw(out / "trajectory.parquet", cfg, out) is None):
         report.single_run_figures(traj, cfg, out)
     return RunResult(out, row, traj)
