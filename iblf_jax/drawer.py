@@ -112,7 +112,8 @@ def _quiet(command: int) -> None:
     import ctypes
 
     for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, signal.SIG_DFL)
+        if signal.getsignal(signum) is not signal.SIG_IGN:  # one the command ignores: too
+            signal.signal(signum, signal.SIG_DFL)
     ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
     if os.getppid() != command:  # the command ended before the line above
         os._exit(0)
