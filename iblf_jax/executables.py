@@ -7,7 +7,7 @@ single recorded run (`run.run_single`) under a key computed without tracing, in 
 private folder (`<cache>/<machine>/executables/`), and loads it back in about 0.3 s.
 
 - **Only what the key covers.** The key hashes every source file of the package, the
-  versions of JAX, jaxlib and NumPy, the backend and its device, `XLA_FLAGS`, JAX's
+  versions of Python, JAX, jaxlib and NumPy, the backend and its device, `XLA_FLAGS`, JAX's
   configuration, the program's settings (`params.program_key`: the plant and controller
   by name, the step, the dtype, the step count) and the arguments' tree, shapes and
   dtypes. So only the built-in plants and controllers use it: a user's plant or
@@ -33,6 +33,7 @@ import hashlib
 import os
 import pickle
 import secrets
+import sys
 import warnings
 from pathlib import Path
 
@@ -106,7 +107,7 @@ def entry_key(key, record_every: int, args) -> str | None:
     avals = [(np.shape(x), str(getattr(x, "dtype", type(x).__name__))) for x in leaves]
     device = jax.devices()[0]
     config = sorted((k, repr(v)) for k, v in jax.config.values.items() if k not in _IRRELEVANT)
-    parts = [f"format={FORMAT}", source_digest(), jax.__version__, jaxlib.__version__,
+    parts = [f"format={FORMAT}", sys.version, source_digest(), jax.__version__, jaxlib.__version__,
              np.__version__, device.platform, device.client.platform_version,
              device.device_kind, os.environ.get("XLA_FLAGS", ""), repr(config), *settings,
              f"record_every={record_every}", str(tree),
