@@ -12,10 +12,13 @@ the same PNG files, byte for byte, as drawing them in the command's own process:
 - **Only where forking is safe:** the console command on Linux, with at least two cores,
   before JAX (or any thread of its) exists, and a config of the built-in plants and
   controllers (the one already read; a user's plant would import JAX in the helper too).
-- **Never a lost figure.** A helper that is gone, fails, or takes longer than `WAIT_S` is
-  ended, and the command draws the figures itself.
-- **Nothing of its own on the terminal.** The helper's output goes to /dev/null and it
-  ends quietly on Ctrl-C or SIGTERM; the command ends it when it ends, however it ends.
+- **Never a lost figure.** A helper that is gone, fails, or takes longer than a minute
+  and a millisecond per trajectory row is ended, and the command draws the figures itself.
+- **Nothing of its own on the terminal, nothing half-written.** The helper's output goes
+  to /dev/null. Ctrl-C and SIGTERM end it quietly (a signal the command ignores, it
+  ignores), removing the figure file it was writing; the command's end ends it, however
+  that comes (the kernel sends it SIGTERM); a figure's temporary file a killed helper
+  left is removed when the command reaps it.
 """
 
 from __future__ import annotations
@@ -25,9 +28,13 @@ import os
 import select
 import signal
 import sys
+import time
 from pathlib import Path
 
-WAIT_S = 300.0  # the longest wait for the helper's figures before drawing them here
+# The longest wait for the helper's figures before drawing them here: a minute, and a
+# millisecond more per trajectory row (the paper's 40 s run: 4001 rows, drawn in ~1.5 s).
+WAIT_S, WAIT_PER_ROW_S = 60.0, 1e-3
+END_S = 2.0  # how long the helper has to end on SIGTERM before SIGKILL
 PR_SET_PDEATHSIG = 1  # prctl(2): the signal a process gets when its parent ends
 
 
@@ -36,27 +43,32 @@ class Drawer:
 
     def __init__(self, pid: int, cfg, requests, replies) -> None:
         self.pid, self.cfg, self._requests, self._replies = pid, cfg, requests, replies
+        self._pending: Path | None = None  # the folder of a request not yet answered
 
-    def draw(self, trajectory: Path, cfg, out: Path) -> list[Path] | None:
-        """Have the helper draw `cfg`'s figures from `trajectory` into `out`; None when it
-        could not (the caller then draws them)."""
+    def draw(self, trajectory: Path, cfg, out: Path, rows: int = 0) -> list[Path] | None:
+        """Have the helper draw `cfg`'s figures from `trajectory` (of `rows` rows) into
+        `out`; None when it could not (the caller then draws them)."""
         if cfg is not self.cfg or self._requests is None:
             return None
+        self._pending = Path(out)
         try:
             self._requests.write(json.dumps({"trajectory": str(trajectory), "out": str(out)}))
             self._requests.write("\n")
             self._requests.flush()
-            ready, _, _ = select.select([self._replies], [], [], WAIT_S)
+            wait = WAIT_S + WAIT_PER_ROW_S * rows
+            ready, _, _ = select.select([self._replies], [], [], wait)
             reply = json.loads(self._replies.readline() or "{}") if ready else {}
         except (OSError, ValueError):  # the helper is gone (a broken pipe, a cut reply)
             reply = {}
         if "drawn" not in reply:
             self.close()
             return None
+        self._pending = None
         return [Path(p) for p in reply["drawn"]]
 
     def close(self) -> None:
-        """End the helper (at once) and reap it."""
+        """End the helper and reap it: SIGTERM (it removes the file it was writing), then
+        SIGKILL after `END_S`; a figure's temporary file it left is removed."""
         for pipe in (self._requests, self._replies):
             try:
                 if pipe is not None:
@@ -65,15 +77,39 @@ class Drawer:
                 pass
         self._requests = self._replies = None
         if self.pid:
+            _end(self.pid)
+            self.pid = 0
+        if self._pending is not None:  # killed mid-draw: `write_atomic`'s files of a figure
+            for tmp in self._pending.glob(".*.png.*.tmp"):
+                tmp.unlink(missing_ok=True)
+            self._pending = None
+
+
+def _end(pid: int) -> None:
+    """SIGTERM to the helper, SIGKILL if it has not ended within `END_S`; reaped."""
+    try:
+        os.kill(pid, signal.SIGTERM)
+    except ProcessLookupError:
+        pass
+    deadline = time.monotonic() + END_S
+    while True:
+        try:
+            done, _ = os.waitpid(pid, os.WNOHANG)
+        except ChildProcessError:
+            return
+        if done:
+            return
+        if time.monotonic() > deadline:
             try:
-                os.kill(self.pid, signal.SIGKILL)
+                os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
             try:
-                os.waitpid(self.pid, 0)
+                os.waitpid(pid, 0)
             except ChildProcessError:
                 pass
-            self.pid = 0
+            return
+        time.sleep(0.01)
 
 
 def can_fork() -> bool:
@@ -91,32 +127,53 @@ def start(cfg) -> Drawer | None:
     sys.stdout.flush()
     sys.stderr.flush()
     command = os.getpid()
+    # Blocked across the fork, so the helper never runs the command's handlers (its own
+    # are set before they are unblocked there; a signal pending in the command stays there).
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, _ENDING)
     pid = os.fork()
     if pid == 0:  # the helper: it never returns, and never runs the command's exit code
         code = 1
         try:
+            _own_signals(command, blocked)
             os.close(from_command)
             os.close(from_helper)
-            _serve(cfg, command, os.fdopen(to_helper, "r"), os.fdopen(to_command, "w"))
+            _serve(cfg, os.fdopen(to_helper, "r"), os.fdopen(to_command, "w"))
             code = 0
         finally:
             os._exit(code)
+    signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
     os.close(to_helper)
     os.close(to_command)
     return Drawer(pid, cfg, os.fdopen(from_command, "w"), os.fdopen(from_helper, "r"))
 
 
-def _quiet(command: int) -> None:
-    """The helper's terminal: none; Ctrl-C and SIGTERM end it without a word, and so
-    does the end of the command (process `command`), however it ends."""
+_ENDING = {signal.SIGINT, signal.SIGTERM}  # Ctrl-C, a scheduler's or the command's end
+
+
+class _Ended(BaseException):
+    """The helper was told to end: `write_atomic` removes the file it was writing."""
+
+
+def _ended(signum, frame) -> None:
+    raise _Ended
+
+
+def _own_signals(command: int, blocked) -> None:
+    """The helper's signals: Ctrl-C and SIGTERM end it (one the command ignores, it
+    ignores), as does the command's end (SIGTERM from the kernel, however it ends)."""
     import ctypes
 
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        if signal.getsignal(signum) is not signal.SIG_IGN:  # one the command ignores: too
-            signal.signal(signum, signal.SIG_DFL)
-    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    for signum in _ENDING:
+        if signal.getsignal(signum) is not signal.SIG_IGN:
+            signal.signal(signum, _ended)
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
     if os.getppid() != command:  # the command ended before the line above
         os._exit(0)
+
+
+def _quiet() -> None:
+    """The helper's terminal: none."""
     null = os.open(os.devnull, os.O_WRONLY)
     os.dup2(null, 1)
     os.dup2(null, 2)
@@ -139,9 +196,9 @@ def _warm() -> None:
     fig.savefig(io.BytesIO(), format="png", dpi=30)
 
 
-def _serve(cfg, command: int, requests, replies) -> None:
+def _serve(cfg, requests, replies) -> None:
     """Warm up, then draw each request's figures until the command closes the pipe."""
-    _quiet(command)
+    _quiet()
     _warm()
     import pandas as pd
 

@@ -33,6 +33,7 @@ import hashlib
 import os
 import pickle
 import secrets
+import stat
 import sys
 import warnings
 from pathlib import Path
@@ -130,8 +131,13 @@ def _load(path: Path):
     from jax.experimental.serialize_executable import deserialize_and_load
 
     try:
+        if not stat.S_ISREG(path.stat().st_mode):  # a folder, a FIFO: never read
+            raise OSError("not a regular file")
         data = path.read_bytes()
     except FileNotFoundError:
+        return None
+    except OSError as err:
+        _discard(path, err)
         return None
     try:
         fmt, blob, in_tree, out_tree = pickle.loads(data)
@@ -145,10 +151,15 @@ def _load(path: Path):
 
 def _discard(path: Path, err: BaseException) -> None:
     first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    try:
+        path.unlink(missing_ok=True)
+    except OSError:  # a folder in its place: a new entry cannot be written there either
+        warnings.warn(f"cannot use the cached executable {path} ({first})", IblfWarning,
+                      stacklevel=3)  # fmt: skip
+        return
     warnings.warn(
         f"deleted the unusable cached executable {path} ({first})", IblfWarning, stacklevel=3
     )
-    path.unlink(missing_ok=True)
 
 
 def _compile_and_store(make_jit, name: str, args, path: Path):

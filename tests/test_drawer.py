@@ -43,7 +43,13 @@ helper = drawer.start(cfg)
 pid = helper.pid
 if mode == "killed":
     os.kill(pid, signal.SIGKILL)
-drawn = helper.draw(Path(traj if mode != "missing" else out + "/missing.parquet"), cfg, Path(out))
+if mode == "pending":  # killed while drawing: what write_atomic had begun is removed
+    Path(out).mkdir(parents=True)
+    (Path(out) / ".weights.png.0123456789ab.tmp").write_bytes(b"half a figure")
+    helper._pending, drawn = Path(out), None
+else:
+    drawn = helper.draw(Path(traj if mode != "missing" else out + "/missing.parquet"), cfg,
+                        Path(out))
 helper.close()
 try:
     os.kill(pid, 0)
@@ -90,11 +96,11 @@ def test_the_helper_draws_the_same_files_while_its_parent_imports_nothing_heavy(
         assert (out / name).read_bytes() == (here / name).read_bytes(), name
 
 
-@pytest.mark.parametrize("mode", ["killed", "missing"])
+@pytest.mark.parametrize("mode", ["killed", "missing", "pending"])
 def test_a_helper_that_cannot_draw_says_so_and_is_reaped(tmp_path, mode):
     _, _, out, seen = probe(tmp_path, mode)
     assert seen == {"drawn": None, "heavy": [], "reaped": True}
-    assert not any(out.glob("*.png"))
+    assert not any(out.glob("*.png")) and not any(out.glob(".*"))
 
 
 def test_sigterm_to_the_command_leaves_no_helper(tmp_path):

@@ -9,6 +9,7 @@ processes (the second traces and compiles nothing).
 
 from __future__ import annotations
 
+import os
 from dataclasses import replace
 
 import jax
@@ -153,6 +154,16 @@ def test_a_damaged_entry_is_deleted_and_compiled_again(stored, kept):
     assert_same_bits(out, reference)
     assert len(names) == 2 and names[1].startswith(names[0] + "_")
     assert_same_bits(executables._load(kept / name)(*args), reference)
+
+
+@pytest.mark.parametrize("kind", ["folder", "fifo"])
+def test_an_entry_that_is_no_file_is_never_read(tmp_path, kind):
+    """A folder or a FIFO where an entry belongs: one warning, no hang, no crash."""
+    path = tmp_path / "simulate_recorded-0.pkl"
+    path.mkdir() if kind == "folder" else os.mkfifo(path)
+    with pytest.warns(IblfWarning, match="cached executable"):
+        assert executables._load(path) is None
+    assert path.is_dir() if kind == "folder" else not path.exists()
 
 
 def test_off_without_a_folder(monkeypatch):
