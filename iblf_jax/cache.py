@@ -75,7 +75,8 @@ def machine_folder(environ=os.environ) -> str:
 
 def private_folder(folder: Path) -> str | None:
     """Create `folder` private to the user (mode 0700) if it is missing; the reason it
-    cannot be trusted (None when it can): not a folder, another user's, writable by others."""
+    cannot be trusted or used (None when it can): not a folder, another user's, writable
+    by others, not writable by the user."""
     try:
         folder.mkdir(mode=0o700, parents=True, exist_ok=True)
         st = folder.stat()
@@ -88,6 +89,8 @@ def private_folder(folder: Path) -> str | None:
     if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
         return (f"the compilation cache {folder} can be written by others "
                 f"(mode {stat.S_IMODE(st.st_mode):o}); a cached program runs as you")  # fmt: skip
+    if not os.access(folder, os.W_OK | os.X_OK):  # read-only (a mode, a read-only mount)
+        return f"the compilation cache {folder} cannot be written"
     return None
 
 

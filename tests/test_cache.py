@@ -151,6 +151,9 @@ def test_the_trust_rule(tmp_path, monkeypatch):
         f"the compilation cache {new} belongs to another user (uid {new.stat().st_uid})"
     )
     monkeypatch.undo()
+    monkeypatch.setattr(os, "access", lambda path, mode: False)  # as a read-only mount says
+    assert cache.private_folder(new) == f"the compilation cache {new} cannot be written"
+    monkeypatch.undo()
     (tmp_path / "file").write_text("")
     assert cache.private_folder(tmp_path / "file").endswith("(File exists)")
 
