@@ -117,7 +117,8 @@ def simulate_into(cfg: Config, out: Path, figures: bool = True, drawer=None) -> 
     if cfg.simulation.coarse_dt is not None:  # a graded step (docs/design.md §3.7)
         meta.update(coarse_dt=cfg.simulation.coarse_dt, coarse_from=cfg.simulation.coarse_from)
     write_text_atomic(out / "metrics.json", json.dumps(meta, indent=2))
-    helper = figures and drawer is not None
-    if figures and not (helper and drawer.draw(out / "trajectory.parquet", cfg, out, len(traj))):
-        report.single_run_figures(traj, cfg, out)
+    if figures:
+        drawn = drawer is not None and drawer.draw(out / "trajectory.parquet", cfg, out, len(traj))
+        if not drawn:  # no helper, or one that could not draw them
+            report.single_run_figures(traj, cfg, out)
     return RunResult(out, row, traj)
