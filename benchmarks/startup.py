@@ -3,6 +3,7 @@
     python benchmarks/startup.py                    # this checkout, the main job
     python benchmarks/startup.py --quick            # --set simulation.t_final=2
     python benchmarks/startup.py --source DIR       # another checkout's iblf_jax (PYTHONPATH)
+    python benchmarks/startup.py --sweep CONFIG     # the sweep run twice (configs/smoke.toml)
 
 Prints one markdown table: the wall time of `iblf --help`, `iblf sweep --help` and a
 config refused at its top level, one of a built-in plant refused in `[params]` (no JAX)
@@ -11,7 +12,9 @@ alone (median of `--repeats` fresh processes), then `iblf simulate
 CONFIG` twice into fresh folders with a fresh compilation cache (`IBLF_CACHE_DIR` in a
 temporary folder): the first run compiles, the second reads the cache. JAX's compile
 log (`JAX_LOG_COMPILES=1`) gives, for each run, the programs compiled, those read from
-the cache and the seconds XLA spent; the cache's size is measured after the runs. Last,
+the cache and the seconds XLA spent, and the programs traced; then `iblf sweep --sweep`
+twice the same way (a sweep's batches are kept whole as a single run is). The cache's
+size is measured after the runs. Last,
 the four figures of the run are drawn and saved in this process twice each: at their
 fixed layout (as `iblf simulate` draws them) and under the constrained layout with a
 tight bounding box (as they were drawn before), the best of three.
@@ -54,13 +57,16 @@ def python(args, env, cwd) -> float:
     return time.perf_counter() - t0
 
 
-def compile_log(stderr: str) -> tuple[int, int, float]:
-    """Programs compiled (or read), cache hits, seconds of XLA compilation in the log."""
+def compile_log(stderr: str) -> tuple[int, int, float, int]:
+    """Programs compiled (or read), cache hits, seconds of XLA compilation and seconds
+    of tracing, in the log."""
+    traced = sum(map(float, re.findall(r"^Finished tracing \S+ for jit in ([0-9.e-]+) sec",
+                                       stderr, re.M)))  # fmt: skip
     wanted = len(re.findall(r"^Compiling \S+ with global shapes", stderr, re.M))
     hits = len(re.findall(r"^Persistent compilation cache hit for", stderr, re.M))
     secs = sum(map(float, re.findall(r"^Finished XLA compilation of \S+ in ([0-9.e-]+) sec",
                                      stderr, re.M)))  # fmt: skip
-    return wanted, hits, secs
+    return wanted, hits, secs, traced
 
 
 def folder_mib(folder: Path) -> float:
@@ -95,6 +101,7 @@ def figure_times(out: Path, config: Path) -> list[tuple[str, float, float]]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(REPO / "configs/case1_paper.toml"))
+    ap.add_argument("--sweep", default=str(REPO / "configs/smoke.toml"), help="the sweep")
     ap.add_argument("--quick", action="store_true", help="the run to 2 s (not the main job)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--source", help="time this checkout's iblf_jax instead (PYTHONPATH)")
@@ -110,8 +117,8 @@ def main() -> None:
         (tmp / "own_plant.py").write_text(OWN_PLANT)
         env = {**env, "IBLF_CACHE_DIR": str(tmp / "cache"), "JAX_LOG_COMPILES": "1"}
         lines = [
-            "| what | wall s | programs | cache hits | XLA compile s |",
-            "|---|---|---|---|---|",
+            "| what | wall s | programs | cache hits | XLA compile s | tracing s |",
+            "|---|---|---|---|---|---|",
         ]
         quick_lines = (("iblf --help", ["--help"]), ("iblf sweep --help", ["sweep", "--help"]),
                        ("config refused at its top level", ["sweep", "top.toml"]),
@@ -119,24 +126,34 @@ def main() -> None:
                        ("a user's plant refused in [params]", ["sweep", "own.toml"]))  # fmt: skip
         for label, args in quick_lines:
             times = [iblf(args, env, tmp)[0] for _ in range(a.repeats)]
-            lines.append(f"| {label} | {statistics.median(times):.2f} | | | |")
+            lines.append(f"| {label} | {statistics.median(times):.2f} | | | | |")
         for module in ("jax", "ml_dtypes"):
             times = [python(["-c", f"import {module}"], env, tmp) for _ in range(a.repeats)]
             label = f"`python -c 'import {module}'` alone"
-            lines.append(f"| {label} | {statistics.median(times):.2f} | | | |")
+            lines.append(f"| {label} | {statistics.median(times):.2f} | | | | |")
         short = ["--set", "simulation.t_final=2", "--set", "simulation.settle_time=1"]
-        for run in ("first", "second"):
-            args = ["simulate", a.config, "--out", str(tmp / run), *(short if a.quick else [])]
+        runs = [
+            (
+                "simulate",
+                run,
+                ["simulate", a.config, "--out", str(tmp / run), *(short if a.quick else [])],
+            )
+            for run in ("first", "second")
+        ]
+        runs += [("sweep", run, ["sweep", a.sweep, "--out", str(tmp / f"sweep-{run}"), "--quiet"])
+                 for run in ("first", "second")]  # fmt: skip
+        for command, run, args in runs:
             wall, done = iblf(args, env, tmp)
             if done.returncode:
                 sys.exit(done.stderr)
-            wanted, hits, secs = compile_log(done.stderr)
-            lines.append(f"| simulate, {run} run | {wall:.1f} | {wanted} | {hits} | {secs:.1f} |")
+            wanted, hits, secs, traced = compile_log(done.stderr)
+            lines.append(f"| {command}, {run} run | {wall:.1f} | {wanted} | {hits} | {secs:.1f} "
+                         f"| {traced:.1f} |")  # fmt: skip
         cache = tmp / "cache"
         size = f"{folder_mib(cache):.1f} MiB" if cache.exists() else "no cache"
         kept = list(cache.glob("*/executables"))
         size += f", of which whole executables {folder_mib(kept[0]):.1f} MiB" if kept else ""
-        lines.append(f"\ncompilation cache after both runs: {size}\n")
+        lines.append(f"\ncompilation cache after the four runs: {size}\n")
         lines += ["| figure | fixed layout s | constrained + tight s |", "|---|---|---|"]
         for name, fixed, former in figure_times(tmp / "first", Path(a.config)):
             lines.append(f"| {name} | {fixed:.2f} | {former:.2f} |")

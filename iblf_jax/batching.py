@@ -25,6 +25,7 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
+from iblf_jax import executables
 from iblf_jax.integrate import simulate_batch
 from iblf_jax.lane_pool import pool_rollout
 from iblf_jax.params import Spec, program_key, with_traced
@@ -66,6 +67,12 @@ def batched_rollout(spec: Spec, mesh=None) -> Callable:
 
 @functools.lru_cache(maxsize=16)
 def _batched(key: Spec, mesh) -> Callable:
+    return batched_program(key, mesh)
+
+
+def batched_program(key: Spec, mesh, name: str = "run") -> Callable:
+    """The jitted batched rollout of a `program_key` key over `mesh`, named `jit_NAME`."""
+
     def run(params, traced):
         global TRACE_COUNT
         TRACE_COUNT += 1
@@ -76,6 +83,7 @@ def _batched(key: Spec, mesh) -> Callable:
                                   check_vma=False)  # fmt: skip
         return batch(params, traced)
 
+    run.__name__ = name
     return jax.jit(run)
 
 
@@ -111,6 +119,18 @@ def run_padded(
     elif drop_failed:
         cols = segmented_rollout(spec, batch, lambda n: batch_sharding(n, devices))
     else:
-        batch = jax.device_put(batch, sharding)
-        cols = jax.device_get(batched_rollout(spec, mesh=sharding.mesh)(batch))
+        cols = jax.device_get(_kept_rollout(spec, jax.device_put(batch, sharding), sharding.mesh))
     return {k: np.asarray(v)[:m] for k, v in cols.items()}
+
+
+def _kept_rollout(spec: Spec, batch: dict, mesh):
+    """`batched_rollout(spec, mesh)(batch)`, its executable kept whole where the cache
+    folder is on (`executables.run_kept`: a second sweep of the same shape neither traces
+    nor compiles it)."""
+    key, traced = program_key(spec)
+    return executables.run_kept(
+        "batched_rollout", key, (executables.mesh_text(mesh),), (batch, traced),
+        make_jit=lambda name: batched_program(key, mesh, name),
+        traced_run=lambda: batched_rollout(spec, mesh=mesh)(batch),
+        devices=list(np.asarray(mesh.devices).flat),
+    )  # fmt: skip

@@ -16,9 +16,9 @@ turn it on; importing the package does not.
   of `JAX_PLATFORMS`: XLA compiles CPU code for the host's own instruction set, which
   JAX's key does not record, so a home folder shared by a cluster's login and compute
   nodes would otherwise hand one node code built for another.
-- **Whole single runs.** Its `executables/` subfolder keeps the executable of each
-  single recorded run (`iblf simulate`) under a key computed without tracing
-  (`iblf_jax/executables.py`), so a second run neither traces nor compiles it.
+- **Whole programs.** Its `executables/` subfolder keeps the executable of each
+  single recorded run (`iblf simulate`) and sweep batch under a key computed without
+  tracing (`iblf_jax/executables.py`), so a second run neither traces nor compiles it.
 - **Trusted code.** A cached executable runs as the user: the folder is created private
   (mode 0700), and a folder owned by another user or writable by anyone else (group
   included) is not used: one line says why and the command runs without the cache.

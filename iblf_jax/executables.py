@@ -1,24 +1,28 @@
-"""Single runs kept compiled: a second `iblf simulate` neither traces nor compiles.
+"""Programs kept compiled: a second `iblf simulate` neither traces nor compiles, and a
+second sweep of the same shape neither traces nor compiles its batches.
 
 JAX's persistent compilation cache (`iblf_jax/cache.py`) saves the compile, but every
 process still traces and lowers the program to find its key: about 1 s of a second
-`iblf simulate configs/case1_paper.toml`. This cache keeps the whole executable of a
-single recorded run (`run.run_single`) under a key computed without tracing, in the same
-private folder (`<cache>/<machine>/executables/`), and loads it back in about 0.3 s.
+`iblf simulate configs/case1_paper.toml`, about 5 s of a second smoke sweep. This cache
+keeps the whole executable of a single recorded run (`run.run_single`) and of a sweep's
+batch (`batching.run_padded`, the one-scan path) under a key computed without tracing,
+in the same private folder (`<cache>/<machine>/executables/`), and loads it back in
+about 0.3 s.
 
 - **Only what the key covers.** The key hashes every source file of the package, the
   versions of Python, JAX, jaxlib and NumPy, the backend and its device, `XLA_FLAGS`, JAX's
   configuration, the program's settings (`params.program_key`: the plant and controller
-  by name, the step, the dtype, the step count) and the arguments' tree, shapes and
-  dtypes. So only the built-in plants and controllers use it: a user's plant or
+  by name, the step, the dtype, the step count), what else makes the program (the
+  record interval; the batch's device mesh) and the arguments' tree, shapes, dtypes
+  and shardings. So only the built-in plants and controllers use it: a user's plant or
   controller is code outside the package, traced as before (JAX's cache still saves
   its compile).
 - **Bit for bit.** A hit runs the executable XLA compiled for the same program on the
-  first run. Its program is named after the key (`jit_simulate_recorded_<key>` in JAX's
-  compile log), so JAX's own cache does not hand back an executable loaded from disk to
-  be stored again: such an executable serializes without its kernels (XLA:CPU). Where
-  it does (an entry deleted while JAX's stayed), the program is compiled once more
-  under a new name, and that executable is kept.
+  first run. Its program is named after the key (`jit_simulate_recorded_<key>` or
+  `jit_batched_rollout_<key>` in JAX's compile log), so JAX's own cache does not hand
+  back an executable loaded from disk to be stored again: such an executable serializes
+  without its kernels (XLA:CPU). Where it does (an entry deleted while JAX's stayed),
+  the program is compiled once more under a new name, and that executable is kept.
 - **Damage.** An entry that does not load, or fails when run, is deleted with a
   one-line warning and the run goes the traced way; the rows are the same.
 - **Trusted code**, as JAX's cache: the folder is the compilation cache's, created
@@ -47,6 +51,7 @@ from iblf_jax.files import write_atomic
 FORMAT = 1  # the layout of an entry: (FORMAT, executable, input tree, output tree)
 _folder: list[Path | None] = [None]  # set by `cache.use_compilation_cache`
 _jax_cache_hits = [0]  # counted by `_listen` while this module compiles
+_in_process: dict[Path, object] = {}  # entry path -> its executable, once loaded or compiled
 
 
 def set_folder(folder: Path | None) -> None:
@@ -99,21 +104,43 @@ def _settings(key) -> list[str] | None:
 def entry_key(key, record_every: int, args) -> str | None:
     """The hex key of the executable of `simulate_recorded(key, record_every)` for `args`,
     or None when the cache cannot vouch for it (`_settings`)."""
+    return program_digest(key, (f"record_every={record_every}",), args)
+
+
+def mesh_text(mesh) -> str:
+    """A device mesh as stable text: its axes and its devices' ids, in order."""
+    return f"mesh={tuple(mesh.axis_names)}:{np.asarray(mesh.device_ids).tolist()}"
+
+
+def program_digest(key, extra: tuple[str, ...], args) -> str | None:
+    """The hex key of the executable of the program of `key`, made also of `extra`
+    (settings outside `key` that change it, as text), for `args`; None when the cache
+    cannot vouch for it (`_settings`)."""
     import jaxlib
 
     settings = _settings(key)
     if settings is None or jax.config.jax_default_device is not None:
         return None  # code from outside the package; a device of the user's choosing
     leaves, tree = jax.tree.flatten(args)
-    avals = [(np.shape(x), str(getattr(x, "dtype", type(x).__name__))) for x in leaves]
+    avals = [(np.shape(x), str(getattr(x, "dtype", type(x).__name__)), _placement(x))
+             for x in leaves]  # fmt: skip
     device = jax.devices()[0]
     config = sorted((k, repr(v)) for k, v in jax.config.values.items() if k not in _IRRELEVANT)
     parts = [f"format={FORMAT}", sys.version, source_digest(), jax.__version__, jaxlib.__version__,
              np.__version__, device.platform, device.client.platform_version,
              device.device_kind, os.environ.get("XLA_FLAGS", ""), repr(config), *settings,
-             f"record_every={record_every}", str(tree),
-             repr(avals)]  # fmt: skip
+             *extra, str(tree), repr(avals)]  # fmt: skip
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:32]
+
+
+def _placement(x) -> str:
+    """Where an argument lives: its sharding's mesh and partition, or "host"."""
+    sharding = getattr(x, "sharding", None)
+    if sharding is None:
+        return "host"
+    if isinstance(sharding, jax.sharding.NamedSharding):
+        return f"{mesh_text(sharding.mesh)}:{sharding.spec}"
+    return f"{type(sharding).__name__}:{sorted(d.id for d in sharding.device_set)}"
 
 
 def _listen(event: str, **kwargs) -> None:
@@ -126,8 +153,9 @@ def _listening() -> None:
     jax.monitoring.register_event_listener(_listen)
 
 
-def _load(path: Path):
-    """The executable in `path`, None when there is none (a damaged one is deleted)."""
+def _load(path: Path, devices: list):
+    """The executable in `path` for `devices`, None when there is none (a damaged one
+    is deleted)."""
     from jax.experimental.serialize_executable import deserialize_and_load
 
     try:
@@ -143,7 +171,7 @@ def _load(path: Path):
         fmt, blob, in_tree, out_tree = pickle.loads(data)
         if fmt != FORMAT:
             raise ValueError(f"format {fmt!r}")
-        return deserialize_and_load(blob, in_tree, out_tree, execution_devices=jax.devices()[:1])
+        return deserialize_and_load(blob, in_tree, out_tree, execution_devices=devices)
     except Exception as err:  # any damage: the entry goes, the run traces as before
         _discard(path, err)
         return None
@@ -187,19 +215,34 @@ def _compile_and_store(make_jit, name: str, args, path: Path):
 
 
 def run_cached(key, record_every: int, args, make_jit, traced_run):
-    """Run `make_jit(name)(*args)` through the cache: load the stored executable, or
-    compile and store it; `traced_run()` (the usual jitted path) when the cache is off or
-    cannot vouch for the program."""
+    """Run a single recorded run `make_jit(name)(*args)` through the cache: load the
+    stored executable, or compile and store it; `traced_run()` (the usual jitted path)
+    when the cache is off or cannot vouch for the program."""
+    extra = (f"record_every={record_every}",)
+    return run_kept("simulate_recorded", key, extra, args, make_jit, traced_run,
+                    jax.devices()[:1])  # fmt: skip
+
+
+def run_kept(kind: str, key, extra: tuple[str, ...], args, make_jit, traced_run, devices):
+    """Run the program `make_jit(name)(*args)` of `key` and `extra` on `devices` through
+    the cache, its entry `<kind>-<key>.pkl`: load the stored executable, or compile and
+    store it; `traced_run()` when the cache is off or cannot vouch for the program."""
     top = folder()
-    digest = None if top is None else entry_key(key, record_every, args)
+    digest = None if top is None else program_digest(key, extra, args)
     if digest is None:
         return traced_run()
-    path = top / f"simulate_recorded-{digest}.pkl"
-    compiled = _load(path)
+    path = top / f"{kind}-{digest}.pkl"
+    if path in _in_process:  # a sweep's next chunk, a search's next batch
+        return _in_process[path](*args)
+    compiled = _load(path, devices)
     if compiled is not None:
         try:
-            return jax.block_until_ready(compiled(*args))
+            out = jax.block_until_ready(compiled(*args))
         except jax.errors.JaxRuntimeError as err:  # stored but unusable: the traced way
             _discard(path, err)
             return traced_run()
-    return _compile_and_store(make_jit, f"simulate_recorded_{digest[:12]}", args, path)(*args)
+        _in_process[path] = compiled
+        return out
+    compiled = _compile_and_store(make_jit, f"{kind}_{digest[:12]}", args, path)
+    _in_process[path] = compiled
+    return compiled(*args)

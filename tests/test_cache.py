@@ -85,6 +85,33 @@ def test_a_second_run_compiles_nothing_and_writes_the_same_trajectory(tmp_path):
     assert entry.name.startswith("simulate_recorded-")
 
 
+def test_a_second_sweep_neither_traces_nor_compiles_its_batches(tmp_path):
+    """The first sweep compiles its batch program under its entry's name; the second
+    loads it whole (no `jit_batched_rollout` to compile, nothing read from JAX's cache
+    for it) and writes the same rows, bit for bit. That a loaded batch gives the traced
+    program's columns: `tests/test_executables.py`."""
+    root = tmp_path / "cache"
+    runs = {}
+    for name in ("cold", "warm"):
+        out = tmp_path / name
+        args = ["sweep", str(REPO / "configs/smoke.toml"), "--out", str(out), "--quiet", *SHORT,
+                "--set", "sweep.samples=16", "--set", "simulation.audit=0"]  # fmt: skip
+        done = iblf(args, own_cache_env(root, JAX_LOG_COMPILES="1"), tmp_path)
+        assert done.returncode == 0, done.stderr
+        runs[name] = (out, *compiles(done.stderr))
+    (cold, cold_wanted, _), (warm, warm_wanted, warm_hits) = runs["cold"], runs["warm"]
+    batched = [w for w in cold_wanted if w.startswith("jit_batched_rollout_")]
+    assert len(batched) == 1 and not any(w.startswith("jit_batched") for w in warm_wanted)
+    assert sorted(warm_hits) == sorted(warm_wanted) == sorted(set(cold_wanted) - set(batched))
+    rows = [pd.read_parquet(out / "samples") for out in (cold, warm)]
+    assert len(rows[0]) == 16
+    assert_frame_equal(rows[0], rows[1], check_exact=True)
+    (machine,) = root.iterdir()
+    assert [p.name.split("-")[0] for p in (machine / "executables").iterdir()] == [
+        "batched_rollout"
+    ]
+
+
 def test_a_folder_others_can_write_is_refused_in_one_line(tmp_path):
     # A config refused after the process set-up: a user's plant (a config of the built-in
     # ones is refused before it), here Case 1's under another name, with a bad parameter.

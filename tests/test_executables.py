@@ -1,4 +1,4 @@
-"""Single runs kept compiled (`iblf_jax/executables.py`).
+"""Single runs and sweep batches kept compiled (`iblf_jax/executables.py`).
 
 A stored executable, loaded back, gives the traced program's outputs bit for bit; the
 key changes with every setting that changes the program and with the package's sources;
@@ -18,6 +18,8 @@ import pytest
 
 import iblf_jax as ib
 from iblf_jax import executables
+from iblf_jax import metrics as mt
+from iblf_jax.batching import batch_sharding, run_padded
 from iblf_jax.errors import IblfWarning
 from iblf_jax.integrate import compiled_simulate, recorded_program
 from iblf_jax.params import program_key
@@ -153,7 +155,7 @@ def test_a_damaged_entry_is_deleted_and_compiled_again(stored, kept):
         out = executables.run_cached(key, EVERY, args, make_jit=make_jit, traced_run=None)
     assert_same_bits(out, reference)
     assert len(names) == 2 and names[1].startswith(names[0] + "_")
-    assert_same_bits(executables._load(kept / name)(*args), reference)
+    assert_same_bits(executables._load(kept / name, jax.devices()[:1])(*args), reference)
 
 
 @pytest.mark.parametrize("kind", ["folder", "fifo"])
@@ -162,7 +164,7 @@ def test_an_entry_that_is_no_file_is_never_read(tmp_path, kind):
     path = tmp_path / "simulate_recorded-0.pkl"
     path.mkdir() if kind == "folder" else os.mkfifo(path)
     with pytest.warns(IblfWarning, match="cached executable"):
-        assert executables._load(path) is None
+        assert executables._load(path, jax.devices()[:1]) is None
     assert path.is_dir() if kind == "folder" else not path.exists()
 
 
@@ -171,3 +173,64 @@ def test_off_without_a_folder(monkeypatch):
     _spec, key, args = case()
     out = executables.run_cached(key, EVERY, args, make_jit=None, traced_run=lambda: "traced")
     assert out == "traced"
+
+
+# ---------------------------------------------------------------------------------------
+# A sweep's batch (`batching.run_padded`, the one-scan path).
+
+
+def sweep_batch(n=32):
+    """Case 1 samples over the gains and initial states, some failing at the start."""
+    rng = np.random.default_rng(1)
+    values = {k: np.full(n, v) for k, v in ib.default_params(ib.CASE1).items()}
+    values["k1"] = rng.uniform(0.2, 2.0, n)
+    values["x1_0"] = rng.uniform(-0.9, 0.9, n)
+    return values
+
+
+def test_a_sweeps_batch_is_kept_and_loads_back_bit_for_bit(kept, monkeypatch):
+    """The batch over both devices, traced without the cache, stored, then loaded (once a
+    process): the same columns bit for bit, with other parameter values and a shorter
+    horizon on the same entry; another batch size or mesh is another key."""
+    spec = ib.Spec.from_times(ib.CASE1, 0.3, 1e-3, 0.1)
+    values = sweep_batch()
+    monkeypatch.setattr(executables, "_folder", [None])
+    want = run_padded(spec, values, 32)
+    assert (want["status"] != mt.OK).any() and (want["status"] == mt.OK).any()
+    monkeypatch.setattr(executables, "_folder", [kept])
+    assert_same_bits(run_padded(spec, values, 32), want)  # compiled under its entry's name
+    (entry,) = kept.iterdir()
+    assert entry.name.startswith("batched_rollout-")
+
+    def no_compile(*a, **k):
+        raise AssertionError("compiled although the executable is stored")
+
+    monkeypatch.setattr(executables, "_compile_and_store", no_compile)
+    monkeypatch.setattr(executables, "_in_process", {})  # as in a new process
+    assert_same_bits(run_padded(spec, values, 32), want)  # loaded back
+    loads = []
+    monkeypatch.setattr(executables, "_load", lambda *a: loads.append(a))
+    other = {**values, "k1": values["k1"][::-1].copy()}
+    shorter = ib.Spec.from_times(ib.CASE1, 0.2, 1e-3, 0.1)
+    monkeypatch.setattr(executables, "_folder", [None])
+    want_other = run_padded(shorter, other, 32)
+    monkeypatch.setattr(executables, "_folder", [kept])
+    assert_same_bits(run_padded(shorter, other, 32), want_other)
+    assert [p.name for p in kept.iterdir()] == [entry.name] and loads == []  # loaded once
+
+    key, traced = program_key(spec)
+    sharding, _ = batch_sharding(32)
+    batch = jax.device_put({k: np.asarray(v, spec.jnp_dtype) for k, v in values.items()},
+                           sharding)  # fmt: skip
+    base = executables.program_digest(key, (executables.mesh_text(sharding.mesh),), (batch, traced))
+    one, _ = batch_sharding(32, jax.devices()[:1])
+    alone = jax.device_put(batch, one)
+    assert len(jax.devices()) == 2
+    assert (
+        executables.program_digest(key, (executables.mesh_text(one.mesh),), (alone, traced)) != base
+    )
+    wider = jax.device_put({k: np.concatenate([v, v]) for k, v in jax.device_get(batch).items()},
+                           sharding)  # fmt: skip
+    assert executables.program_digest(
+        key, (executables.mesh_text(sharding.mesh),), (wider, traced)
+    ) not in (None, base)
