@@ -23,8 +23,9 @@ about 0.3 s.
   back an executable loaded from disk to be stored again: such an executable serializes
   without its kernels (XLA:CPU). Where it does (an entry deleted while JAX's stayed),
   the program is compiled once more under a new name, and that executable is kept.
-- **Damage.** An entry that does not load, or fails when run, is deleted with a
-  one-line warning and the run goes the traced way; the rows are the same.
+- **Damage.** An entry that does not load, fails when run, or holds another file's name
+  (copied or renamed) is deleted with a one-line warning and the run goes the traced
+  way; the rows are the same.
 - **Trusted code**, as JAX's cache: the folder is the compilation cache's, created
   private and not used when others can write it.
 """
@@ -48,7 +49,8 @@ import numpy as np
 from iblf_jax.errors import IblfWarning
 from iblf_jax.files import write_atomic
 
-FORMAT = 1  # the layout of an entry: (FORMAT, executable, input tree, output tree)
+# The layout of an entry: (FORMAT, its own file name, executable, input tree, output tree).
+FORMAT = 2
 _folder: list[Path | None] = [None]  # set by `cache.use_compilation_cache`
 _jax_cache_hits = [0]  # counted by `_listen` while this module compiles
 _in_process: dict[Path, object] = {}  # entry path -> its executable, once loaded or compiled
@@ -168,9 +170,11 @@ def _load(path: Path, devices: list):
         _discard(path, err)
         return None
     try:
-        fmt, blob, in_tree, out_tree = pickle.loads(data)
+        fmt, name, blob, in_tree, out_tree = pickle.loads(data)
         if fmt != FORMAT:
             raise ValueError(f"format {fmt!r}")
+        if name != path.name:  # copied or renamed: the executable of another program
+            raise ValueError(f"it holds the entry {name!r}")
         return deserialize_and_load(blob, in_tree, out_tree, execution_devices=devices)
     except Exception as err:  # any damage: the entry goes, the run traces as before
         _discard(path, err)
@@ -203,7 +207,7 @@ def _compile_and_store(make_jit, name: str, args, path: Path):
         compiled = make_jit(f"{name}_{secrets.token_hex(4)}").lower(*args).compile()
     try:
         blob, in_tree, out_tree = serialize(compiled)
-        data = pickle.dumps((FORMAT, blob, in_tree, out_tree))
+        data = pickle.dumps((FORMAT, path.name, blob, in_tree, out_tree))
     except Exception as err:  # a backend or program that cannot be serialized: not kept
         warnings.warn(f"could not keep the executable in {path} ({err})", IblfWarning, stacklevel=3)
         return compiled
@@ -238,7 +242,7 @@ def run_kept(kind: str, key, extra: tuple[str, ...], args, make_jit, traced_run,
     if compiled is not None:
         try:
             out = jax.block_until_ready(compiled(*args))
-        except jax.errors.JaxRuntimeError as err:  # stored but unusable: the traced way
+        except Exception as err:  # stored but unusable (its run fails): the traced way
             _discard(path, err)
             return traced_run()
         _in_process[path] = compiled

@@ -158,6 +158,18 @@ def test_a_damaged_entry_is_deleted_and_compiled_again(stored, kept):
     assert_same_bits(executables._load(kept / name, jax.devices()[:1])(*args), reference)
 
 
+def test_an_entry_copied_to_another_key_is_not_run(stored, kept):
+    """Another program's executable under this key's name (a copied or renamed file)
+    is deleted with a warning, never run."""
+    _, data, _, _ = stored
+    _spec, key, args = case()
+    other = kept / f"simulate_recorded-{executables.entry_key(key, 5, args)}.pkl"
+    other.write_bytes(data)  # the executable recorded every 10 steps, named for every 5
+    with pytest.warns(IblfWarning, match="deleted the unusable cached executable.*holds the entry"):
+        assert executables._load(other, jax.devices()[:1]) is None
+    assert not other.exists()
+
+
 @pytest.mark.parametrize("kind", ["folder", "fifo"])
 def test_an_entry_that_is_no_file_is_never_read(tmp_path, kind):
     """A folder or a FIFO where an entry belongs: one warning, no hang, no crash."""
