@@ -302,6 +302,22 @@ def test_overwrite_refuses_foreign_files_inside_the_sweep_folders(tmp_path, wher
     assert sorted(str(p.relative_to(out)) for p in out.rglob("*")) == before
 
 
+@pytest.mark.parametrize("name", ["meta.json", "config.toml", "summary.md"])
+def test_overwrite_refuses_a_folder_where_a_file_of_ours_belongs(tmp_path, name):
+    """`meta.json/` (or another of the sweep's files) as a folder: refused before
+    anything is deleted, not half-way through the deleting, and no lock file is left."""
+    out = tmp_path / "D"
+    run_sweep(config(), out, quiet=True, report=True)
+    (out / name).unlink()
+    (out / name).mkdir()
+    (out / name / "notes.txt").write_text("mine")
+    (out / ".lock").unlink()
+    before = sorted(str(p.relative_to(out)) for p in out.rglob("*"))
+    with pytest.raises(ValueError, match=rf"did not write: \['{re.escape(name)}/'\]; nothing"):
+        run_sweep(config(), out, quiet=True, report=False, overwrite=True)
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*")) == before
+
+
 # ---------------------------------------------------------------- 6. degenerate summaries
 
 

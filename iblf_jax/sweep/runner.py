@@ -86,7 +86,7 @@ def check_size(plan: SweepPlan) -> None:
         )
 
 
-def _precheck(store: Store, resume: bool, overwrite: bool) -> None:
+def _precheck(store: Store, resume: bool, overwrite: bool, also=()) -> None:
     """The refusals `_prepare` would make, checked before the lock file is created, so a
     refused sweep leaves nothing behind (`_prepare` repeats them under the lock)."""
     if store.out.exists() and not store.out.is_dir():
@@ -103,6 +103,8 @@ def _precheck(store: Store, resume: bool, overwrite: bool) -> None:
             f"{store.out} is not empty; use --resume to complete the sweep in it, "
             "or --overwrite to replace it"
         )
+    if overwrite:
+        store.refuse_foreign(also)
 
 
 def _prepare(store: Store, text: str, resume: bool, overwrite: bool, also=()) -> None:
@@ -314,7 +316,7 @@ def run_sweep(
         require_x64("float64")
     scheduler, where = _scheduler(cfg, scheduler)
     store = Store(out)
-    _precheck(store, resume, overwrite)
+    _precheck(store, resume, overwrite, also_owned)
     own = executor is None  # connect (or start a LocalCluster) before writing anything
     executor = executor or make_executor(scheduler, cfg.execution.retries, where)
     with contextlib.ExitStack() as outer:

@@ -281,16 +281,15 @@ class Store:
 
     # ------------------------------------------------------------ clearing
 
-    def clear(self, also: Sequence[str] = ()) -> None:
-        """Remove what a sweep writes, and nothing else; refuse before deleting anything.
-
-        `also`: top-level files that the command running the sweep writes beside it (the
-        sensitivity analysis' own), removed with the rest under the same lock.
-        """
+    def foreign(self, also: Sequence[str] = ()) -> list[str]:
+        """What the folder holds that a sweep did not write (`also`: as in `clear`), which
+        `--overwrite` refuses to delete: other files, and a folder where a file of ours
+        belongs (a `meta.json/` folder: unlinking it would fail half-way)."""
         ours = (*TOP_FILES, *also)
         foreign = []
         for p in self.contents():
-            if p.name in ours or TMP_RE.fullmatch(p.name) or DAMAGED_RE.fullmatch(p.name):
+            named = p.name in ours or TMP_RE.fullmatch(p.name) or DAMAGED_RE.fullmatch(p.name)
+            if named and (p.is_symlink() or not p.is_dir()):
                 continue
             if p.name == SAMPLES_DIR and p.is_dir():
                 foreign += [f"{SAMPLES_DIR}/{q.name}" for q in p.iterdir()
@@ -301,12 +300,25 @@ class Store:
                             if not (q.is_file() and (q.suffix == ".png"
                                                      or TMP_RE.fullmatch(q.name)))]  # fmt: skip
             else:
-                foreign.append(p.name)
-        if foreign:
+                foreign.append(p.name + ("/" if p.is_dir() else ""))
+        return sorted(foreign)
+
+    def refuse_foreign(self, also: Sequence[str] = ()) -> None:
+        """Refuse `--overwrite` of a folder holding what a sweep did not write."""
+        if foreign := self.foreign(also):
             raise IblfError(
                 f"--overwrite: {self.out} holds files a sweep did not write: "
-                f"{sorted(foreign)[:5]}; nothing was deleted"
+                f"{foreign[:5]}; nothing was deleted"
             )
+
+    def clear(self, also: Sequence[str] = ()) -> None:
+        """Remove what a sweep writes, and nothing else; refuse before deleting anything.
+
+        `also`: top-level files that the command running the sweep writes beside it (the
+        sensitivity analysis' own), removed with the rest under the same lock.
+        """
+        ours = (*TOP_FILES, *also)
+        self.refuse_foreign(also)
         for name in ours:
             (self.out / name).unlink(missing_ok=True)
         for p in self.out.iterdir():
