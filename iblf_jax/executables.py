@@ -26,12 +26,16 @@ about 0.3 s.
 - **Damage.** An entry that does not load, fails when run, or holds another file's name
   (copied or renamed) is deleted with a one-line warning and the run goes the traced
   way; the rows are the same.
+- **Size.** The entries take at most `MAX_BYTES` (2 GiB): storing one deletes the least
+  recently used (loaded or stored) beyond that. A new package version makes new keys,
+  so its entries replace the old ones as they are used.
 - **Trusted code**, as JAX's cache: the folder is the compilation cache's, created
   private and not used when others can write it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -53,6 +57,7 @@ from iblf_jax.files import write_atomic
 FORMAT = 2
 _folder: list[Path | None] = [None]  # set by `cache.use_compilation_cache`
 _jax_cache_hits = [0]  # counted by `_listen` while this module compiles
+MAX_BYTES = 2 * 2**30  # the most the entries may take: the least recently used go first
 _in_process: dict[Path, object] = {}  # entry path -> its executable, once loaded or compiled
 
 
@@ -215,7 +220,30 @@ def _compile_and_store(make_jit, name: str, args, path: Path):
         write_atomic(path, lambda f: f.write(data))
     except OSError as err:
         warnings.warn(f"could not keep the executable in {path} ({err})", IblfWarning, stacklevel=3)
+        return compiled
+    evict(path.parent, keep=path)
     return compiled
+
+
+def evict(folder: Path, keep: Path, limit: int | None = None) -> None:
+    """Delete the least recently used entries of `folder` (by modification time, which
+    a load renews) until they take at most `limit` bytes (`MAX_BYTES`); never `keep`."""
+    limit = MAX_BYTES if limit is None else limit
+    entries = []
+    for path in folder.glob("*.pkl"):
+        try:
+            st = path.lstat()
+        except OSError:
+            continue
+        if stat.S_ISREG(st.st_mode):
+            entries.append((st.st_mtime, st.st_size, path))
+    total = sum(size for _, size, _ in entries)
+    for _, size, path in sorted(entries):
+        if total <= limit:
+            return
+        if path != keep:
+            path.unlink(missing_ok=True)
+            total -= size
 
 
 def run_cached(key, record_every: int, args, make_jit, traced_run):
@@ -246,6 +274,8 @@ def run_kept(kind: str, key, extra: tuple[str, ...], args, make_jit, traced_run,
             _discard(path, err)
             return traced_run()
         _in_process[path] = compiled
+        with contextlib.suppress(OSError):
+            os.utime(path)  # recently used: the last to be evicted
         return out
     compiled = _compile_and_store(make_jit, f"{kind}_{digest[:12]}", args, path)
     _in_process[path] = compiled

@@ -83,7 +83,9 @@ def test_a_stored_run_loads_back_bit_for_bit(stored, kept, monkeypatch):
 
     monkeypatch.setattr(executables, "_compile_and_store", no_compile)
     assert_same_bits(first, reference)  # the first run, compiled under its own name
+    os.utime(kept / name, (1, 1))
     assert_same_bits(run(spec, key, args), reference)  # loaded back
+    assert (kept / name).stat().st_mtime > 1  # and marked used: the last to be evicted
     # Parameter values are arguments: other values run the same stored program.
     p = {**args[0], "k1": args[0]["k1"] * 2}
     assert executables.entry_key(key, EVERY, (p, args[1])) == executables.entry_key(
@@ -168,6 +170,24 @@ def test_an_entry_copied_to_another_key_is_not_run(stored, kept):
     with pytest.warns(IblfWarning, match="deleted the unusable cached executable.*holds the entry"):
         assert executables._load(other, jax.devices()[:1]) is None
     assert not other.exists()
+
+
+def test_the_least_recently_used_entries_go_beyond_the_limit(tmp_path):
+    """Oldest first, down to the limit; the entry just stored stays even when it is the
+    oldest; what is not an entry is left alone."""
+    sizes = {"a": 300, "b": 200, "c": 100, "d": 400}  # used in this order, a first
+    for age, (name, size) in enumerate(sizes.items()):
+        path = tmp_path / f"simulate_recorded-{name}.pkl"
+        path.write_bytes(b"x" * size)
+        os.utime(path, (1000 + age, 1000 + age))
+    (tmp_path / "notes.txt").write_bytes(b"y" * 5000)
+    (tmp_path / "folder.pkl").mkdir()
+    executables.evict(tmp_path, keep=tmp_path / "simulate_recorded-a.pkl", limit=750)
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == ["folder.pkl", "notes.txt", "simulate_recorded-a.pkl",
+                    "simulate_recorded-d.pkl"]  # fmt: skip
+    executables.evict(tmp_path, keep=tmp_path / "simulate_recorded-d.pkl", limit=750)
+    assert len(list(tmp_path.iterdir())) == 4  # 700 bytes: nothing more to delete
 
 
 @pytest.mark.parametrize("kind", ["folder", "fifo"])
