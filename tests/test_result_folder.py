@@ -551,7 +551,7 @@ def test_the_other_commands_default_folders_are_ignored_by_a_sweep(
     assert_frame_equal(read_rows(out), reference, check_exact=True)
     assert {name: (out / name).read_text() for name in theirs} == theirs
     (out / "notes").mkdir()
-    with pytest.raises(ValueError, match=r"did not write: \['notes'\]; nothing was deleted"):
+    with pytest.raises(ValueError, match=r"did not write: \['notes/'\]; nothing was deleted"):
         run_sweep(config(), None, quiet=True, report=False, overwrite=True)
     with pytest.raises(ValueError, match="is not empty"):
         run_sweep(config(), None, quiet=True, report=False)
