@@ -4,7 +4,19 @@ The test process is set up as the `iblf` command sets up its own (`iblf_jax.setu
 before JAX starts: one XLA CPU device per core, float64 on), as diffrax's tests enable
 x64 in their conftest; importing the package itself changes nothing
 (`tests/test_process.py`). float32 runs ask for it through `Spec.dtype`. Horizons are
-short by default; anything over about 10 s is marked `slow`.
+short by default.
+
+The suite has two tiers. The quick tier, the plain `pytest` of the README, holds every
+test that compiles no large rollout program of its own, plus one representative of each
+command and of each numerics check on the paper's cases (the smoke sweep and `iblf
+simulate` through the command line, the frozen rollout against scipy's DOP853, the
+projection against the numpy reference, a user's controller, a kept executable). The
+full tier, marked `slow`, holds the rest: the located, graded and tsit5 steps, other
+dtypes, the baselines' sweeps, the order studies, Dask and the segmented and pooled
+rollouts, each of which compiles programs no quick test needs. `pytest --full` runs
+both; `pytest -m slow` the full tier alone; `.ci/run` runs the quick tier, then the full.
+A test goes in the full tier when its own programs take more than a few seconds to
+compile and another quick test already covers its command or its concept.
 
 The whole session, and every process a test starts, shares one JAX persistent
 compilation cache in a fresh temporary folder (`pytest_configure`): many tests compile
@@ -94,8 +106,26 @@ def pytest_xdist_make_scheduler(config, log):
     return SharedProgramScheduling(config, log)
 
 
+def pytest_addoption(parser):
+    parser.addoption("--full", action="store_true",
+                     help="run the full tier too: the tests marked slow (see README)")  # fmt: skip
+
+
+def _quick_tier(config, items):
+    """Without `--full` or a `-m` of its own, the run leaves out the tests marked `slow`
+    (the full tier, which `.ci/run` runs after the quick one)."""
+    if config.getoption("full") or config.getoption("markexpr"):
+        return items
+    slow = [item for item in items if item.get_closest_marker("slow")]
+    if slow:
+        config.hook.pytest_deselected(items=slow)
+    return [item for item in items if not item.get_closest_marker("slow")]
+
+
 def pytest_collection_modifyitems(session, config, items):
-    """The longest files first (`LONGEST_FIRST`), each file's tests in their own order."""
+    """The quick tier unless asked for more (`_quick_tier`); the longest files first
+    (`LONGEST_FIRST`), each file's tests in their own order."""
+    items[:] = _quick_tier(config, items)
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     group = {name: g[0] for g in SHARED_PROGRAMS for name in g}
     order = {name: (rank.get(group.get(name, name), len(rank)), rank.get(name, len(rank)))

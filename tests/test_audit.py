@@ -38,6 +38,7 @@ def _toml(raw: dict) -> str:
     return to_toml(parse_config(raw))
 
 
+@pytest.mark.slow
 def test_audit_passes_on_the_smoke_sweep_at_its_dt(tmp_path):
     cfg = load_config("configs/smoke.toml")
     out = run_sweep(cfg, tmp_path / "smoke", quiet=True, report=False)
@@ -56,6 +57,7 @@ def test_audit_passes_on_the_smoke_sweep_at_its_dt(tmp_path):
     assert json.loads((out / "meta.json").read_text())["audit"] == audit
 
 
+@pytest.mark.slow
 def test_audit_flags_a_dt_too_large_for_a_stiff_sample(tmp_path, capsys):
     path = tmp_path / "stiff.toml"
     path.write_text(_toml(STIFF))
@@ -75,6 +77,7 @@ def test_audit_flags_a_dt_too_large_for_a_stiff_sample(tmp_path, capsys):
     assert "FLAGGED" in (tmp_path / "s" / "summary.md").read_text().split("## Worst value")[0]
 
 
+@pytest.mark.slow
 def test_audit_off(tmp_path):
     raw = {**STIFF, "simulation": {**STIFF["simulation"], "audit": 0}}
     out = run_sweep(parse_config(raw), tmp_path / "off", quiet=True, report=False)
@@ -157,6 +160,7 @@ def test_audit_settings_are_checked(sim, key):
         parse_config({"name": "a", "plant": "case1", "params": {"audit": 3}})
 
 
+@pytest.mark.slow
 def test_the_audit_pool_of_a_large_sweep_keeps_its_worst_and_stiffest_picks(tmp_path, monkeypatch):
     """Beyond `POOL_ROWS`, the audit picks from a part-by-part pool: the worst and the
     stiffest samples must be exactly those of all rows (ground truth: all rows at once)."""

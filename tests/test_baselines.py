@@ -187,6 +187,7 @@ CASES = [
 ]  # fmt: skip
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("plant", "controller", "overrides"), CASES)
 def test_both_paths_match_scipy(plant, controller, overrides):
     """The reference path's trajectory every 0.1 s, and both paths' metrics over every
@@ -347,6 +348,7 @@ def test_vdot_matches_analytic(plant, controller):
 WIDE = dict(kb2=2.4, c_theta1=1e3, c_theta2=1e3)  # leave z_2, z_3 room: z_1 is tested
 
 
+@pytest.mark.slow
 def test_blf_keeps_z1_below_kb1_where_quadratic_does_not():
     """Case 1 from z_1(0) = 0.25 (kb_1 = 0.3), uc = 30: the BLF run comes within 7 % of
     kb_1 (max |z_1| = 0.279 observed) and stays below it at every step end of the
@@ -368,6 +370,7 @@ def test_blf_keeps_z1_below_kb1_where_quadratic_does_not():
     assert mq["z1_max"] > v["kb1"]
 
 
+@pytest.mark.slow
 def test_blf_leaving_its_domain_fails_at_the_true_time():
     """A slow first filter (tau_1 = 0.3) cannot follow the barrier's growing alpha_1 (the
     filter lag e_1 grows like g_1 z_1 and B8's e-term beats the barrier): the continuous
@@ -393,6 +396,7 @@ def test_blf_leaving_its_domain_fails_at_the_true_time():
     assert t_star - DT <= m["t_fail"] <= t_star + DT
 
 
+@pytest.mark.slow
 def test_blf_start_outside_kb_fails_at_zero():
     """The paper's Case 2 start x1(0) = 0.5 is on kb_1 = kc_1 - |yd_amp| = 0.5."""
     m = fast_metrics(ib.MANIPULATOR, "blf")
@@ -437,6 +441,7 @@ def test_new_kb_value_does_not_recompile():
     assert spec_of(ib.MANIPULATOR, "iblf") != spec  # another controller: another compile
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("controller", ["blf", "quadratic"])
 def test_a_sweep_runs_each_variant_and_matches_single_runs(tmp_path, controller):
     """`iblf sweep` with `simulation.controller`: every row equals the single run of its

@@ -28,6 +28,7 @@ RAW = {
 }  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_search_point_is_the_sweep_row_alone_or_in_any_slot():
     cfg = parse_config(RAW)
     spec = cfg.spec()

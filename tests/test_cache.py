@@ -50,6 +50,7 @@ def compiles(log: str) -> tuple[list[str], list[str]]:
     return [w.replace("(", "_").rstrip(")") for w in wanted], hits
 
 
+@pytest.mark.slow
 def test_a_second_run_compiles_nothing_and_writes_the_same_trajectory(tmp_path):
     """The first run compiles its programs (the recorded run under its entry's name,
     `iblf_jax/executables.py`); the second reads the small ones from JAX's cache and
@@ -85,6 +86,7 @@ def test_a_second_run_compiles_nothing_and_writes_the_same_trajectory(tmp_path):
     assert entry.name.startswith("simulate_recorded-")
 
 
+@pytest.mark.slow
 def test_a_second_sweep_neither_traces_nor_compiles_its_batches(tmp_path):
     """The first sweep compiles its batch program under its entry's name; the second
     loads it whole (no `jit_batched_rollout` to compile, nothing read from JAX's cache

@@ -66,6 +66,7 @@ def set_hooks(path: Path, **hooks) -> None:
     path.write_text(json.dumps(hooks))
 
 
+@pytest.mark.slow
 def test_two_workers_give_the_in_process_table_bit_for_bit(tmp_path, cluster, hooks, reference):
     set_hooks(hooks)
     out = run_sweep(config(), tmp_path / "d", quiet=True, report=False,
@@ -77,6 +78,7 @@ def test_two_workers_give_the_in_process_table_bit_for_bit(tmp_path, cluster, ho
     assert meta["complete"] and meta["invocations"][-1]["executor"].startswith("tcp://")
 
 
+@pytest.mark.slow
 def test_a_dask_sweeps_audit_runs_on_a_worker(tmp_path, cluster, hooks, monkeypatch):
     """The step-size audit of a Dask sweep runs where the chunks run: with this process's
     rollout broken, the audit still completes, and it re-ran the samples an in-process
@@ -105,6 +107,7 @@ def test_a_dask_sweeps_audit_runs_on_a_worker(tmp_path, cluster, hooks, monkeypa
             assert g["max_rel"] == pytest.approx(w["max_rel"], rel=1e-6, abs=1e-12), w["metric"]
 
 
+@pytest.mark.slow
 def test_more_parts_than_the_window_of_tasks_in_flight(tmp_path, cluster, hooks, reference):
     """11 parts on 2 workers: beyond the executor's first window of submitted tasks
     (`max(8, 4 * workers)`), each finished task lets the next one in, to the last part."""
@@ -122,6 +125,7 @@ def test_more_parts_than_the_window_of_tasks_in_flight(tmp_path, cluster, hooks,
     assert meta["complete"] and meta["invocations"][-1]["samples_run"] == 22
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_chunk_loses_nothing(tmp_path, cluster, hooks, reference):
     marker = tmp_path / "died"
     set_hooks(hooks, exit_at=[1, 4], exit_marker=str(marker))
@@ -134,6 +138,7 @@ def test_a_worker_killed_mid_chunk_loses_nothing(tmp_path, cluster, hooks, refer
     set_hooks(hooks)
 
 
+@pytest.mark.slow
 def test_a_chunk_that_always_raises_is_reported_and_the_rest_is_written(
     tmp_path, cluster, hooks, reference
 ):
@@ -152,6 +157,7 @@ def test_a_chunk_that_always_raises_is_reported_and_the_rest_is_written(
     assert json.loads((out / "meta.json").read_text())["failed_parts"] == []
 
 
+@pytest.mark.slow
 def test_a_killed_client_resumes_locally(tmp_path, reference, capsys):
     """`iblf sweep --scheduler local:2` killed with SIGKILL; `--resume` in-process ends it."""
     from test_result_folder import cli_proc, wait_for_parts
@@ -175,6 +181,7 @@ def test_a_killed_client_resumes_locally(tmp_path, reference, capsys):
     assert_frame_equal(read_rows(out), reference, check_exact=True)
 
 
+@pytest.mark.slow
 def test_sharding_one_chunk_over_two_devices_gives_the_rows_of_one():
     devices = jax.local_devices()
     assert len(devices) >= 2, "the package asks XLA for one CPU device per core"

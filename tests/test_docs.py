@@ -52,6 +52,7 @@ def included_examples() -> set[str]:
 # ---------------------------------------------------------------- the site
 
 
+@pytest.mark.slow
 def test_mkdocs_build_is_strict_and_passes(tmp_path):
     env = dict(os.environ, NO_MKDOCS_2_WARNING="1")
     cmd = [sys.executable, "-m", "mkdocs", "build", "--strict", "-q", "-d", str(tmp_path)]
@@ -166,6 +167,7 @@ def quickstart(tmp_path_factory):
     return Path(folder)
 
 
+@pytest.mark.slow
 def test_quickstart_writes_a_run_and_a_sweep(quickstart):
     paper = quickstart.parent / "paper"
     assert (paper / "metrics.json").is_file() and (paper / "trajectory.parquet").is_file()
@@ -177,6 +179,7 @@ def test_quickstart_writes_a_run_and_a_sweep(quickstart):
     assert set(rows.status) <= {"ok", "state_violation", "input_violation", "infeasible"}
 
 
+@pytest.mark.slow
 def test_reading_results_reruns_a_row_alone_and_matches_it(quickstart, monkeypatch):
     monkeypatch.chdir(ROOT)
     mod = load_example("examples/reading_results.py")

@@ -72,6 +72,7 @@ def kept(tmp_path, monkeypatch):
     return tmp_path
 
 
+@pytest.mark.slow
 def test_a_stored_run_loads_back_bit_for_bit(stored, kept, monkeypatch):
     name, data, first, reference = stored
     spec, key, args = case()
@@ -129,6 +130,7 @@ def test_the_source_digest_sees_every_file(tmp_path):
     assert len({first, edited, renamed}) == 3
 
 
+@pytest.mark.slow
 def test_a_users_plant_is_not_kept(kept):
     mine = replace(ib.CASE1, name="mine")  # the same functions, but not the package's
     spec = ib.Spec.from_times(mine, 0.3, 1e-3, 0.1, step="reference")
@@ -139,6 +141,7 @@ def test_a_users_plant_is_not_kept(kept):
     assert list(kept.iterdir()) == []  # nothing kept
 
 
+@pytest.mark.slow
 def test_a_damaged_entry_is_deleted_and_compiled_again(stored, kept):
     """A damaged entry is deleted; JAX's own cache then still holds the program (the
     `stored` fixture compiled it in this process), and its copy serializes without its
@@ -220,6 +223,7 @@ def sweep_batch(n=32):
     return values
 
 
+@pytest.mark.slow
 def test_a_sweeps_batch_is_kept_and_loads_back_bit_for_bit(kept, monkeypatch):
     """The batch over both devices, traced without the cache, stored, then loaded (once a
     process): the same columns bit for bit, with other parameter values and a shorter

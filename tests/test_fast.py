@@ -46,6 +46,7 @@ def _max_rel(a, b):
     return float(np.max(np.abs(a[ok] - b[ok]) / np.maximum(np.abs(b[ok]), 1e-12), initial=0))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("projection", ["frozen", "pointwise"])
 def test_fast_equals_reference_float64(projection):
     fast, ref = _both(ib.CASE1, "float64", projection=projection)
@@ -59,6 +60,7 @@ def test_fast_equals_reference_float64(projection):
         assert _max_rel(fast[name], ref[name]) < 1e-10, name
 
 
+@pytest.mark.slow
 def test_fast_equals_reference_manipulator():
     fast, ref = _both(ib.MANIPULATOR, "float64")
     np.testing.assert_array_equal(fast["status"], ref["status"])
@@ -66,6 +68,7 @@ def test_fast_equals_reference_manipulator():
         assert _max_rel(fast[name], ref[name]) < 1e-10, name
 
 
+@pytest.mark.slow
 def test_fast_equals_reference_float32():
     """float32: the two paths round differently (eps 1.2e-7) and the loop amplifies it.
 

@@ -53,6 +53,7 @@ def gated(tmp_path_factory):
     return base, config, out, proc
 
 
+@pytest.mark.slow
 def test_a_passing_expectation_exits_0_with_a_valid_junit_report(gated):
     xmlschema = pytest.importorskip("xmlschema")  # the `test` extra installs it
     import xml.etree.ElementTree as ET

@@ -42,6 +42,7 @@ def run(t_final, dt, coarse_dt, coarse_from, settle_time=0.0, record_every=None,
 NO_PROJECTION = dict(c_theta1=1e3, c_theta2=1e3, d_amp=0.2, x2_0=-0.4)
 
 
+@pytest.mark.slow
 def test_graded_rollout_matches_scipy_dop853():
     """Case 1, 5 s: dt = 1e-3 to 1 s, then 4e-3. Both parts follow DOP853 to RK4's
     accuracy at their own step (the coarse part 4^4 = 256 times looser than the fine)."""
@@ -78,6 +79,7 @@ def weighted_metrics(rec, v, settle_time, coarse_from, weight):
     }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("settle_time", [1.5, 0.4])  # the tail after / across the switch
 def test_graded_metrics_equal_the_record_weighted_by_time(settle_time):
     """dt = 1e-3 to 0.5 s, then 4e-3 to 3 s, u_0 = 0.5 so that the transient weighs in
@@ -100,6 +102,7 @@ def test_graded_metrics_equal_the_record_weighted_by_time(settle_time):
         assert float(m[name]) == pytest.approx(float(ref[name]), rel=5e-3), name
 
 
+@pytest.mark.slow
 def test_a_failure_in_the_coarse_part_is_on_the_coarse_grid():
     """alpha_2d reaches its bound at about 0.038 s; with the coarse step from 0.01 s the
     failure is found at a coarse step end, within a step of DOP853's crossing."""
@@ -121,6 +124,7 @@ def test_a_failure_in_the_coarse_part_is_on_the_coarse_grid():
     np.testing.assert_array_equal(rec.alive, rec.t < t_fail - 0.5 * dt2)
 
 
+@pytest.mark.slow
 def test_located_graded_batch_equals_frozen_single_runs_without_switches():
     """The located projection's batched scan over both pieces (`run_padded`) against one
     frozen `simulate` per sample, on samples whose weights never reach their ball (the
@@ -189,6 +193,7 @@ def test_a_gradient_search_refuses_a_graded_step():
         parse_config(raw)
 
 
+@pytest.mark.slow
 def test_a_graded_sweep_records_both_steps_and_its_audit_halves_both(tmp_path):
     """A small graded sweep: `meta.json`, the audit's record and `summary.md` name both
     steps; the audit's re-run is the graded step at half of each (checked against a
@@ -226,6 +231,7 @@ def test_a_graded_sweep_records_both_steps_and_its_audit_halves_both(tmp_path):
     assert "coarse" not in uniform.to_dict()  # a uniform step's record, as before
 
 
+@pytest.mark.slow
 def test_a_graded_simulate_records_each_piece_at_its_own_step():
     """`iblf simulate`'s trajectory: every 0.01 s (10 fine steps) to 0.5 s, then every
     0.01 s again (5 coarse steps), then t_final; the row at 0.5 s is the state a run

@@ -151,6 +151,7 @@ STIFF = dict(c_theta1=1e3, c_theta2=1e3, tau1=0.01, tau2=0.005)  # dt / tau2 = 0
 NON_STIFF = dict(c_theta1=1e3, c_theta2=1e3)  # tau = 0.067, 0.033
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("overrides", "tol_u"),
     [pytest.param(NON_STIFF, 1e-4, id="non-stiff"), pytest.param(STIFF, 1e-3, id="stiff")],
@@ -171,6 +172,7 @@ def test_closed_loop_matches_dop853(overrides, tol_u):
     assert err[:, 3:5].max() < 2 * tol_u
 
 
+@pytest.mark.slow
 def test_order_four_on_a_smooth_problem():
     """Case 2 over 1 s with learning off (p2 = 0, the C-infinity loop of
     `test_rk4_order_is_four`): the error against DOP853 falls by ~14 from dt = 0.0125
@@ -195,6 +197,7 @@ def test_order_four_on_a_smooth_problem():
 # c. float32 against float64, the fast path against the reference step.
 
 
+@pytest.mark.slow
 def test_float32_and_fast_path():
     """Case 1 defaults with the projection acting (theta1 reaches its ball), 1 s: the
     float32 rollout within 1e-4 of float64 on every margin relative to its bound; the

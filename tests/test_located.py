@@ -118,6 +118,7 @@ def test_the_split_steps_second_half_starts_at_the_split_time():
 # The batched step: only the samples with an event take the split step.
 
 
+@pytest.mark.slow
 def test_the_batch_has_events_of_both_kinds():
     """The batch below exercises what it is for: networks caught and released."""
     spec = _spec()
@@ -127,6 +128,7 @@ def test_the_batch_has_events_of_both_kinds():
     assert np.sum(rows["theta1_ratio_max"][ok] >= 1 - 1e-9) >= 5  # caught
 
 
+@pytest.mark.slow
 def test_batched_rows_equal_single_runs_of_the_reference_step():
     """`integrate.simulate_batch` with the factored step (the split step gathered 16
     samples at a time) against every sample run on its own with the plain reference step
@@ -148,6 +150,7 @@ def test_batched_rows_equal_single_runs_of_the_reference_step():
                                    err_msg=name)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_row_does_not_depend_on_its_neighbours():
     """The batch reversed: every sample meets other samples in its split passes."""
     spec = _spec()
@@ -158,6 +161,7 @@ def test_a_row_does_not_depend_on_its_neighbours():
         np.testing.assert_array_equal(rows[name], flipped[name][::-1], err_msg=name)
 
 
+@pytest.mark.slow
 def test_located_equals_frozen_where_no_network_reaches_its_ball():
     """With balls too large to reach there is no event: the trial step is the frozen
     step, and the rows are the frozen rollout's to rounding (the scan over the batch
@@ -171,6 +175,7 @@ def test_located_equals_frozen_where_no_network_reaches_its_ball():
         np.testing.assert_allclose(loc[name], frozen[name], rtol=1e-13, atol=1e-15, err_msg=name)
 
 
+@pytest.mark.slow
 def test_float32_follows_float64():
     """float32: margins within 1e-4 of float64 on the samples ok in both."""
     values = _batch()
@@ -187,6 +192,7 @@ def test_float32_follows_float64():
 # Failed lanes dropped between segments (`sweep.drop_failed`, segments.py).
 
 
+@pytest.mark.slow
 def test_failed_lanes_dropped_give_the_one_scans_rows(monkeypatch):
     """The batch above with 34 samples outside their barrier at t = 0 and 4 with small
     input bounds (two of them fail later): the segmented rollout (two devices, per device

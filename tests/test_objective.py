@@ -70,6 +70,7 @@ def sample(request):
     return controller, batch(controller, **fixed)
 
 
+@pytest.mark.slow
 def test_robustness_is_positive_exactly_for_ok_samples(sample):
     controller, cols = sample
     value = ob.evaluate(objective("robustness", controller), cols)
@@ -80,6 +81,7 @@ def test_robustness_is_positive_exactly_for_ok_samples(sample):
     assert np.all(value[~ok] <= 0) and np.all(value[~ok] >= -1)
 
 
+@pytest.mark.slow
 def test_robustness_counts_only_the_controllers_bounds(sample):
     """The smallest relative margin over exactly the checked quantities, by hand."""
     controller, cols = sample
@@ -96,6 +98,7 @@ def test_robustness_counts_only_the_controllers_bounds(sample):
     np.testing.assert_array_equal(value[ok], np.min(rel, axis=0)[ok])
 
 
+@pytest.mark.slow
 def test_tracking_orders_failures_below_violations_below_feasible(sample):
     controller, cols = sample
     ok = cols["status"] == mt.OK
@@ -138,6 +141,7 @@ def test_an_undefined_tail_or_margin_is_the_worst_value_never_nan():
     assert ob.evaluate(objective("robustness", "iblf"), cols).tolist() == [-1.0, 0.5]
 
 
+@pytest.mark.slow
 def test_require_ok_metric_ranks_failed_samples_above_every_feasible_one(sample):
     controller, cols = sample
     ok = cols["status"] == mt.OK
@@ -149,6 +153,7 @@ def test_require_ok_metric_ranks_failed_samples_above_every_feasible_one(sample)
         assert np.all(value[~ok] >= ob.FAIL_VALUE)
 
 
+@pytest.mark.slow
 def test_blf_error_margins_against_the_recorded_trajectory():
     """`margin_z{i}` = min over step ends of `kb_i - |z_i|` (z_3 = b_hat u - alpha_2d, in
     units of u), recomputed in numpy from every recorded step end."""

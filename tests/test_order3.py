@@ -35,6 +35,7 @@ def test_order3_names_and_shapes():
     assert "margin_alpha3d" in mt.metric_names(ORDER3, "iblf")
 
 
+@pytest.mark.slow
 def test_order3_tracks_and_keeps_its_bounds():
     spec = ib.Spec.from_times(ORDER3, 8.0, 1e-3, 4.0)
     values = ib.default_params(ORDER3)
@@ -53,6 +54,7 @@ def test_order3_tracks_and_keeps_its_bounds():
     assert theta3.max() > 0 and theta3.max() <= values["c_theta3"] * (1 + 1e-12)
 
 
+@pytest.mark.slow
 def test_the_example_runs_from_a_config(tmp_path):
     """`main(short=True)` registers the plant and runs `plant = "order3"` from a config,
     on the spec (8 s, record every 10 steps) of the test above: no compile of its own."""
@@ -62,6 +64,7 @@ def test_the_example_runs_from_a_config(tmp_path):
     assert (tmp_path / "run" / "trajectory.parquet").is_file()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("x1_0", [0.2])
 def test_order3_initial_error_breaks_it_and_batches(x1_0):
     """With an initial tracking error the fast filters saturate u (see the plant's note);
@@ -79,6 +82,7 @@ def test_order3_initial_error_breaks_it_and_batches(x1_0):
     assert rows["fail_var"][0] == single["fail_var"]
 
 
+@pytest.mark.slow
 def test_a_redefined_plant_is_not_served_a_stale_compile():
     """Plants compare their f_i by identity, so the per-spec compile cache cannot hand a
     redefined plant of the same name the rollout of the old one."""

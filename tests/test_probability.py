@@ -580,6 +580,7 @@ def case1_raw(**probability) -> dict:
     }  # fmt: skip
 
 
+@pytest.mark.slow
 def test_case1_subset_agrees_with_montecarlo():
     from iblf_jax.config import parse_config
     from iblf_jax.probability.run import estimate, limit_state
@@ -595,6 +596,7 @@ def test_case1_subset_agrees_with_montecarlo():
     assert ss_.simulations < mc.simulations / 2
 
 
+@pytest.mark.slow
 def test_iblf_probability_folder_and_rerun(tmp_path, capsys):
     """The CLI writes every output, the resolved config loads back equal, and a failure
     sample's `iblf simulate` line re-runs it to a failure."""
@@ -891,6 +893,7 @@ def test_subset_search_same_seed_same_result():
     assert runs[0].values[40:].min() < runs[0].values[:40].min()
 
 
+@pytest.mark.slow
 def test_from_sweep_counts_the_search_failure_event(tmp_path):
     """A random sweep's rows give the same failure count as the limit state on the same
     points (the objective evaluated on decoded rows equals the rollout's)."""

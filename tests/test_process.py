@@ -9,6 +9,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 PROBE = r"""
 import json, os, signal, sys
 {pre}
@@ -76,6 +78,7 @@ def test_setup_is_what_turns_on_float64_and_the_cpu_devices():
     assert got["x64"] is True and got["same_env"] is False  # XLA_FLAGS asks for devices
 
 
+@pytest.mark.slow
 def test_a_float64_run_without_x64_is_refused_in_one_line():
     code = (
         "import iblf_jax as ib\n"

@@ -339,6 +339,7 @@ def test_reference_rollout_follows_numpy(projection):
         assert float(got[name]) == pytest.approx(value, rel=1e-9, abs=1e-12), name
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("projection", PROJECTIONS)
 def test_fast_rollout_follows_numpy(projection):
     """`rk4_factored.rk4_step_factored` (what a sweep runs): every metric over 3 s against the
@@ -519,6 +520,7 @@ def test_switching_reference_enters_and_leaves_the_sphere():
     assert 1.3 < switches[2][0] < 1.7
 
 
+@pytest.mark.slow
 def test_located_projection_keeps_rk4_order_through_the_switches():
     """`projection = "located"` against the switching reference: fourth order through
     the catch and release events, where the frozen step is not. Measured (u, the state

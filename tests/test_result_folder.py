@@ -111,6 +111,7 @@ def run_cli(args, capsys) -> tuple[int, str, str]:
 # ---------------------------------------------------------------- 1. one owner at a time
 
 
+@pytest.mark.slow
 def test_a_second_writer_is_refused_and_a_dead_owner_does_not_block(tmp_path, reference, capsys):
     cfg_path = write_config(tmp_path / "c.toml", config())
     out = tmp_path / "D"
@@ -144,6 +145,7 @@ def test_a_second_writer_is_refused_and_a_dead_owner_does_not_block(tmp_path, re
     assert meta["samples_run"] == 12 and meta["complete"] is True
 
 
+@pytest.mark.slow
 def test_two_resumes_at_once_do_not_both_work(tmp_path, reference):
     cfg_path = write_config(tmp_path / "c.toml", config())
     out = tmp_path / "D"
@@ -255,6 +257,7 @@ def test_a_sweep_refuses_an_invalid_base_value_of_a_varied_parameter():
 # ---------------------------------------------------------------- 4. simulate's folder
 
 
+@pytest.mark.slow
 def test_simulate_refuses_a_non_empty_folder_and_the_summary_hint_works(tmp_path, capsys):
     out = tmp_path / "D"
     run_sweep(config(), out, quiet=True, report=False)

@@ -237,6 +237,7 @@ def test_rollout_matches_scipy_dop853(simulate_case, plant, ref, overrides):
 # b. RK4's order of convergence.
 
 
+@pytest.mark.slow
 def test_rk4_order_is_four(simulate_case):
     """Case 2 over 1 s with the learning off (p2 = 0): the error at T against DOP853 for
     dt, dt/2, dt/4 falls by ~16 each time (observed orders 4.00, 4.04).
@@ -307,6 +308,7 @@ def test_frozen_projection_keeps_ball_and_converges(simulate_case):
     assert errs[2e-3] < 1e-4
 
 
+@pytest.mark.slow
 def test_pointwise_projection_overshoots_its_bound(simulate_case):
     """The literal eq. (39) evaluated inside the RK4 stages lets |theta1| creep past
     c_theta1 (docs/design.md §1.9); at dt = 1e-3 it overshoots ~0.7 % (observed), frozen never."""
@@ -365,6 +367,7 @@ def metrics_from_record(rec, values, spec, settle_time):
     return m, tail
 
 
+@pytest.mark.slow
 def test_online_metrics_equal_recorded(simulate_case):
     """Case 1 (b_hat = 1.25 so that `margin_alpha2d` is visibly in units of u, u_0 = 0.5
     so that the t = 0 sample counts in u_rms), 3 s with the tail from 1.5 s: the scan's
@@ -407,6 +410,7 @@ NAMES1 = mt.fail_var_names(ib.CASE1, "iblf")
 FAIL_KW = dict(t_final=2.0, dt=1e-3, settle_time=0.02, record_every=1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("overrides", "status", "var"),
     [
@@ -449,6 +453,7 @@ def test_alpha1d_infeasible_at_start_is_real():
 INFEASIBLE_X10 = 0.6
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("c_theta", [None, 1e3], ids=["defaults", "no-proj"])
 def test_infeasible_alpha2d_then_frozen(simulate_case, c_theta):
     kw = {} if c_theta is None else dict(c_theta1=c_theta, c_theta2=c_theta)
@@ -500,6 +505,7 @@ def _rel(a, b):
     return abs(float(a) - float(b)) / abs(float(b))
 
 
+@pytest.mark.slow
 def test_float32_metrics_and_dtypes(simulate_case):
     """Case 1 defaults, 5 s, float32 vs float64. z1_max is reached at the start, before
     the projection matters: float32 rounding (u = 6e-8) amplified by the loop's O(1e2)
@@ -522,6 +528,7 @@ def test_float32_metrics_and_dtypes(simulate_case):
         assert _rel(r32.metrics[name], r64.metrics[name]) < 1e-2, name
 
 
+@pytest.mark.slow
 def test_float32_without_projection_tracks_float64(simulate_case):
     """Projection inactive: float32 follows float64 to float32 rounding times the loop's
     sensitivity (z1 within 1e-5; ~1e-6 observed), metrics to rel 1e-4."""
@@ -537,6 +544,7 @@ def test_float32_without_projection_tracks_float64(simulate_case):
         assert _rel(r32.metrics[name], r64.metrics[name]) < 1e-4, name
 
 
+@pytest.mark.slow
 def test_float32_frozen_projection_tracks_float64(simulate_case):
     kw = dict(t_final=5.0, dt=1e-3, settle_time=2.0, record_every=100)
     r32 = simulate_case(ib.CASE1, dtype="float32", **kw)
@@ -546,6 +554,7 @@ def test_float32_frozen_projection_tracks_float64(simulate_case):
     assert dz < 1e-5
 
 
+@pytest.mark.slow
 def test_recorded_trajectory_has_every_record_time_when_t_final_is_not_a_multiple():
     """t_final = 0.05 s with record_dt = 0.02 s: rows at 0, 0.02, 0.04 and 0.05, and the
     row at 0.04 is the end state of a run that stops there (ground truth: that run)."""

@@ -108,6 +108,7 @@ def test_failed_samples_are_ordered_by_t_fail():
     assert ob.evaluate(mx, _cols(z1_tail_max=math.nan)) >= ob.FAIL_VALUE  # never NaN
 
 
+@pytest.mark.slow
 def test_robustness_goes_continuously_to_zero_at_the_boundary_from_the_ok_side(
     ev_robust, boundary, reference
 ):
@@ -123,6 +124,7 @@ def test_robustness_goes_continuously_to_zero_at_the_boundary_from_the_ok_side(
     assert r[3] == pytest.approx(by_hand, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_robustness_is_monotone_in_t_fail_on_the_failing_side(ev_robust, boundary):
     x = boundary + np.array([1e-4, 1e-2, 4e-2, 8e-2, 0.12, 0.16, 0.18])
     r, rows = ev_robust.values(unit(x))
@@ -132,6 +134,7 @@ def test_robustness_is_monotone_in_t_fail_on_the_failing_side(ev_robust, boundar
     assert len(set(rows["t_fail"])) >= 3  # the path does cross several failure times
 
 
+@pytest.mark.slow
 def test_gradient_matches_central_differences(ev_feasible):
     u = unit([0.25, 0.3, 0.45, 0.5])  # ok: the same objective with or without require_ok
     value, grad = ev_feasible.value_and_grad(u)
@@ -143,6 +146,7 @@ def test_gradient_matches_central_differences(ev_feasible):
     np.testing.assert_allclose(grad[:, 0], fd, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_soft_margin_is_a_soft_minimum_of_the_relative_margins(reference):
     import jax
 
@@ -178,6 +182,7 @@ class Planted:
         return self._f(u), 2 * (np.asarray(u) - self.c)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", METHODS)
 @pytest.mark.parametrize("c", [(0.3, 0.7, 0.55), (1.0, 0.2, 0.0)])  # inside, on faces
 def test_each_method_finds_a_planted_minimum(name, c):
@@ -189,6 +194,7 @@ def test_each_method_finds_a_planted_minimum(name, c):
         np.testing.assert_allclose(trial.best_unit, c, atol=1e-3)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", METHODS)
 def test_same_seed_same_result(name):
     method = make_method(name, 3, 16, **({"starts": 4, "sobol": 16} if name == "gradient" else {}))
@@ -215,6 +221,7 @@ def test_reflect_maps_onto_the_cube():
 # ---------------------------------------------------------------- on Case 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["gradient", "cmaes"])
 def test_search_locates_the_feasibility_boundary(ev_feasible, boundary, name):
     cfg = parse_config(raw(require_ok=True))
@@ -226,6 +233,7 @@ def test_search_locates_the_feasibility_boundary(ev_feasible, boundary, name):
     assert abs(boundary - x1_0) < 0.005 and x1_0 < boundary + 1e-6  # from the ok side
 
 
+@pytest.mark.slow
 def test_same_seed_same_result_on_case1(ev_feasible):
     cfg = parse_config(raw(require_ok=True))
     from iblf_jax.search.run import method_of
@@ -234,6 +242,7 @@ def test_same_seed_same_result_on_case1(ev_feasible):
     np.testing.assert_array_equal(runs[0].values, runs[1].values)
 
 
+@pytest.mark.slow
 def test_search_writes_tables_and_a_command_that_reruns_the_worst_case(tmp_path, boundary):
     cfg = parse_config(raw(methods=["random", "sobol"], budget=16, trials=2))
     out = tmp_path / "search"

@@ -146,6 +146,7 @@ def reference(running, tmp_path_factory) -> Path:
 # ---------------------------------------------------------------- one owner, nothing lost
 
 
+@pytest.mark.slow
 def test_a_second_search_is_refused_and_a_killed_one_resumes_to_the_same_result(
     running, reference, tmp_path, capsys, counted
 ):
@@ -171,6 +172,7 @@ def test_a_second_search_is_refused_and_a_killed_one_resumes_to_the_same_result(
     assert_same_search(out, reference)
 
 
+@pytest.mark.slow
 def test_ctrl_c_keeps_the_finished_trials_and_says_how_to_resume(
     running, reference, capsys, counted
 ):

@@ -152,6 +152,7 @@ def test_an_undefined_value_never_enters_a_subset_chain():
     np.testing.assert_array_equal(after.chains_y, [0.1, 0.2])
 
 
+@pytest.mark.slow
 def test_cmaes_restarts_after_patience_generations_without_improvement():
     es = CMAES(2, batch=6, patience=4, std_min=0.0)
     state = es.init(0)
@@ -162,6 +163,7 @@ def test_cmaes_restarts_after_patience_generations_without_improvement():
         assert state.restarts == (1 if i == len(gens) - 1 else 0), i
 
 
+@pytest.mark.slow
 def test_cmaes_counts_patience_from_the_first_generation_of_a_start():
     """The first generation of a start sets its best; the restart comes `patience`
     generations without improvement after it (not one sooner), after a restart too."""
@@ -198,6 +200,7 @@ def test_the_worst_case_is_the_lowest_value_over_every_trial(tmp_path):
     assert w["params"] == {"x1_0": 0.7, "k1": 1.0} and "--set x1_0=0.7" in w["command"]
 
 
+@pytest.mark.slow
 def test_the_soft_margin_reaches_the_final_state():
     """The search's soft minimum over time (`search.rollout.rollout`, `smooth = beta`)
     covers every step end up to `t_final`, as the metrics do: on a short run whose

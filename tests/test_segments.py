@@ -41,6 +41,7 @@ def test_segment_plan_has_one_length_where_a_divisor_allows():
     assert segments.segment_plan(3, 16) == [(0, 1), (1, 1), (2, 1)]
 
 
+@pytest.mark.slow
 def test_segmented_rollout_equals_unsegmented_row_for_row(monkeypatch):
     """Case 1 (float32), 64 lanes: 26 outside their barrier at t = 0, 6 with a small
     input bound that fail within 0.07 s, the rest ok, in 4 segments of 0.1 s. Uncompacted,
@@ -112,6 +113,7 @@ def sweep_config(drop_failed: bool, samples=64, chunk=4, simulation=SIM):
                          "sweep": sweep})  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_sweep_with_failed_lanes_dropped_gives_the_same_rows(tmp_path, monkeypatch):
     """16 chunks of 4 samples (32 lanes): every chunk runs in segments, and the rows equal
     a plain sweep's (status, `fail_var`, `t_fail` exactly, the metrics to rounding)."""

@@ -242,6 +242,7 @@ def _case1(base: int, tmp_path) -> pd.DataFrame:
     return res.indices.set_index(["output", "parameter"])
 
 
+@pytest.mark.slow
 def test_case1_indices_stable_when_the_base_count_doubles(tmp_path):
     """Stable: every S1 and ST at N = 128 lies within the two 95 % half-widths of N = 64
     (the intervals overlap), and each output's most influential parameter is the same."""
@@ -259,6 +260,7 @@ def test_case1_indices_stable_when_the_base_count_doubles(tmp_path):
     assert top_large["failed"] == ("failed", "x1_0")
 
 
+@pytest.mark.slow
 def test_sensitivity_command_line(tmp_path, capsys):
     import tomllib
 

@@ -148,6 +148,7 @@ RUN_KW = dict(t_final=3.0, dt=1e-3, settle_time=1.5)
         (dict(x1_0=0.75, x2_0=math.nan, u_0=11.0), "input_violation", "u"),
     ],
 )
+@pytest.mark.slow
 def test_initial_state_breaking_several_bounds(simulate_case, overrides, status, var):
     """The status of the initial state (`t_fail = 0`, every metric NaN) when it breaks two
     or three conditions at once. (Both rollout paths share the initial classification.)"""

@@ -119,6 +119,7 @@ def test_one_trace_per_spec_and_chunk_size(tmp_path):
     assert (rows["z1_tail_max"].to_numpy()[ok] < rows["z1_max"].to_numpy()[ok]).any()
 
 
+@pytest.mark.slow
 def test_another_horizon_is_the_same_program_and_runs_to_its_own_end(tmp_path):
     """`t_final` is a traced loop bound (`params.program_key`): a sweep to 0.3 s after one
     to 0.5 s traces nothing new, and its rows are those of a rollout compiled for 0.3 s
@@ -605,6 +606,7 @@ def test_cli_other_errors_exit_2(tmp_path, capsys):
     assert "no sweep" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_console_script_typo_exits_2(tmp_path):
     script = Path(sys.executable).parent / "iblf"
     assert script.is_file(), script

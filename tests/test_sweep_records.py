@@ -57,6 +57,7 @@ def invocation_rows(store: Store) -> dict[str, int]:
     return {k: v["samples"] for k, v in store.invocation_records().items()}
 
 
+@pytest.mark.slow
 def test_an_interrupted_invocation_is_credited_with_every_part_it_wrote(tmp_path):
     out = tmp_path / "D"
     with pytest.raises(KeyboardInterrupt):
@@ -70,6 +71,7 @@ def test_an_interrupted_invocation_is_credited_with_every_part_it_wrote(tmp_path
     assert inv["compute_s"] > 0
 
 
+@pytest.mark.slow
 def test_a_part_written_after_the_client_left_is_credited_on_the_next_run(tmp_path):
     out = tmp_path / "D"
     with pytest.raises(KeyboardInterrupt):

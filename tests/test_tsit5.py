@@ -158,6 +158,7 @@ def worst_error(r, i: int, names=COMPARED) -> tuple[float, str]:
     return errs[worst], worst
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lane", [SWITCHING, STIFF, 2 + len(FAILING) + 3])
 def test_rows_match_the_switching_reference(lane):
     """Every metric (relative to max(1, |value|)) within 2e-6 at rtol = atol = 1e-8, on
@@ -175,6 +176,7 @@ def test_rows_match_the_switching_reference(lane):
     assert err < 2e-6
 
 
+@pytest.mark.slow
 def test_error_follows_the_tolerance():
     """From rtol = atol = 1e-6 to 1e-8 the worst error of the audited metrics (margins,
     `z1_tail_max`) of the switching run and of the stiff run falls by more than 10
@@ -195,6 +197,7 @@ def test_error_follows_the_tolerance():
 # Failures, against the fixed-step located RK4 rollout.
 
 
+@pytest.mark.slow
 def test_failures_match_the_located_rk4_rollout():
     """The three early failures of test_located's batch: the same status and failing
     variable as the located RK4 step at dt = 1e-3 over 1 s (test_located's own rows), and
@@ -212,6 +215,7 @@ def test_failures_match_the_located_rk4_rollout():
 # The batch.
 
 
+@pytest.mark.slow
 def test_a_row_does_not_depend_on_its_neighbours():
     """The batch reversed, bit for bit; and a lane alone (its parameters copied into all
     16 lanes, every lane finishing together) against the same lane in the mixed batch,
@@ -226,6 +230,7 @@ def test_a_row_does_not_depend_on_its_neighbours():
             np.testing.assert_array_equal(alone[name], r[name][lane], err_msg=name)
 
 
+@pytest.mark.slow
 def test_float32_follows_float64():
     """float32 at rtol = atol = 1e-5: margins within 1e-4 of float64 (relative to their
     bounds) where both are ok, and the same statuses."""
@@ -236,6 +241,7 @@ def test_float32_follows_float64():
         np.testing.assert_allclose(f32[name][ok], f64[name][ok], atol=1e-4, err_msg=name)
 
 
+@pytest.mark.slow
 def test_max_steps_is_a_status():
     """With `max_steps` below what some lanes need, those lanes (and only those) end with
     status `max_steps` and `t_fail` the time reached (< t_final); the others' rows are
@@ -259,6 +265,7 @@ def _pool_cases() -> dict[str, np.ndarray]:
     return {k: np.concatenate([v, batch[k][rest]]) for k, v in first.items()}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("max_steps", [None, 150])
 def test_a_pool_of_lanes_refilled_as_samples_finish_gives_the_one_loops_rows(max_steps):
     """`lane_pool`: 48 samples on one device (lane blocks of 16) through
@@ -301,6 +308,7 @@ def test_pool_sizes():
 # The record of a single run.
 
 
+@pytest.mark.slow
 def test_recorded_run_on_the_output_grid():
     """`simulate_recorded` of the switching run: the states every 0.1 s on the
     interpolant within 1e-6 of the switching reference, and the row equal (to rounding)

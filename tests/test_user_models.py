@@ -37,6 +37,7 @@ def on_path(monkeypatch):
     monkeypatch.syspath_prepend(str(REPO))
 
 
+@pytest.mark.slow
 def test_a_sweep_of_a_users_plant_and_controller_from_the_command_line(tmp_path, on_path):
     exe = Path(sys.executable).with_name("iblf")
     command = [str(exe)] if exe.exists() else [shutil.which("iblf")]

@@ -1,0 +1,42 @@
+"""The quick tier and the full one (`tests/conftest.py`): which tests a run selects."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import pytest
+from conftest import _quick_tier
+
+
+class _Item(SimpleNamespace):
+    def get_closest_marker(self, name):
+        return name if name in self.marks else None
+
+
+class _Config:
+    def __init__(self, full=False, markexpr=""):
+        self._options = {"full": full, "markexpr": markexpr}
+        self.deselected = []
+        self.hook = SimpleNamespace(pytest_deselected=lambda items: self.deselected.extend(items))
+
+    def getoption(self, name):
+        return self._options[name]
+
+
+ITEMS = [_Item(name="a", marks={"slow"}), _Item(name="b", marks=set()),
+         _Item(name="c", marks={"slow", "parametrize"}), _Item(name="d", marks={"parametrize"})]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("full", "markexpr", "kept", "deselected"),
+    [
+        (False, "", ["b", "d"], ["a", "c"]),  # plain pytest: the quick tier
+        (True, "", ["a", "b", "c", "d"], []),  # --full: everything
+        (False, "slow", ["a", "b", "c", "d"], []),  # -m slow: pytest's own selection decides
+    ],
+)
+def test_a_plain_run_leaves_out_the_full_tier_and_reports_it(full, markexpr, kept, deselected):
+    config = _Config(full, markexpr)
+    got = _quick_tier(config, list(ITEMS))
+    assert [item.name for item in got] == kept
+    assert [item.name for item in config.deselected] == deselected
