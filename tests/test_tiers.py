@@ -23,8 +23,12 @@ class _Config:
         return self._options[name]
 
 
-ITEMS = [_Item(name="a", marks={"slow"}), _Item(name="b", marks=set()),
-         _Item(name="c", marks={"slow", "parametrize"}), _Item(name="d", marks={"parametrize"})]  # fmt: skip
+ITEMS = [
+    _Item(name="a", marks={"slow"}),
+    _Item(name="b", marks=set()),
+    _Item(name="c", marks={"slow", "parametrize"}),
+    _Item(name="d", marks={"parametrize"}),
+]
 
 
 @pytest.mark.parametrize(
