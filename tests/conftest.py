@@ -14,7 +14,8 @@ projection against the numpy reference, a user's controller, a kept executable).
 full tier, marked `slow`, holds the rest: the located, graded and tsit5 steps, other
 dtypes, the baselines' sweeps, the order studies, Dask and the segmented and pooled
 rollouts, each of which compiles programs no quick test needs. `pytest --full` runs
-both; `pytest -m slow` the full tier alone; `.ci/run` runs the quick tier, then the full.
+both; `pytest -m slow` the full tier alone; a run that names a file or a test runs all of
+it; `.ci/run` runs the quick tier, then the full.
 A test goes in the full tier when its own programs take more than a few seconds to
 compile and another quick test already covers its command or its concept.
 
@@ -111,10 +112,40 @@ def pytest_addoption(parser):
                      help="run the full tier too: the tests marked slow (see README)")  # fmt: skip
 
 
+def _names_its_tests(config) -> bool:
+    """Whether the command line names files or tests (not the `testpaths` default). An
+    xdist worker is told by the controller (`pytest_configure_node`): its own arguments
+    are always explicit."""
+    worker = getattr(config, "workerinput", None)
+    if worker is not None:
+        return worker.get("iblf_names_its_tests", False)
+    return config.args_source != pytest.Config.ArgsSource.TESTPATHS
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_configure_node(node):
+    node.workerinput["iblf_names_its_tests"] = _names_its_tests(node.config)
+
+
+def _is_quick(config) -> bool:
+    return not (config.getoption("full") or config.getoption("markexpr")
+                or _names_its_tests(config))  # fmt: skip
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    """Say so when the full tier was left out (xdist's summary does not count the tests
+    its workers deselect)."""
+    if _is_quick(config) and not hasattr(config, "workerinput"):
+        terminalreporter.write_line(
+            "quick tier: the tests marked slow were left out (--full adds them, -m slow runs them)"
+        )
+
+
 def _quick_tier(config, items):
-    """Without `--full` or a `-m` of its own, the run leaves out the tests marked `slow`
-    (the full tier, which `.ci/run` runs after the quick one)."""
-    if config.getoption("full") or config.getoption("markexpr"):
+    """A plain run (no files or tests named, no `--full`, no `-m` of its own) leaves out
+    the tests marked `slow`: the full tier, which `.ci/run` runs after the quick one. A
+    run that names a file or a test runs every test it names."""
+    if not _is_quick(config):
         return items
     slow = [item for item in items if item.get_closest_marker("slow")]
     if slow:

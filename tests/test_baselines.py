@@ -432,6 +432,7 @@ def test_names_defaults_and_config_rules():
         ib.Spec(ib.CASE1, controller="lqr")
 
 
+@pytest.mark.slow
 def test_new_kb_value_does_not_recompile():
     spec = spec_of(ib.MANIPULATOR, "blf")
     fn = fast_fn(spec)

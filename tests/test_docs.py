@@ -152,6 +152,18 @@ def test_the_readme_is_a_front_door():
     assert len((ROOT / "README.md").read_text().splitlines()) < 200
 
 
+def test_ci_runs_the_readmes_test_command_first():
+    """`.ci/run`'s first command is the README's test command (pip's `-q` aside), so a
+    green CI means the README works; the full tier comes after it."""
+    readme = [line for line in (ROOT / "README.md").read_text().splitlines()
+              if line.startswith("python3 -m venv") and "pytest" in line]  # fmt: skip
+    ci = [line.replace("pip install -q ", "pip install ")
+          for line in (ROOT / ".ci" / "run").read_text().splitlines()
+          if line and not line.startswith(("#", "set ", "cd "))]  # fmt: skip
+    assert readme == ci[:1]
+    assert ci[1:] == [".venv/bin/python -m pytest -q -m slow"]
+
+
 # ---------------------------------------------------------------- the examples, short
 
 

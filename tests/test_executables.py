@@ -163,6 +163,7 @@ def test_a_damaged_entry_is_deleted_and_compiled_again(stored, kept):
     assert_same_bits(executables._load(kept / name, jax.devices()[:1])(*args), reference)
 
 
+@pytest.mark.slow
 def test_an_entry_copied_to_another_key_is_not_run(stored, kept):
     """Another program's executable under this key's name (a copied or renamed file)
     is deleted with a warning, never run."""

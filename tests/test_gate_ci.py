@@ -69,6 +69,7 @@ def test_a_passing_expectation_exits_0_with_a_valid_junit_report(gated):
     assert tomllib.loads((out / "expect.toml").read_text())["expect"] == PASSING
 
 
+@pytest.mark.slow
 def test_a_failing_expectation_exits_1_with_the_deciding_sample(gated, capsys):
     # The same sweep with a failing rule: `--resume` re-runs nothing (the rules are not
     # part of the fingerprint), `--check` judges the new rules and exits 1.
@@ -95,6 +96,7 @@ def test_a_failing_expectation_exits_1_with_the_deciding_sample(gated, capsys):
     assert cli.main(["check", str(out)]) == 1
 
 
+@pytest.mark.slow
 def test_the_comparison_step_against_a_baseline(gated, capsys):
     base, _, out, _ = gated
     baseline = base / "baseline"

@@ -78,6 +78,7 @@ def test_leaving_fraction_is_the_zero_of_the_line():
     assert float(located.leaving_fraction(1.0, 0.0)) == 1.0
 
 
+@pytest.mark.slow
 def test_the_split_steps_second_half_starts_at_the_split_time():
     """`located.split_step` against its two halves taken by hand with the reference
     substep: `[t, t + s h]` with the start's modes held, the caught network put onto its

@@ -650,6 +650,7 @@ def test_iblf_probability_folder_and_rerun(tmp_path, capsys):
     assert "not empty" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_iblf_probability_ce_folder(tmp_path):
     """`estimator = "ce"` from the command line: its levels end with the estimate stage at
     the failure threshold, the record says what it cost, every failure row fails."""
@@ -676,6 +677,7 @@ def test_iblf_probability_ce_folder(tmp_path):
     assert len(fails) > 0 and (fails["objective"] <= 0.31).all()
 
 
+@pytest.mark.slow
 def test_iblf_probability_subset_is_folder(tmp_path, capsys):
     """`estimator = "subset-is"` from the command line: subset's levels, then the estimate
     stage; the record and the report carry both estimates and the whole cost; every
@@ -712,6 +714,7 @@ def test_iblf_probability_subset_is_folder(tmp_path, capsys):
     assert not (tmp_path / "never").exists()
 
 
+@pytest.mark.slow
 def test_iblf_probability_resume(tmp_path, capsys, monkeypatch):
     """Ctrl-C in the middle of a subset run leaves `progress.npz` and says how to resume;
     `--resume` writes the tables an uninterrupted run writes (the re-run lines name the

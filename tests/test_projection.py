@@ -229,6 +229,8 @@ DT = 1e-3
 RECORDED = dict(t_final=5.0, settle=2.0, every=100)
 BATCHED = dict(t_final=3.0, settle=1.0, size=24)
 PROJECTIONS = ("frozen", "pointwise")
+# The pointwise variant of a check is in the full tier (tests/conftest.py).
+TIERED = ("frozen", pytest.param("pointwise", marks=pytest.mark.slow))
 
 
 def _values() -> dict[str, float]:
@@ -295,7 +297,7 @@ def _on_off_on(norm_ratio: np.ndarray, sliding: np.ndarray, per: int):
     return first_on * per, first_off * per, back * per
 
 
-@pytest.mark.parametrize("projection", PROJECTIONS)
+@pytest.mark.parametrize("projection", TIERED)
 def test_numpy_reference_slides_releases_and_slides_again(projection):
     """The chosen run exercises both directions of (39) in the reference itself."""
     _, ys, modes = numpy_run(projection)
@@ -311,7 +313,7 @@ def test_numpy_reference_slides_releases_and_slides_again(projection):
     assert numpy_metrics(projection, 5.0, 2.0)["margin_rel_min"] > 0  # constraints held
 
 
-@pytest.mark.parametrize("projection", PROJECTIONS)
+@pytest.mark.parametrize("projection", TIERED)
 def test_reference_rollout_follows_numpy(projection):
     """`integrate.rk4_step`: every state component at every 100th step end, the mode
     decided at those steps' start states, and every metric, against the numpy loop.

@@ -191,11 +191,11 @@ def solve_reference(ref: ReferenceLoop, P, t_eval, **kw):
 @pytest.mark.parametrize(
     ("plant", "ref", "overrides"),
     [
-        pytest.param(ib.MANIPULATOR, MAN_REF, {}, id="case2-defaults"),
+        pytest.param(ib.MANIPULATOR, MAN_REF, {}, id="case2-defaults", marks=pytest.mark.slow),
         pytest.param(
             ib.MANIPULATOR, MAN_REF,
             dict(d_amp=-0.5, d_phase=0.3, M=0.55, x1_0=-0.3, u_0=0.4),
-            id="case2-disturbed-gain-mismatch",
+            id="case2-disturbed-gain-mismatch", marks=pytest.mark.slow,
         ),
         pytest.param(ib.CASE1, CASE1_REF, dict(c_theta1=1e3, c_theta2=1e3), id="case1-no-proj"),
         pytest.param(

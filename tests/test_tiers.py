@@ -14,8 +14,9 @@ class _Item(SimpleNamespace):
 
 
 class _Config:
-    def __init__(self, full=False, markexpr=""):
+    def __init__(self, full=False, markexpr="", named=False):
         self._options = {"full": full, "markexpr": markexpr}
+        self.workerinput = {"iblf_names_its_tests": named}  # as an xdist worker is told
         self.deselected = []
         self.hook = SimpleNamespace(pytest_deselected=lambda items: self.deselected.extend(items))
 
@@ -32,15 +33,18 @@ ITEMS = [
 
 
 @pytest.mark.parametrize(
-    ("full", "markexpr", "kept", "deselected"),
+    ("full", "markexpr", "named", "kept", "deselected"),
     [
-        (False, "", ["b", "d"], ["a", "c"]),  # plain pytest: the quick tier
-        (True, "", ["a", "b", "c", "d"], []),  # --full: everything
-        (False, "slow", ["a", "b", "c", "d"], []),  # -m slow: pytest's own selection decides
+        (False, "", False, ["b", "d"], ["a", "c"]),  # plain pytest: the quick tier
+        (True, "", False, ["a", "b", "c", "d"], []),  # --full: everything
+        (False, "slow", False, ["a", "b", "c", "d"], []),  # -m slow: pytest's own -m decides
+        (False, "", True, ["a", "b", "c", "d"], []),  # pytest FILE or NODEID: all it names
     ],
 )
-def test_a_plain_run_leaves_out_the_full_tier_and_reports_it(full, markexpr, kept, deselected):
-    config = _Config(full, markexpr)
+def test_a_plain_run_leaves_out_the_full_tier_and_reports_it(
+    full, markexpr, named, kept, deselected
+):
+    config = _Config(full, markexpr, named)
     got = _quick_tier(config, list(ITEMS))
     assert [item.name for item in got] == kept
     assert [item.name for item in config.deselected] == deselected
