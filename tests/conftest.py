@@ -8,12 +8,12 @@ short by default.
 
 The suite has two tiers. The quick tier, the plain `pytest` of the README, holds every
 test that compiles no large rollout program of its own, plus one representative of each
-command and of each numerics check on the paper's cases (the smoke sweep and `iblf
-simulate` through the command line, the frozen rollout against scipy's DOP853, the
-projection against the numpy reference, a user's controller, a kept executable). The
-full tier, marked `slow`, holds the rest: the located, graded and tsit5 steps, other
-dtypes, the baselines' sweeps, the order studies, Dask and the segmented and pooled
-rollouts, each of which compiles programs no quick test needs. `pytest --full` runs
+of the main numerics checks on Case 1 (the smoke sweep and `iblf simulate` through the
+command line, the frozen rollout against scipy's DOP853, the projection against the
+numpy reference, a batch against single runs, a user's controller). The full tier,
+marked `slow`, holds the rest: the located, graded and tsit5 steps, other dtypes, Case 2,
+the baselines' sweeps, the order studies, Dask and the segmented and pooled rollouts,
+each of which compiles programs no quick test needs. `pytest --full` runs
 both; `pytest -m slow` the full tier alone; a run that names a file or a test runs all of
 it; `.ci/run` runs the quick tier, then the full.
 A test goes in the full tier when its own programs take more than a few seconds to
