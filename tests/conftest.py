@@ -13,11 +13,11 @@ command line, the frozen rollout against scipy's DOP853, the projection against 
 numpy reference, a batch against single runs, a user's controller). The full tier,
 marked `slow`, holds the rest: the located, graded and tsit5 steps, other dtypes, Case 2,
 the baselines' sweeps, the order studies, Dask and the segmented and pooled rollouts,
-each of which compiles programs no quick test needs. `pytest --full` runs
-both; `pytest -m slow` the full tier alone; a run that names a file or a test runs all of
-it; `.ci/run` runs the quick tier, then the full.
-A test goes in the full tier when its own programs take more than a few seconds to
-compile and another quick test already covers its command or its concept.
+each of which compiles programs no quick test needs. `pytest --full` runs both;
+`pytest -m slow` the full tier alone; a run that names a file or a test runs all of it;
+`.ci/run` runs the quick tier, then the full. A test goes in the full tier when its own
+programs take more than a few seconds to compile and another quick test already covers
+its command or its concept.
 
 The whole session, and every process a test starts, shares one JAX persistent
 compilation cache in a fresh temporary folder (`pytest_configure`): many tests compile
@@ -147,10 +147,12 @@ def _quick_tier(config, items):
     run that names a file or a test runs every test it names."""
     if not _is_quick(config):
         return items
-    slow = [item for item in items if item.get_closest_marker("slow")]
+    kept, slow = [], []
+    for item in items:
+        (slow if item.get_closest_marker("slow") else kept).append(item)
     if slow:
         config.hook.pytest_deselected(items=slow)
-    return [item for item in items if not item.get_closest_marker("slow")]
+    return kept
 
 
 def pytest_collection_modifyitems(session, config, items):
