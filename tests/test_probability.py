@@ -1024,14 +1024,24 @@ def test_the_default_estimator_and_an_old_folder_of_the_former_one(tmp_path, cap
     assert (out / "config.toml").read_text() == old
 
 
+def small_raw(**probability) -> dict:
+    """`case1_raw` in float64 at `dt = 2e-3` in batches of at most 32 simulations: the
+    program of the sweep tests' small config (tests/test_sweep_records.py), which a worker
+    then compiles once for all of them."""
+    raw = case1_raw(**probability)
+    raw["simulation"] |= {"dtype": "float64", "dt": 2e-3}
+    raw["probability"]["batch"] = 4
+    return raw
+
+
 def wide_raw(search: dict) -> dict:
-    """`case1_raw` with initial states and a disturbance wide enough that some samples end
+    """`small_raw` with initial states and a disturbance wide enough that some samples end
     `infeasible` (a filtered virtual control at its bound), some before `settle_time`."""
-    raw = case1_raw()
+    raw = small_raw()
     raw["sweep"]["vary"] |= {"x1_0": {"low": -0.79, "high": 0.79},
                              "x2_0": {"low": -2.4, "high": 2.4},
                              "d_amp": {"low": 0.0, "high": 8.0}}  # fmt: skip
-    raw["search"] = {"batch": 100, **search}
+    raw["search"] = {"batch": 4, **search}
     return raw
 
 
@@ -1041,7 +1051,7 @@ def wide_raw(search: dict) -> dict:
     {"objective": "robustness", "threshold": -0.9},
 ], ids=["margin_rel_min", "z1_tail_max", "robustness below 0"])  # fmt: skip
 def test_a_crossed_constraint_is_a_failure_of_every_event(search):
-    """Real rollouts (0.5 s) of 100 points of a wide box: the failure event of `iblf
+    """Real rollouts (0.5 s) of 32 points of a wide box: the failure event of `iblf
     probability` (its limit state at or below the threshold) and of `iblf search` (its
     evaluator, the same test) is exactly "status not ok, or the metric beyond its
     threshold", recomputed here from the decoded rows: a sample that ended `infeasible`
@@ -1054,17 +1064,17 @@ def test_a_crossed_constraint_is_a_failure_of_every_event(search):
     cfg = parse_config(wide_raw(search))
     lim = limit_state(cfg)
     _, target, _ = failure_event(cfg)
-    w = np.random.default_rng(0).uniform(size=(100, 7))
+    w = np.random.default_rng(0).uniform(size=(32, 7))  # one padded batch, as a chunk of 4
     searched, rows = evaluator(cfg).values(w)  # iblf search's evaluator, and the rows
     crossed = rows["status"] != "ok"
-    assert 5 <= crossed.sum() <= 95  # the box is what the test is about
+    assert 3 <= crossed.sum() <= 29  # the box is what the test is about
     if search["objective"] == "metric":
         m = rows[search["metric"]].astype(np.float64)
         beyond = (m >= 0.3) if search.get("direction") == "max" else (m <= 0.05)
         # the cases the event was missing: a crossing with a good (or no) metric
         assert (crossed & ~(m <= 0.05) & np.isfinite(m)).any() or (crossed & np.isnan(m)).any()
     else:
-        beyond = np.zeros(100, dtype=bool)  # robustness below 0: only crossings count
+        beyond = np.zeros(len(w), dtype=bool)  # robustness below 0: only crossings count
         late = rows["t_fail"].astype(np.float64) > 0.05  # -(1 - t / t_final) > -0.9
         assert (crossed & late).any()
     expected = crossed | beyond
@@ -1102,8 +1112,8 @@ def test_falsified_on_decoded_rows():
 @pytest.mark.parametrize(
     ("settings", "converged", "estimate"),
     [
-        pytest.param({"max_levels": 1, "per_level": 50}, False, None, id="max_levels reached"),
-        pytest.param({"per_level": 50, "threshold": 2.0}, True, 1.0, id="every sample fails"),
+        pytest.param({"max_levels": 1, "per_level": 30}, False, None, id="max_levels reached"),
+        pytest.param({"per_level": 30, "threshold": 2.0}, True, 1.0, id="every sample fails"),
     ],
 )
 def test_a_subset_run_at_its_limits_writes_its_record(tmp_path, capsys, settings, converged,
@@ -1117,7 +1127,7 @@ def test_a_subset_run_at_its_limits_writes_its_record(tmp_path, capsys, settings
     from iblf_jax.config import parse_config, to_toml
 
     threshold = settings.pop("threshold", None)
-    raw = case1_raw(**settings)
+    raw = small_raw(**settings)
     if threshold is not None:
         raw["search"]["threshold"] = threshold
     src = tmp_path / "c.toml"
@@ -1144,13 +1154,14 @@ def test_a_box_that_never_fails_states_a_bound(tmp_path, capsys, estimator):
     from iblf_jax.cli import main
     from iblf_jax.config import parse_config, to_toml
 
-    raw = case1_raw(estimator=estimator, per_level=50, max_levels=2, final_samples=50)
+    n = 30
+    raw = small_raw(estimator=estimator, per_level=n, max_levels=2, final_samples=n)
     raw["search"]["threshold"] = 0.0
     src = tmp_path / "c.toml"
     src.write_text(to_toml(parse_config(raw)))
     out = tmp_path / "prob"
     assert main(["probability", str(src), "--out", str(out), "--quiet"]) == 0
-    bound = 1 - 0.05 ** (1 / 50)  # 0.058
+    bound = 1 - 0.05 ** (1 / n)  # 0.095
     text = (out / "probability.md").read_text()
     assert "**no failure found**" in text and f"**P < {bound:.2g} at 95 %**" in text
     assert "raise probability.max_levels" not in text

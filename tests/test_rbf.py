@@ -95,7 +95,7 @@ def _points(centres, radii):
 def test_features_against_per_neuron_loop(name):
     net, centres, radii = NETWORKS[name]
     pts = _points(centres, radii)
-    got = np.asarray(jax.vmap(lambda x: features(net, x))(jnp.asarray(pts)))  # batched
+    got = np.asarray(jax.jit(jax.vmap(lambda x: features(net, x)))(jnp.asarray(pts)))  # batched
     assert got.shape == (len(pts), net.size)
     assert np.all(got >= 0.0) and np.all(got <= 1.0)
     for x, g in zip(pts, got, strict=True):
@@ -108,7 +108,7 @@ def test_features_against_per_neuron_loop(name):
 def test_features_float32(name):
     net, centres, radii = NETWORKS[name]
     pts = np.asarray(_points(centres, radii), np.float32)
-    got = jax.vmap(lambda x: features(net, x))(jnp.asarray(pts))
+    got = jax.jit(jax.vmap(lambda x: features(net, x)))(jnp.asarray(pts))
     assert got.dtype == jnp.float32
     for x, g in zip(pts, np.asarray(got, np.float64), strict=True):
         want = reference_features(centres, radii, x.astype(np.float64))

@@ -294,10 +294,17 @@ def test_simulate_overwrite_keeps_foreign_files(tmp_path, capsys):
 # ---------------------------------------------------------------- 5. --overwrite deletes only ours
 
 
-@pytest.mark.parametrize("where", ["samples/notes.txt", "figures/notes.txt", "notes.txt"])
-def test_overwrite_refuses_foreign_files_inside_the_sweep_folders(tmp_path, where):
-    out = tmp_path / "D"
+@pytest.fixture(scope="module")
+def reported(tmp_path_factory) -> Path:
+    """A finished sweep with its summary and figures, for the tests to copy."""
+    out = tmp_path_factory.mktemp("reported") / "D"
     run_sweep(config(), out, quiet=True, report=True)
+    return out
+
+
+@pytest.mark.parametrize("where", ["samples/notes.txt", "figures/notes.txt", "notes.txt"])
+def test_overwrite_refuses_foreign_files_inside_the_sweep_folders(tmp_path, reported, where):
+    out = shutil.copytree(reported, tmp_path / "D")
     (out / where).write_text("mine")
     before = sorted(str(p.relative_to(out)) for p in out.rglob("*"))
     with pytest.raises(ValueError, match=r"did not write.*notes\.txt.*nothing was deleted"):
@@ -306,11 +313,10 @@ def test_overwrite_refuses_foreign_files_inside_the_sweep_folders(tmp_path, wher
 
 
 @pytest.mark.parametrize("name", ["meta.json", "config.toml", "summary.md"])
-def test_overwrite_refuses_a_folder_where_a_file_of_ours_belongs(tmp_path, name):
+def test_overwrite_refuses_a_folder_where_a_file_of_ours_belongs(tmp_path, reported, name):
     """`meta.json/` (or another of the sweep's files) as a folder: refused before
     anything is deleted, not half-way through the deleting, and no lock file is left."""
-    out = tmp_path / "D"
-    run_sweep(config(), out, quiet=True, report=True)
+    out = shutil.copytree(reported, tmp_path / "D")
     (out / name).unlink()
     (out / name).mkdir()
     (out / name / "notes.txt").write_text("mine")
@@ -338,7 +344,7 @@ def test_a_summary_never_fails_on_a_degenerate_sweep(tmp_path, capsys, case, sam
     cfg = config(samples=samples, vary=vary, **params)
     out = run_sweep(cfg, tmp_path / "D", quiet=True, report=True)
     assert (out / "summary.md").is_file(), case
-    again = summarize(out, figures=True)
+    again = summarize(out, figures=False)  # run_sweep's report drew them
     rows = read_rows(out)
     assert again.headline.startswith(f"{samples} samples")
     if case.startswith("all fail"):

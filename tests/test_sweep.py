@@ -631,7 +631,9 @@ def test_console_script_typo_exits_2(tmp_path):
 
 def test_simulate_through_the_command_line(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(REPO)
-    short = ["--set", "simulation.t_final=1", "--set", "simulation.settle_time=0.5"]
+    # the recorded program of tests/test_result_folder.py's re-run line: compiled once
+    short = ["--set", "simulation.t_final=0.5", "--set", "simulation.settle_time=0.25",
+             "--set", "simulation.dt=2e-3"]  # fmt: skip
     out = tmp_path / "sim"
     assert cli.main(["simulate", "configs/case1_paper.toml", "--out", str(out), *short]) == 0
     assert "status ok" in capsys.readouterr().out
@@ -644,7 +646,7 @@ def test_simulate_through_the_command_line(tmp_path, monkeypatch, capsys):
     columns += [c for i in range(1, n + 1) for c in (f"f{i}", f"fhat{i}")]
     columns += [f"theta{i}_norm" for i in range(1, n + 1)]
     assert set(traj.columns) == set(columns)
-    np.testing.assert_allclose(traj["t"], np.linspace(0.0, 1.0, 101), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(traj["t"], np.linspace(0.0, 0.5, 51), rtol=0, atol=1e-12)
     p = load_config(REPO / "configs" / "case1_paper.toml").params
     t, x1, x2 = traj["t"], traj["x1"], traj["x2"]
     assert (x1[0], x2[0], traj["u"][0]) == (p["x1_0"], p["x2_0"], p["u_0"])
@@ -670,7 +672,7 @@ def test_simulate_through_the_command_line(tmp_path, monkeypatch, capsys):
     assert m["margin_x1"] <= 0.8 - x1.abs().max() + 1e-15
     assert m["u_abs_max"] >= traj["u"].abs().max() - 1e-15
     assert meta["params"] == p
-    assert meta["t_final"] == 1.0 and meta["settle_time"] == 0.5
+    assert meta["t_final"] == 0.5 and meta["settle_time"] == 0.25 and meta["dt"] == 2e-3
     pngs = sorted(out.glob("*.png"))
     assert len(pngs) >= 2 and all(is_png(f) for f in pngs)
 
