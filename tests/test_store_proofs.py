@@ -175,4 +175,4 @@ def test_a_cli_sweep_verifies_each_part_twice_and_prints_its_summary_headline(
     printed = capsys.readouterr().out.strip()
     assert sorted(checked) == [0, 0, 1, 1, 2, 2]
     assert (out / "summary.md").is_file()
-    assert printed == summarize(out).headline
+    assert printed == summarize(out, figures=False).headline  # the figures: drawn above
