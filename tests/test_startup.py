@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -72,6 +73,17 @@ def hostile_folder(folder: Path) -> Path:
     return folder
 
 
+def absolute_env() -> dict[str, str]:
+    """This process's environment with `PYTHONPATH` made absolute: a developer's
+    `PYTHONPATH=.` names the folder the tests started in, not the hostile one a command
+    runs in (Python puts a relative entry on the path as it is, read from the cwd)."""
+    env = dict(os.environ)
+    if env.get("PYTHONPATH"):
+        entries = env["PYTHONPATH"].split(os.pathsep)
+        env["PYTHONPATH"] = os.pathsep.join(str(Path(e).resolve()) for e in entries if e)
+    return env
+
+
 def iblf_script() -> str:
     exe = Path(sys.executable).with_name("iblf")
     return str(exe) if exe.exists() else shutil.which("iblf")
@@ -110,7 +122,8 @@ def test_help_and_a_refused_config_import_nothing_heavy(tmp_path):
     shipped = [str(p) for p in sorted(REPO.glob("configs/*.toml"))]
     assert len(shipped) >= 5
     done = subprocess.run([sys.executable, "-P", "-c", PROBE, json.dumps(lines), *shipped],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
+                          cwd=tmp_path, env=absolute_env(), capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
     assert done.returncode == 0, done.stderr
     seen = json.loads(done.stdout.strip().splitlines()[-1])
     assert seen == {"--help": [0, []], "sweep --help": [0, []], "refused at the top": [2, []],
@@ -143,11 +156,12 @@ def test_modules_in_the_working_folder_are_never_imported(tmp_path):
     refused in one line (JAX, numpy and the config machinery imported on the way)."""
     hostile_folder(tmp_path)
     (tmp_path / "bad.toml").write_text(BAD)
-    done = subprocess.run([iblf_script(), "--help"], cwd=tmp_path, capture_output=True,
-                          text=True, timeout=300)  # fmt: skip
+    done = subprocess.run([iblf_script(), "--help"], cwd=tmp_path, env=absolute_env(),
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
     assert done.returncode == 0 and "usage: iblf" in done.stdout, done.stderr
     done = subprocess.run([iblf_script(), "sweep", "bad.toml", "--out", "o", "--quiet"],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
+                          cwd=tmp_path, env=absolute_env(), capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
     assert done.returncode == 2
     assert done.stderr.startswith("iblf sweep: error: params.kk1 is not a parameter")
     assert len(done.stderr.splitlines()) == 1 and not (tmp_path / "o").exists()
