@@ -19,11 +19,13 @@ each of which compiles programs no quick test needs. `pytest --full` runs both;
 programs take more than a few seconds to compile and another quick test already covers
 its command or its concept.
 
-The whole session, and every process a test starts, shares one JAX persistent
-compilation cache in a fresh temporary folder (`pytest_configure`): many tests compile
-the same rollout (the CLI tests each start a process that compiles the smoke sweep), and
-an executable read from the cache is the one XLA would have compiled, so no result
-changes. The folder is new for every session, so a run never depends on an earlier one.
+Each test process (each xdist worker), and every process its tests start, shares one JAX
+persistent compilation cache in a fresh temporary folder (`pytest_configure`): many tests
+compile the same rollout (the CLI tests each start a process that runs the small
+config's sweep), and an executable read from the cache is the one XLA would have
+compiled, so no result changes. The folder is new for every session, so a run never
+depends on an earlier one. The workers do not share one: JAX writes an entry in place,
+and a worker could read another's half-written file.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ _CACHE = {"JAX_COMPILATION_CACHE_DIR": "", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIM
 
 
 def pytest_configure(config):
-    """One compilation cache for the session and the processes its tests start."""
+    """One compilation cache for this process and the processes its tests start."""
     folder = tempfile.mkdtemp(prefix="iblf-jax-test-cache-")
     config._iblf_cache = folder
     os.environ.update({**_CACHE, "JAX_COMPILATION_CACHE_DIR": folder})
