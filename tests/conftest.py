@@ -43,14 +43,13 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-_CACHE = {"JAX_COMPILATION_CACHE_DIR": "", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
-
 
 def pytest_configure(config):
     """One compilation cache for this process and the processes its tests start."""
     folder = tempfile.mkdtemp(prefix="iblf-jax-test-cache-")
     config._iblf_cache = folder
-    os.environ.update({**_CACHE, "JAX_COMPILATION_CACHE_DIR": folder})
+    os.environ.update({"JAX_COMPILATION_CACHE_DIR": folder,
+                       "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"})  # fmt: skip
     jax.config.update("jax_compilation_cache_dir", folder)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
